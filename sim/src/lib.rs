@@ -1,0 +1,15 @@
+//! The SafePicking pile environment on rapier3d.
+//!
+//! Piles of objects in a bin ([`pile`]), a Panda arm with a suction tool
+//! ([`panda`]), top-down heightmap and pose observations ([`observation`]),
+//! the paper's and the reference code's action sets ([`actions`]), reward and
+//! safety metrics, the [`Environment`] trait that actors drive and its
+//! implementation [`PickingEnv`], the Naive and Heuristic baselines, and
+//! parallel evaluation and benchmarks.
+
+pub mod error;
+pub mod objects;
+pub mod pile;
+pub mod world;
+
+pub use error::{Result, SimError};

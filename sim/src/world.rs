@@ -1,0 +1,133 @@
+//! A thin owner of rapier's sets and pipeline, plus the queries the
+//! environment needs (downward ray casts over a chosen list of colliders).
+
+use rapier3d::prelude::*;
+
+/// Physics time step of every simulation in this crate (s).
+pub const DT: f32 = 1.0 / 240.0;
+
+/// All rapier state for one scene. Single-threaded and deterministic: the same
+/// sequence of calls gives bit-identical results on the same machine.
+pub struct PhysicsWorld {
+    pub bodies: RigidBodySet,
+    pub colliders: ColliderSet,
+    pub impulse_joints: ImpulseJointSet,
+    pub multibody_joints: MultibodyJointSet,
+    pub islands: IslandManager,
+    pub broad_phase: DefaultBroadPhase,
+    pub narrow_phase: NarrowPhase,
+    pub ccd: CCDSolver,
+    pub pipeline: PhysicsPipeline,
+    pub params: IntegrationParameters,
+    pub gravity: Vector<f32>,
+    /// Physics steps taken so far.
+    pub steps: u64,
+}
+
+impl Default for PhysicsWorld {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl PhysicsWorld {
+    /// An empty world with gravity -9.81 z and a 1/240 s step.
+    pub fn new() -> Self {
+        let params = IntegrationParameters {
+            dt: DT,
+            ..IntegrationParameters::default()
+        };
+        Self {
+            bodies: RigidBodySet::new(),
+            colliders: ColliderSet::new(),
+            impulse_joints: ImpulseJointSet::new(),
+            multibody_joints: MultibodyJointSet::new(),
+            islands: IslandManager::new(),
+            broad_phase: DefaultBroadPhase::new(),
+            narrow_phase: NarrowPhase::new(),
+            ccd: CCDSolver::new(),
+            pipeline: PhysicsPipeline::new(),
+            params,
+            gravity: vector![0.0, 0.0, -9.81],
+            steps: 0,
+        }
+    }
+
+    /// Adds the ground: a fixed half-space z <= 0.
+    pub fn add_ground(&mut self, friction: f32) -> ColliderHandle {
+        let body = self.bodies.insert(RigidBodyBuilder::fixed());
+        let co = ColliderBuilder::halfspace(Vector::z_axis()).friction(friction);
+        self.colliders
+            .insert_with_parent(co, body, &mut self.bodies)
+    }
+
+    /// Advances one time step.
+    pub fn step(&mut self) {
+        self.pipeline.step(
+            &self.gravity,
+            &self.params,
+            &mut self.islands,
+            &mut self.broad_phase,
+            &mut self.narrow_phase,
+            &mut self.bodies,
+            &mut self.colliders,
+            &mut self.impulse_joints,
+            &mut self.multibody_joints,
+            &mut self.ccd,
+            None,
+            &(),
+            &(),
+        );
+        self.steps += 1;
+    }
+
+    /// Removes a body with its colliders and joints.
+    pub fn remove_body(&mut self, handle: RigidBodyHandle) {
+        self.bodies.remove(
+            handle,
+            &mut self.islands,
+            &mut self.colliders,
+            &mut self.impulse_joints,
+            &mut self.multibody_joints,
+            true,
+        );
+    }
+
+    /// Casts a ray against `targets` only and returns the index into `targets`
+    /// of the first one hit, the time of impact and the surface normal.
+    pub fn cast_ray_among(
+        &self,
+        targets: &[ColliderHandle],
+        ray: &Ray,
+        max_toi: f32,
+    ) -> Option<(usize, RayIntersection)> {
+        let mut best: Option<(usize, RayIntersection)> = None;
+        for (i, h) in targets.iter().enumerate() {
+            let co = &self.colliders[*h];
+            let limit = best.as_ref().map_or(max_toi, |b| b.1.time_of_impact);
+            if let Some(hit) = co
+                .shape()
+                .cast_ray_and_get_normal(co.position(), ray, limit, true)
+            {
+                if best.as_ref().is_none_or(|b| hit.time_of_impact < b.1.time_of_impact) {
+                    best = Some((i, hit));
+                }
+            }
+        }
+        best
+    }
+
+    /// Deepest penetration (m, positive) among all active contacts between
+    /// dynamic bodies and anything else.
+    pub fn max_penetration(&self) -> f32 {
+        let mut worst = 0.0f32;
+        for pair in self.narrow_phase.contact_pairs() {
+            for m in &pair.manifolds {
+                for c in &m.points {
+                    worst = worst.max(-c.dist);
+                }
+            }
+        }
+        worst
+    }
+}
