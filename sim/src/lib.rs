@@ -7,8 +7,12 @@
 //! implementation [`PickingEnv`], the Naive and Heuristic baselines, and
 //! parallel evaluation and benchmarks.
 
+pub mod actions;
 pub mod error;
+pub mod grasp;
 pub mod objects;
+pub mod observation;
+pub mod panda;
 pub mod pile;
 pub mod world;
 

@@ -156,9 +156,11 @@ pub fn load_urdf_class(urdf: &Path, name: &str) -> Result<ObjectClass> {
                 .iter()
                 .map(|p| origin * Point::new(p[0] * scale[0], p[1] * scale[1], p[2] * scale[2]))
                 .collect();
-            let hull = SharedShape::convex_hull(&pts).ok_or_else(|| {
-                SimError::model(&obj, format!("group {group:?}: degenerate convex hull"))
-            })?;
+            let hull = SharedShape::convex_hull(&pts)
+                .filter(|h| h.mass_properties(1.0).mass() > 1e-9)
+                .ok_or_else(|| {
+                    SimError::model(&obj, format!("group {group:?}: degenerate convex hull (no volume)"))
+                })?;
             parts.push((Isometry::identity(), hull));
         }
     }

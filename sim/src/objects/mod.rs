@@ -15,7 +15,7 @@ pub mod primitives;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use rapier3d::prelude::{MassProperties, Point, SharedShape};
+use rapier3d::prelude::{MassProperties, SharedShape};
 
 use crate::error::{Result, SimError};
 
@@ -222,8 +222,4 @@ impl Fnv {
     pub(crate) fn finish(&self) -> u64 {
         self.0
     }
-}
-
-pub(crate) fn point(x: f32, y: f32, z: f32) -> Point<f32> {
-    Point::new(x, y, z)
 }
