@@ -1,1 +1,324 @@
-fn main() {}
+//! `safepicking`: the command-line front end. Each subcommand parses its
+//! options and calls the libraries; no simulation or learning logic lives here.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use sim::actions::ActionSetKind;
+use sim::baselines::Baseline;
+use sim::eval::{evaluate, markdown_table, EvalSummary};
+use sim::objects::{ObjectSet, ObjectSetSpec};
+use sim::observation::NoiseConfig;
+use sim::pile::{generate_into, PileCache, PileConfig};
+use sim::{EnvConfig, PileSource};
+
+#[derive(Parser)]
+#[command(
+    name = "safepicking",
+    version,
+    about = "SafePicking: learning safe object extraction from piles"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Pile generation and caching.
+    #[command(subcommand)]
+    Piles(PilesCommand),
+    /// Evaluate extraction methods on unseen piles and print the paper's table.
+    Eval(EvalArgs),
+    /// Benchmarks.
+    #[command(subcommand)]
+    Bench(BenchCommand),
+}
+
+#[derive(Subcommand)]
+enum PilesCommand {
+    /// Generate piles into a directory (parallel, resumable).
+    Generate(GenerateArgs),
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// Pile generation, physics and episode speed of the simulator.
+    Sim(BenchSimArgs),
+}
+
+#[derive(Args)]
+struct ObjectsArg {
+    /// Object set: `ycb7` (built-in) or a directory of NAME/model.urdf (optionally `DIR:A,B,C`).
+    #[arg(long, default_value = "ycb7")]
+    objects: String,
+}
+
+impl ObjectsArg {
+    fn load(&self) -> Result<ObjectSet> {
+        let spec = ObjectSetSpec::parse(&self.objects)?;
+        spec.load()
+            .with_context(|| format!("loading object set {spec}"))
+    }
+}
+
+#[derive(Args)]
+struct GenerateArgs {
+    /// First seed.
+    #[arg(long, default_value_t = 0)]
+    first: u64,
+    /// Number of seeds.
+    #[arg(long, default_value_t = 10_000)]
+    count: u64,
+    /// Output directory (created; existing valid piles are kept).
+    #[arg(long)]
+    out: PathBuf,
+    #[command(flatten)]
+    objects: ObjectsArg,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    /// Methods, comma-separated: naive, heuristic.
+    #[arg(long, default_value = "naive,heuristic")]
+    method: String,
+    /// Pile seeds as START..END (end exclusive).
+    #[arg(long, default_value = "9000..9600")]
+    piles: String,
+    #[command(flatten)]
+    objects: ObjectsArg,
+    /// Pile cache directory (default: .cache/piles/<object-set fingerprint>).
+    #[arg(long)]
+    piles_dir: Option<PathBuf>,
+    /// Action set: paper or reference.
+    #[arg(long, default_value = "paper")]
+    actions: ActionSetKind,
+    /// Evaluate with the reference pose noise (scale 0.3, miss thresholds 0.2-0.5).
+    #[arg(long)]
+    noise: bool,
+    /// Write the summaries (with every episode) as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+#[derive(Args)]
+struct BenchSimArgs {
+    #[command(flatten)]
+    objects: ObjectsArg,
+    /// Piles generated for the pile timing.
+    #[arg(long, default_value_t = 10)]
+    piles: usize,
+    /// Episodes timed.
+    #[arg(long, default_value_t = 20)]
+    episodes: usize,
+    /// Pile cache directory for the episode timing (default as for eval).
+    #[arg(long)]
+    piles_dir: Option<PathBuf>,
+    /// Write the results as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+fn main() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    if let Err(e) = run(Cli::parse()) {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Piles(PilesCommand::Generate(a)) => piles_generate(a),
+        Command::Eval(a) => eval(a),
+        Command::Bench(BenchCommand::Sim(a)) => bench_sim(a),
+    }
+}
+
+fn thread_pool(threads: Option<usize>) -> Result<rayon::ThreadPool> {
+    let mut b = rayon::ThreadPoolBuilder::new();
+    if let Some(n) = threads {
+        if n == 0 {
+            bail!("--threads must be at least 1");
+        }
+        b = b.num_threads(n);
+    }
+    Ok(b.build()?)
+}
+
+fn progress_bar(len: u64, what: &str) -> ProgressBar {
+    let pb = ProgressBar::new(len);
+    pb.set_style(
+        ProgressStyle::with_template(&format!(
+            "{what} {{bar:40}} {{pos}}/{{len}} [{{elapsed_precise}} < {{eta_precise}}] {{per_sec}}"
+        ))
+        .expect("valid template"),
+    );
+    pb
+}
+
+/// `START..END` (end exclusive) as a list of seeds.
+fn parse_range(s: &str) -> Result<Vec<u64>> {
+    let (a, b) = s.split_once("..").with_context(|| {
+        format!("pile range {s:?}: expected START..END, for example 9000..9600")
+    })?;
+    let a: u64 = a
+        .trim()
+        .parse()
+        .with_context(|| format!("pile range {s:?}: bad start"))?;
+    let b: u64 = b
+        .trim()
+        .parse()
+        .with_context(|| format!("pile range {s:?}: bad end"))?;
+    if b <= a {
+        bail!("pile range {s:?} is empty");
+    }
+    Ok((a..b).collect())
+}
+
+fn default_cache(set: &ObjectSet) -> PathBuf {
+    Path::new(".cache/piles").join(format!("{:016x}", set.fingerprint()))
+}
+
+fn piles_generate(a: GenerateArgs) -> Result<()> {
+    let set = a.objects.load()?;
+    let seeds: Vec<u64> = (a.first..a.first.saturating_add(a.count)).collect();
+    if let Some(last) = seeds.last() {
+        sim::pile::check_seed(*last)?;
+    }
+    let cache = PileCache::new(&a.out, set, PileConfig::default())?;
+    let pool = thread_pool(a.threads)?;
+    let pb = progress_bar(seeds.len() as u64, "piles");
+    let t = Instant::now();
+    let report = pool.install(|| generate_into(&cache, &seeds, &|| pb.inc(1)))?;
+    pb.finish_and_clear();
+    let secs = t.elapsed().as_secs_f64();
+    println!(
+        "{} generated, {} already present, {} failed in {:.1} s ({} threads) -> {}",
+        report.generated,
+        report.skipped,
+        report.failed.len(),
+        secs,
+        pool.current_num_threads(),
+        a.out.display()
+    );
+    if report.generated > 0 {
+        println!(
+            "mean {:.0} physics steps per pile, {:.3} s per pile per thread",
+            report.physics_steps as f64 / report.generated as f64,
+            secs * pool.current_num_threads() as f64 / report.generated as f64
+        );
+    }
+    for (seed, why) in &report.failed {
+        eprintln!("seed {seed}: {why}");
+    }
+    if !report.failed.is_empty() {
+        bail!("{} piles could not be generated", report.failed.len());
+    }
+    Ok(())
+}
+
+fn eval(a: EvalArgs) -> Result<()> {
+    let set = a.objects.load()?;
+    let seeds = parse_range(&a.piles)?;
+    let methods: Vec<Baseline> = a
+        .method
+        .split(',')
+        .map(|m| m.trim().parse::<Baseline>())
+        .collect::<Result<_, _>>()?;
+    let dir = a.piles_dir.clone().unwrap_or_else(|| default_cache(&set));
+    let cache = PileCache::new(&dir, set, PileConfig::default())?;
+    let source = PileSource::Cache(cache);
+    let cfg = EnvConfig {
+        action_set: a.actions,
+        noise: a.noise.then_some(NoiseConfig::EVALUATION),
+        ..EnvConfig::default()
+    };
+    let pool = thread_pool(a.threads)?;
+    let mut summaries: Vec<EvalSummary> = Vec::new();
+    for m in methods {
+        let pb = progress_bar(seeds.len() as u64, &format!("{m:>9}"));
+        let t = Instant::now();
+        let s = pool.install(|| {
+            evaluate(
+                &m.to_string(),
+                &source,
+                &cfg,
+                &seeds,
+                |env, seed| m.run(env, seed),
+                &|| pb.inc(1),
+            )
+        })?;
+        pb.finish_and_clear();
+        eprintln!(
+            "{m}: {} piles in {:.1} s",
+            seeds.len(),
+            t.elapsed().as_secs_f64()
+        );
+        summaries.push(s);
+    }
+    println!(
+        "Object set {}, piles {} ({}), action set {}, noise {}\n",
+        source.object_set().name(),
+        a.piles,
+        seeds.len(),
+        a.actions,
+        if a.noise { "on" } else { "off" }
+    );
+    print!("{}", markdown_table(&summaries));
+    if let Some(path) = a.json {
+        std::fs::write(&path, serde_json::to_string_pretty(&summaries)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+        println!("\nwrote {}", path.display());
+    }
+    Ok(())
+}
+
+fn bench_sim(a: BenchSimArgs) -> Result<()> {
+    let set = a.objects.load()?;
+    let dir = a.piles_dir.clone().unwrap_or_else(|| default_cache(&set));
+    eprintln!(
+        "benchmarking the simulator on one thread ({}; this takes a minute)",
+        set.name()
+    );
+    let params = sim::bench::BenchParams {
+        piles: a.piles.max(1),
+        episodes: a.episodes.max(1),
+        ..Default::default()
+    };
+    let r = sim::bench::run(&set, &dir, params)?;
+    println!("| measure | value | anchor (PyBullet, this machine) |");
+    println!("|---|---|---|");
+    println!("| pile generation (s/pile) | {:.3} | 1.86 |", r.pile_s);
+    println!("| physics steps per pile | {:.0} | 4770 |", r.pile_steps);
+    println!(
+        "| pile generation (steps/s) | {:.0} | - |",
+        r.pile_steps_per_s
+    );
+    println!(
+        "| arm sweep (steps/s) | {:.0} | 2700 |",
+        r.sweep_steps_per_s
+    );
+    println!("| episode from cached pile (s) | {:.4} | - |", r.episode_s);
+    if let Some(path) = a.json {
+        std::fs::write(&path, serde_json::to_string_pretty(&r)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+        println!("\nwrote {}", path.display());
+    }
+    Ok(())
+}

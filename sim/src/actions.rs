@@ -163,7 +163,10 @@ impl ActionSet {
 
     /// Motion features of every distinct motion, row-major `num_motions x 6`.
     pub fn motion_features(&self) -> Vec<f32> {
-        self.motions.iter().flat_map(|m| m.map(|s| s as f32)).collect()
+        self.motions
+            .iter()
+            .flat_map(|m| m.map(|s| s as f32))
+            .collect()
     }
 }
 
@@ -185,7 +188,9 @@ mod tests {
             assert!(set.decode(set.len()).is_err());
         }
         assert!(r.index_of([0, 0, -1, 0, 0, 0], false).is_none());
-        let up = p.decode(p.index_of([0, 0, 1, 0, 0, 0], false).unwrap()).unwrap();
+        let up = p
+            .decode(p.index_of([0, 0, 1, 0, 0, 0], false).unwrap())
+            .unwrap();
         assert_eq!(up.translation(), [0.0, 0.0, 0.05]);
     }
 }

@@ -17,7 +17,10 @@ pub fn minimal_rotation(v_g: &Vector3<f64>, v_s: &Vector3<f64>) -> UnitQuaternio
         } else {
             v_g.cross(&Vector3::y())
         };
-        return UnitQuaternion::from_axis_angle(&rapier3d::na::Unit::new_normalize(perp), std::f64::consts::PI);
+        return UnitQuaternion::from_axis_angle(
+            &rapier3d::na::Unit::new_normalize(perp),
+            std::f64::consts::PI,
+        );
     }
     UnitQuaternion::new_normalize(q)
 }
@@ -37,7 +40,10 @@ mod tests {
         for (a, b) in cases {
             let q = minimal_rotation(&a, &b);
             let rotated = q * a.normalize();
-            assert!((rotated - b.normalize()).norm() < 1e-9, "{a} -> {b}: {rotated}");
+            assert!(
+                (rotated - b.normalize()).norm() < 1e-9,
+                "{a} -> {b}: {rotated}"
+            );
             if a.cross(&b).norm() > 1e-9 {
                 // Minimal: the rotation angle equals the angle between the vectors,
                 // and the axis is perpendicular to both.

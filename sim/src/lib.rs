@@ -8,7 +8,11 @@
 //! parallel evaluation and benchmarks.
 
 pub mod actions;
+pub mod baselines;
+pub mod bench;
+pub mod env;
 pub mod error;
+pub mod eval;
 pub mod grasp;
 pub mod objects;
 pub mod observation;
@@ -16,4 +20,6 @@ pub mod panda;
 pub mod pile;
 pub mod world;
 
+pub use env::{EnvConfig, Environment, EpisodeInfo, Finish, PickingEnv, PileSource, StepOutcome};
 pub use error::{Result, SimError};
+pub use observation::Observation;

@@ -39,7 +39,8 @@ pub struct Observation {
     /// `O` flags: which rows hold an object.
     pub object_mask: Vec<bool>,
     /// `EE_HISTORY x 7`, oldest first: tool tip position (grasp xy
-    /// subtracted) and orientation quaternion (x, y, z, w).
+    /// subtracted) and orientation quaternion (x, y, z, w). Before the first
+    /// steps the older rows are zero (as in the reference code).
     pub ee_history: Vec<f32>,
     /// Number of classes C (width of the one-hot).
     pub num_classes: usize,
@@ -78,7 +79,13 @@ impl NoiseConfig {
 
     /// Draws one episode's noise.
     pub fn sample<R: Rng>(&self, rng: &mut R) -> EpisodeNoise {
-        let draw = |r: [f32; 2], rng: &mut R| if r[1] > r[0] { rng.gen_range(r[0]..r[1]) } else { r[0] };
+        let draw = |r: [f32; 2], rng: &mut R| {
+            if r[1] > r[0] {
+                rng.gen_range(r[0]..r[1])
+            } else {
+                r[0]
+            }
+        };
         EpisodeNoise {
             scale: draw(self.scale, rng),
             miss_threshold: draw(self.miss_threshold, rng),
@@ -160,7 +167,15 @@ pub fn pose_observation<R: Rng>(
 pub fn ee_pose_row(pose: &Isometry<f32>, grasp_xy: [f32; 2]) -> [f32; POSE_DIM] {
     let t = pose.translation.vector;
     let q = pose.rotation.quaternion();
-    [t.x - grasp_xy[0], t.y - grasp_xy[1], t.z, q.i, q.j, q.k, q.w]
+    [
+        t.x - grasp_xy[0],
+        t.y - grasp_xy[1],
+        t.z,
+        q.i,
+        q.j,
+        q.k,
+        q.w,
+    ]
 }
 
 /// Renders the `2 x size x size` heightmap centred at `center` by casting
@@ -175,7 +190,10 @@ pub fn render_heightmap(
     resolution: f32,
 ) -> Vec<f32> {
     let mut out = vec![0.0f32; 2 * size * size];
-    let aabbs: Vec<Aabb> = colliders.iter().map(|h| world.colliders[*h].compute_aabb()).collect();
+    let aabbs: Vec<Aabb> = colliders
+        .iter()
+        .map(|h| world.colliders[*h].compute_aabb())
+        .collect();
     let dir = vector![0.0, 0.0, -1.0];
     let half = size as f32 / 2.0;
     let mut candidates: Vec<ColliderHandle> = Vec::with_capacity(colliders.len());
@@ -213,25 +231,35 @@ pub struct SurfacePoint {
     pub point: Point<f32>,
     /// Outward surface normal, pointing up (z >= 0).
     pub normal: Vector<f32>,
+    /// Every raster point within the clearance radius is also visible
+    /// surface of the same collider, no higher than 1 cm above this one.
+    pub clear: bool,
 }
 
 /// The surface points of `colliders[which]` that are the first hit from
-/// straight above, on a raster of `resolution` m over its bounding box.
+/// straight above, on a raster of `resolution` m over its bounding box, with
+/// their clearance (see [`SurfacePoint::clear`]) for radius `clearance` m.
 pub fn visible_surface(
     world: &PhysicsWorld,
     colliders: &[ColliderHandle],
     which: usize,
     resolution: f32,
+    clearance: f32,
 ) -> Vec<SurfacePoint> {
     let aabb = world.colliders[colliders[which]].compute_aabb();
-    let nx = ((aabb.maxs.x - aabb.mins.x) / resolution).ceil().max(1.0) as usize;
-    let ny = ((aabb.maxs.y - aabb.mins.y) / resolution).ceil().max(1.0) as usize;
+    let pad = (clearance / resolution).ceil() as usize;
+    let nx = ((aabb.maxs.x - aabb.mins.x) / resolution).ceil().max(1.0) as usize + 2 * pad;
+    let ny = ((aabb.maxs.y - aabb.mins.y) / resolution).ceil().max(1.0) as usize + 2 * pad;
+    let x0 = aabb.mins.x - pad as f32 * resolution;
+    let y0 = aabb.mins.y - pad as f32 * resolution;
     let dir = vector![0.0, 0.0, -1.0];
-    let mut out = Vec::new();
+    // Per raster cell: Some(height) where `which` is the visible surface.
+    let mut grid: Vec<Option<f32>> = vec![None; nx * ny];
+    let mut hits = Vec::new();
     for ix in 0..nx {
-        let x = aabb.mins.x + (ix as f32 + 0.5) * resolution;
+        let x = x0 + (ix as f32 + 0.5) * resolution;
         for iy in 0..ny {
-            let y = aabb.mins.y + (iy as f32 + 0.5) * resolution;
+            let y = y0 + (iy as f32 + 0.5) * resolution;
             let ray = Ray::new(Point::new(x, y, RAY_TOP), dir);
             if let Some((k, hit)) = world.cast_ray_among(colliders, &ray, RAY_TOP + 1.0) {
                 if k == which {
@@ -239,15 +267,42 @@ pub fn visible_surface(
                     if n.z < 0.0 {
                         n = -n;
                     }
-                    out.push(SurfacePoint {
-                        point: ray.point_at(hit.time_of_impact),
-                        normal: n,
-                    });
+                    let p = ray.point_at(hit.time_of_impact);
+                    grid[ix * ny + iy] = Some(p.z);
+                    hits.push((ix, iy, p, n));
                 }
             }
         }
     }
-    out
+    let r = clearance / resolution;
+    let r2 = r * r;
+    hits.into_iter()
+        .map(|(ix, iy, point, normal)| {
+            let mut clear = true;
+            'scan: for dx in -(pad as isize)..=pad as isize {
+                for dy in -(pad as isize)..=pad as isize {
+                    if (dx * dx + dy * dy) as f32 > r2 {
+                        continue;
+                    }
+                    let (jx, jy) = (ix as isize + dx, iy as isize + dy);
+                    let cell = if jx < 0 || jy < 0 || jx >= nx as isize || jy >= ny as isize {
+                        None
+                    } else {
+                        grid[jx as usize * ny + jy as usize]
+                    };
+                    if !matches!(cell, Some(z) if z < point.z + 0.01) {
+                        clear = false;
+                        break 'scan;
+                    }
+                }
+            }
+            SurfacePoint {
+                point,
+                normal,
+                clear,
+            }
+        })
+        .collect()
 }
 
 #[cfg(test)]
@@ -260,10 +315,14 @@ mod tests {
         // A 0.1 x 0.2 x 0.05 box centred at (0.521, -0.011) on the ground
         // (edges between pixel centres).
         let mut w = PhysicsWorld::new();
-        let b = w.bodies.insert(RigidBodyBuilder::fixed().translation(vector![0.521, -0.011, 0.025]));
-        let co = w
-            .colliders
-            .insert_with_parent(ColliderBuilder::cuboid(0.05, 0.1, 0.025), b, &mut w.bodies);
+        let b = w
+            .bodies
+            .insert(RigidBodyBuilder::fixed().translation(vector![0.521, -0.011, 0.025]));
+        let co = w.colliders.insert_with_parent(
+            ColliderBuilder::cuboid(0.05, 0.1, 0.025),
+            b,
+            &mut w.bodies,
+        );
         let n = HEIGHTMAP_SIZE;
         let res = HEIGHTMAP_RESOLUTION;
         let hm = render_heightmap(&w, &[co], Some(0), [0.5, 0.0], n, res);
@@ -302,10 +361,13 @@ mod tests {
                 visibility: 0.1,
             },
         ];
-        let (rows, mask) = pose_observation::<rand_chacha::ChaCha8Rng>(&objs, 0, [0.5, 0.0], 7, None);
+        let (rows, mask) =
+            pose_observation::<rand_chacha::ChaCha8Rng>(&objs, 0, [0.5, 0.0], 7, None);
         assert_eq!(rows.len(), 8 * 15);
         assert_eq!(mask, [true, true, false, false, false, false, false, false]);
-        let want = [1., 0., 0., 1., 0., 0., 0., 0., 0.1, 0.1, 0.05, 0., 0., 0., 1.];
+        let want = [
+            1., 0., 0., 1., 0., 0., 0., 0., 0.1, 0.1, 0.05, 0., 0., 0., 1.,
+        ];
         for (g, w) in rows[..15].iter().zip(want) {
             assert!((g - w).abs() < 1e-6, "{:?}", &rows[..15]);
         }

@@ -103,9 +103,14 @@ impl Default for IkParams {
 }
 
 fn dh_transform(a: f64, d: f64, alpha: f64, theta: f64) -> Isometry3<f64> {
-    Isometry3::from_parts(Translation3::identity(), UnitQuaternion::from_euler_angles(alpha, 0.0, 0.0))
-        * Isometry3::translation(a, 0.0, 0.0)
-        * Isometry3::from_parts(Translation3::identity(), UnitQuaternion::from_euler_angles(0.0, 0.0, theta))
+    Isometry3::from_parts(
+        Translation3::identity(),
+        UnitQuaternion::from_euler_angles(alpha, 0.0, 0.0),
+    ) * Isometry3::translation(a, 0.0, 0.0)
+        * Isometry3::from_parts(
+            Translation3::identity(),
+            UnitQuaternion::from_euler_angles(0.0, 0.0, theta),
+        )
         * Isometry3::translation(0.0, 0.0, d)
 }
 
@@ -149,11 +154,13 @@ impl Panda {
     /// Geometric Jacobian of the TCP (rows: linear x y z, angular x y z).
     pub fn jacobian(&self, q: &Joints) -> rapier3d::na::Matrix6xX<f64> {
         let frames = self.frames(q);
-        let pe = (frames[7] * Isometry3::translation(0.0, 0.0, TOOL_LENGTH)).translation.vector;
+        let pe = (frames[7] * Isometry3::translation(0.0, 0.0, TOOL_LENGTH))
+            .translation
+            .vector;
         let mut j = rapier3d::na::Matrix6xX::<f64>::zeros(DOF);
-        for i in 0..DOF {
-            let z = frames[i].rotation * Vector3::z();
-            let p = frames[i].translation.vector;
+        for (i, f) in frames.iter().take(DOF).enumerate() {
+            let z = f.rotation * Vector3::z();
+            let p = f.translation.vector;
             let lin = z.cross(&(pe - p));
             j.fixed_view_mut::<3, 1>(0, i).copy_from(&lin);
             j.fixed_view_mut::<3, 1>(3, i).copy_from(&z);
@@ -188,6 +195,35 @@ impl Panda {
                 q[k] += dq[k] * scale;
             }
             self.clamp(&mut q);
+        }
+        None
+    }
+
+    /// [`Panda::ik`] from `seed`, then from a fixed sequence of perturbed
+    /// seeds (deterministic) when that fails, to escape local minima.
+    pub fn ik_with_restarts(
+        &self,
+        target: &Isometry3<f64>,
+        seed: &Joints,
+        params: &IkParams,
+    ) -> Option<Joints> {
+        if let Some(q) = self.ik(target, seed, params) {
+            return Some(q);
+        }
+        // A fixed low-discrepancy set of offsets (golden-ratio sequence), so
+        // that results never depend on a random number generator.
+        const RESTARTS: usize = 8;
+        let phi = 0.618_033_988_749_895_f64;
+        for r in 1..=RESTARTS {
+            let mut q = *seed;
+            for (k, v) in q.iter_mut().enumerate() {
+                let u = ((r * (k + 3)) as f64 * phi).fract() * 2.0 - 1.0;
+                *v += 0.5 * u;
+            }
+            self.clamp(&mut q);
+            if let Some(q) = self.ik(target, &q, params) {
+                return Some(q);
+            }
         }
         None
     }
@@ -232,7 +268,10 @@ fn link_segments(i: usize) -> Vec<(Point<f32>, Point<f32>)> {
         3 => vec![(o, Point::new(0.0825, 0.0, 0.0))],
         4 => vec![
             (o, Point::new(-0.0825, 0.0, 0.0)),
-            (Point::new(-0.0825, 0.0, 0.0), Point::new(-0.0825, 0.384, 0.0)),
+            (
+                Point::new(-0.0825, 0.0, 0.0),
+                Point::new(-0.0825, 0.384, 0.0),
+            ),
         ],
         5 => vec![(o, o)],
         6 => vec![(o, Point::new(0.088, 0.0, 0.0))],
@@ -253,7 +292,11 @@ impl ArmBodies {
                     ColliderBuilder::capsule_from_endpoints(a, b, LINK_RADII[i])
                 };
                 let co = co.density(0.0).friction(0.5);
-                colliders.push(world.colliders.insert_with_parent(co, body, &mut world.bodies));
+                colliders.push(
+                    world
+                        .colliders
+                        .insert_with_parent(co, body, &mut world.bodies),
+                );
             }
         };
         let base = world.bodies.insert(RigidBodyBuilder::fixed());
@@ -276,7 +319,9 @@ impl ArmBodies {
         )
         .density(0.0)
         .friction(1.0);
-        let tool = world.colliders.insert_with_parent(tool, links[DOF - 1], &mut world.bodies);
+        let tool = world
+            .colliders
+            .insert_with_parent(tool, links[DOF - 1], &mut world.bodies);
         colliders.push(tool);
         Self {
             base,
@@ -364,7 +409,9 @@ mod tests {
                 *v = (*v + rng.gen_range(-0.6..0.6)).clamp(lo, hi);
             }
             let target = p.tool_pose(&q);
-            let Some(sol) = p.ik(&target, &HOME, &IkParams::default()) else { continue };
+            let Some(sol) = p.ik(&target, &HOME, &IkParams::default()) else {
+                continue;
+            };
             solved += 1;
             let got = p.tool_pose(&sol);
             let err = (got.translation.vector - target.translation.vector).norm();

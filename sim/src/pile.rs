@@ -62,15 +62,27 @@ pub struct PileConfig {
     /// Bin lowering: step (m) and count.
     pub lower_step: f32,
     pub lower_count: usize,
-    /// At rest: every body below these speeds (m/s, rad/s).
+    /// At rest: every body's mean speeds over a window below these (m/s, rad/s).
     pub rest_linvel: f32,
     pub rest_angvel: f32,
+    /// Window (physics steps) over which rest is judged after drops and at the end.
+    pub rest_hold_steps: usize,
     /// Most physics steps to wait for rest after a drop.
     pub max_settle_steps: usize,
+    /// Most physics steps to settle once the bin is removed.
+    pub max_final_settle_steps: usize,
     /// Most physics steps to settle after each bin move.
     pub max_lower_settle_steps: usize,
-    /// Re-drops allowed per object before the pile is declared failed.
+    /// Re-drops allowed per object before the attempt is declared failed.
     pub max_redrops: usize,
+    /// A drop that leaves a penetration deeper than this (m) is re-dropped; a
+    /// finished pile deeper than this, or not at rest, is regenerated.
+    pub max_penetration: f32,
+    /// Once the bin is gone, object centres must stay within its footprint
+    /// grown by this margin (m): things that leaned on a wall tip outward a little.
+    pub release_margin: f32,
+    /// Whole-pile attempts (continuing the seed's random stream) before failing.
+    pub max_attempts: usize,
     /// Pixel size of the top-down visibility raster (m).
     pub visibility_resolution: f32,
 }
@@ -85,11 +97,16 @@ impl Default for PileConfig {
             drop_z: 0.5,
             lower_step: 0.001,
             lower_count: 250,
-            rest_linvel: 0.02,
-            rest_angvel: 0.2,
+            rest_linvel: 0.01,
+            rest_angvel: 0.1,
+            rest_hold_steps: 24,
             max_settle_steps: 960,
             max_lower_settle_steps: 24,
+            max_final_settle_steps: 1920,
             max_redrops: 20,
+            max_penetration: 0.002,
+            max_attempts: 4,
+            release_margin: 0.15,
             visibility_resolution: 0.003,
         }
     }
@@ -155,13 +172,24 @@ pub fn random_rotation<R: Rng>(rng: &mut R) -> UnitQuaternion<f32> {
     ))
 }
 
+/// How a spawned object starts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Spawn {
+    /// Awake, and never put to sleep (pile generation: rest is judged by velocity).
+    NeverSleep,
+    /// Awake, may sleep.
+    Awake,
+    /// Asleep until something touches it (a settled pile).
+    Asleep,
+}
+
 /// Adds a dynamic object of class `class` at `pose`; returns its body and collider.
 pub fn spawn_object(
     world: &mut PhysicsWorld,
     set: &ObjectSet,
     class: usize,
     pose: Isometry<f32>,
-    sleeping: bool,
+    spawn: Spawn,
 ) -> (RigidBodyHandle, ColliderHandle) {
     let c = &set.classes()[class];
     let body = RigidBodyBuilder::dynamic()
@@ -169,46 +197,106 @@ pub fn spawn_object(
         .additional_mass_properties(c.mass_properties)
         .linear_damping(0.04)
         .angular_damping(0.04)
-        .sleeping(sleeping)
+        .sleeping(spawn == Spawn::Asleep)
+        .can_sleep(spawn != Spawn::NeverSleep)
         .build();
     let bh = world.bodies.insert(body);
     let co = ColliderBuilder::new(c.shape.clone())
         .density(0.0)
         .friction(c.friction);
-    let ch = world.colliders.insert_with_parent(co, bh, &mut world.bodies);
+    let ch = world
+        .colliders
+        .insert_with_parent(co, bh, &mut world.bodies);
     (bh, ch)
 }
 
-fn at_rest(world: &PhysicsWorld, bodies: &[RigidBodyHandle], cfg: &PileConfig) -> bool {
-    bodies.iter().all(|h| {
-        let b = &world.bodies[*h];
-        b.is_sleeping() || (b.linvel().norm() < cfg.rest_linvel && b.angvel().norm() < cfg.rest_angvel)
-    })
+fn poses(world: &PhysicsWorld, bodies: &[RigidBodyHandle]) -> Vec<Isometry<f32>> {
+    bodies
+        .iter()
+        .map(|b| *world.bodies[*b].position())
+        .collect()
 }
 
-fn settle(world: &mut PhysicsWorld, bodies: &[RigidBodyHandle], cfg: &PileConfig, min: usize, max: usize) {
+/// Steps until every body moved, over a window of `window` steps, less than
+/// `rest_linvel` x window time (and turned less than `rest_angvel` x window
+/// time): mean speeds, not instantaneous ones, so contact chatter in place
+/// counts as rest. At least `min`, at most `max` steps; returns whether rest
+/// was reached.
+fn settle(
+    world: &mut PhysicsWorld,
+    bodies: &[RigidBodyHandle],
+    cfg: &PileConfig,
+    min: usize,
+    max: usize,
+    window: usize,
+) -> bool {
+    let window = window.max(1);
+    let span = window as f32 * crate::world::DT;
+    let mut start = poses(world, bodies);
+    let mut n = 0;
     for i in 0..max {
         world.step();
-        if i + 1 >= min && at_rest(world, bodies, cfg) {
-            return;
+        n += 1;
+        if n < window {
+            continue;
         }
+        let rested = bodies.iter().zip(&start).all(|(b, p0)| {
+            let p = world.bodies[*b].position();
+            (p.translation.vector - p0.translation.vector).norm() < cfg.rest_linvel * span
+                && p.rotation.angle_to(&p0.rotation) < cfg.rest_angvel * span
+        });
+        if rested && i + 1 >= min {
+            return true;
+        }
+        start = poses(world, bodies);
+        n = 0;
     }
+    false
 }
 
 /// Generates the pile of `seed` with object set `set`. Deterministic: the
-/// same seed, set and configuration give the same pile bit for bit.
+/// same seed, set and configuration give the same pile bit for bit. A pile
+/// that ends deeper in penetration than `max_penetration`, or not at rest, is
+/// generated again from the seed's continuing random stream, and so is one
+/// where an object rolled out of the bin's footprint (grown by
+/// `release_margin`) once the bin was lowered.
 pub fn generate_pile(set: &ObjectSet, seed: u64, cfg: &PileConfig) -> Result<Pile> {
     check_seed(seed)?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut steps = 0u64;
+    let mut last = String::new();
+    for _ in 0..cfg.max_attempts.max(1) {
+        match attempt(set, seed, cfg, &mut rng, &mut steps)? {
+            Ok(mut pile) => {
+                pile.physics_steps = steps.min(u32::MAX as u64) as u32;
+                return Ok(pile);
+            }
+            Err(why) => last = why,
+        }
+    }
+    Err(SimError::PileGeneration {
+        seed,
+        reason: format!("{} attempts failed; last: {last}", cfg.max_attempts.max(1)),
+    })
+}
+
+/// One attempt at a pile: `Ok(Err(reason))` when it must be redone.
+fn attempt(
+    set: &ObjectSet,
+    seed: u64,
+    cfg: &PileConfig,
+    rng: &mut ChaCha8Rng,
+    steps: &mut u64,
+) -> Result<std::result::Result<Pile, String>> {
     let mut world = PhysicsWorld::new();
     world.add_ground(0.5);
     let [cx, cy] = cfg.center;
     let half = cfg.bin_size / 2.0;
 
     // The bin: four walls on one kinematic body, so it can be lowered.
-    let bin = world.bodies.insert(
-        RigidBodyBuilder::kinematic_position_based().translation(vector![cx, cy, 0.0]),
-    );
+    let bin = world
+        .bodies
+        .insert(RigidBodyBuilder::kinematic_position_based().translation(vector![cx, cy, 0.0]));
     let t = 0.01;
     let hz = cfg.wall_height / 2.0;
     for (x, y, hx, hy) in [
@@ -220,7 +308,9 @@ pub fn generate_pile(set: &ObjectSet, seed: u64, cfg: &PileConfig) -> Result<Pil
         let co = ColliderBuilder::cuboid(hx, hy, hz)
             .translation(vector![x, y, hz])
             .friction(0.5);
-        world.colliders.insert_with_parent(co, bin, &mut world.bodies);
+        world
+            .colliders
+            .insert_with_parent(co, bin, &mut world.bodies);
     }
 
     let mut bodies: Vec<RigidBodyHandle> = Vec::with_capacity(cfg.num_objects);
@@ -231,13 +321,21 @@ pub fn generate_pile(set: &ObjectSet, seed: u64, cfg: &PileConfig) -> Result<Pil
         for _ in 0..=cfg.max_redrops {
             let x = cx + rng.gen_range(-half..half);
             let y = cy + rng.gen_range(-half..half);
-            let rot = random_rotation(&mut rng);
+            let rot = random_rotation(rng);
             let pose = Isometry::from_parts(Translation::new(x, y, cfg.drop_z), rot);
-            let (bh, _) = spawn_object(&mut world, set, class, pose, false);
+            let (bh, ch) = spawn_object(&mut world, set, class, pose, Spawn::NeverSleep);
             bodies.push(bh);
-            settle(&mut world, &bodies, cfg, 30, cfg.max_settle_steps);
+            settle(
+                &mut world,
+                &bodies,
+                cfg,
+                30,
+                cfg.max_settle_steps,
+                cfg.rest_hold_steps,
+            );
             let p = world.bodies[bh].translation();
-            if (p.x - cx).abs() < half && (p.y - cy).abs() < half && p.z < cfg.drop_z {
+            let inside = (p.x - cx).abs() < half && (p.y - cy).abs() < half && p.z < cfg.drop_z;
+            if inside && world.penetration_of(ch) <= cfg.max_penetration {
                 placed = true;
                 break;
             }
@@ -245,14 +343,12 @@ pub fn generate_pile(set: &ObjectSet, seed: u64, cfg: &PileConfig) -> Result<Pil
             world.remove_body(bh);
         }
         if !placed {
-            return Err(SimError::PileGeneration {
-                seed,
-                reason: format!(
-                    "object {k} ({}) landed outside the bin {} times",
-                    set.classes()[class].name,
-                    cfg.max_redrops + 1
-                ),
-            });
+            *steps += world.steps;
+            return Ok(Err(format!(
+                "object {k} ({}) landed outside the bin or interpenetrating {} times",
+                set.classes()[class].name,
+                cfg.max_redrops + 1
+            )));
         }
         classes.push(class as u16);
     }
@@ -261,10 +357,40 @@ pub fn generate_pile(set: &ObjectSet, seed: u64, cfg: &PileConfig) -> Result<Pil
     for i in 1..=cfg.lower_count {
         let z = -(i as f32) * cfg.lower_step;
         world.bodies[bin].set_next_kinematic_translation(vector![cx, cy, z]);
-        settle(&mut world, &bodies, cfg, 1, cfg.max_lower_settle_steps);
+        settle(&mut world, &bodies, cfg, 1, cfg.max_lower_settle_steps, 1);
     }
     world.remove_body(bin);
-    settle(&mut world, &bodies, cfg, 1, cfg.max_settle_steps);
+    let rested = settle(
+        &mut world,
+        &bodies,
+        cfg,
+        1,
+        cfg.max_final_settle_steps,
+        cfg.rest_hold_steps,
+    );
+    *steps += world.steps;
+    let depth = world.max_penetration();
+    let limit = half + cfg.release_margin;
+    let outside = bodies.iter().position(|b| {
+        let p = world.bodies[*b].translation();
+        (p.x - cx).abs() >= limit || (p.y - cy).abs() >= limit
+    });
+    if let Some(k) = outside {
+        return Ok(Err(format!(
+            "object {k} rolled out of the bin's footprint once the bin was lowered"
+        )));
+    }
+    if !rested || depth > cfg.max_penetration {
+        return Ok(Err(format!(
+            "final pile {} (penetration {:.1} mm)",
+            if rested {
+                "interpenetrating"
+            } else {
+                "not at rest"
+            },
+            depth * 1000.0
+        )));
+    }
 
     let colliders: Vec<ColliderHandle> = bodies
         .iter()
@@ -286,19 +412,26 @@ pub fn generate_pile(set: &ObjectSet, seed: u64, cfg: &PileConfig) -> Result<Pil
             }
         })
         .collect();
-    Ok(Pile {
+    Ok(Ok(Pile {
         seed,
         object_set: set.fingerprint(),
-        physics_steps: world.steps as u32,
+        physics_steps: 0,
         objects,
-    })
+    }))
 }
 
 /// Visibility of each collider from straight above: visible pixels (where it
 /// is the first surface hit) over silhouette pixels (where it is hit at all),
 /// on a raster of `resolution` metres. Colliders without a silhouette get 0.
-pub fn top_down_visibility(world: &PhysicsWorld, colliders: &[ColliderHandle], resolution: f32) -> Vec<f32> {
-    let aabbs: Vec<Aabb> = colliders.iter().map(|h| world.colliders[*h].compute_aabb()).collect();
+pub fn top_down_visibility(
+    world: &PhysicsWorld,
+    colliders: &[ColliderHandle],
+    resolution: f32,
+) -> Vec<f32> {
+    let aabbs: Vec<Aabb> = colliders
+        .iter()
+        .map(|h| world.colliders[*h].compute_aabb())
+        .collect();
     let mut lo = Point::new(f32::MAX, f32::MAX, f32::MAX);
     let mut hi = Point::new(f32::MIN, f32::MIN, f32::MIN);
     for a in &aabbs {
@@ -368,7 +501,12 @@ impl Pile {
         for o in &self.objects {
             b.extend_from_slice(&o.class.to_le_bytes());
             b.extend_from_slice(&[0; 2]);
-            for v in o.position.iter().chain(&o.rotation).chain(std::iter::once(&o.visibility)) {
+            for v in o
+                .position
+                .iter()
+                .chain(&o.rotation)
+                .chain(std::iter::once(&o.visibility))
+            {
                 b.extend_from_slice(&v.to_le_bytes());
             }
         }
@@ -438,11 +576,43 @@ pub struct PileCache {
 }
 
 impl PileCache {
-    /// Opens (creating if needed) a cache directory for `set`.
+    /// Opens (creating if needed) a cache directory for `set`. The directory's
+    /// `piles.json` manifest records the object set; opening a directory made
+    /// for another set is an error.
     pub fn new(dir: impl Into<PathBuf>, set: ObjectSet, config: PileConfig) -> Result<Self> {
         let dir = dir.into();
         std::fs::create_dir_all(&dir).map_err(|e| SimError::io(&dir, e))?;
         let fingerprint = set.fingerprint();
+        let manifest = dir.join("piles.json");
+        let want = serde_json::json!({
+            "format": "safepicking pile directory, files pile-SSSSS.bin (see sim::pile docs)",
+            "format_version": MAGIC[7],
+            "object_set": set.name(),
+            "object_set_fingerprint": format!("{fingerprint:016x}"),
+            "classes": set.classes().iter().map(|c| c.name.clone()).collect::<Vec<_>>(),
+        });
+        match std::fs::read(&manifest) {
+            Ok(bytes) => {
+                let got: serde_json::Value = serde_json::from_slice(&bytes)
+                    .map_err(|e| SimError::pile_file(&manifest, format!("not valid JSON: {e}")))?;
+                if got["object_set_fingerprint"] != want["object_set_fingerprint"] {
+                    return Err(SimError::pile_file(
+                        &manifest,
+                        format!(
+                            "this directory holds piles of object set {} (fingerprint {}), not {} ({fingerprint:016x})",
+                            got["object_set"], got["object_set_fingerprint"], set.name()
+                        ),
+                    ));
+                }
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                let tmp = dir.join(format!(".piles.json.{}.tmp", std::process::id()));
+                let text = serde_json::to_string_pretty(&want).expect("json");
+                std::fs::write(&tmp, text).map_err(|e| SimError::io(&tmp, e))?;
+                std::fs::rename(&tmp, &manifest).map_err(|e| SimError::io(&manifest, e))?;
+            }
+            Err(e) => return Err(SimError::io(&manifest, e)),
+        }
         Ok(Self {
             dir,
             set,
@@ -474,7 +644,10 @@ impl PileCache {
         let bytes = std::fs::read(&path).map_err(|e| SimError::io(&path, e))?;
         let pile = Pile::decode(&bytes, &path)?;
         if pile.seed != seed {
-            return Err(SimError::pile_file(&path, format!("holds seed {}, not {seed}", pile.seed)));
+            return Err(SimError::pile_file(
+                &path,
+                format!("holds seed {}, not {seed}", pile.seed),
+            ));
         }
         if pile.object_set != self.fingerprint {
             return Err(SimError::pile_file(
@@ -482,8 +655,15 @@ impl PileCache {
                 format!("was made with another object set (not {})", self.set.name()),
             ));
         }
-        if pile.objects.iter().any(|o| o.class as usize >= self.set.len()) {
-            return Err(SimError::pile_file(&path, "class index outside the object set"));
+        if pile
+            .objects
+            .iter()
+            .any(|o| o.class as usize >= self.set.len())
+        {
+            return Err(SimError::pile_file(
+                &path,
+                "class index outside the object set",
+            ));
         }
         Ok(pile)
     }
@@ -496,11 +676,9 @@ impl PileCache {
     /// Writes a pile atomically (temporary file, then rename).
     pub fn store(&self, pile: &Pile) -> Result<()> {
         let path = self.path(pile.seed);
-        let tmp = self.dir.join(format!(
-            ".pile-{:05}.{}.tmp",
-            pile.seed,
-            std::process::id()
-        ));
+        let tmp = self
+            .dir
+            .join(format!(".pile-{:05}.{}.tmp", pile.seed, std::process::id()));
         std::fs::write(&tmp, pile.encode()).map_err(|e| SimError::io(&tmp, e))?;
         std::fs::rename(&tmp, &path).map_err(|e| SimError::io(&path, e))
     }
@@ -518,6 +696,73 @@ impl PileCache {
             }
         }
     }
+}
+
+/// What [`generate_into`] did.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct GenerateReport {
+    /// Piles generated and written now.
+    pub generated: usize,
+    /// Piles already present and valid (resumed runs skip them).
+    pub skipped: usize,
+    /// Seeds whose generation failed, with the reason.
+    pub failed: Vec<(u64, String)>,
+    /// Physics steps of the generated piles.
+    pub physics_steps: u64,
+}
+
+/// Generates every seed missing from `cache`, in parallel on the current
+/// rayon pool, calling `progress` after each seed. Stale temporary files of
+/// an interrupted run are removed first; valid piles are kept, so an
+/// interrupted run resumes where it stopped. I/O errors abort; per-seed
+/// generation failures are collected in the report.
+pub fn generate_into(
+    cache: &PileCache,
+    seeds: &[u64],
+    progress: &(dyn Fn() + Sync),
+) -> Result<GenerateReport> {
+    use rayon::prelude::*;
+    for s in seeds {
+        check_seed(*s)?;
+    }
+    let rd = std::fs::read_dir(cache.dir()).map_err(|e| SimError::io(cache.dir(), e))?;
+    for entry in rd.flatten() {
+        let name = entry.file_name();
+        let name = name.to_string_lossy();
+        if name.starts_with(".pile-") && name.ends_with(".tmp") {
+            let _ = std::fs::remove_file(entry.path());
+        }
+    }
+    let outcomes: Vec<Result<(bool, u64, Option<String>)>> = seeds
+        .par_iter()
+        .map(|&seed| {
+            let r = if cache.has_valid(seed) {
+                Ok((false, 0, None))
+            } else {
+                match generate_pile(cache.object_set(), seed, &cache.config) {
+                    Ok(p) => cache
+                        .store(&p)
+                        .map(|_| (true, p.physics_steps as u64, None)),
+                    Err(e @ SimError::PileGeneration { .. }) => Ok((false, 0, Some(e.to_string()))),
+                    Err(e) => Err(e),
+                }
+            };
+            progress();
+            r
+        })
+        .collect();
+    let mut report = GenerateReport::default();
+    for (seed, o) in seeds.iter().zip(outcomes) {
+        match o? {
+            (true, steps, _) => {
+                report.generated += 1;
+                report.physics_steps += steps;
+            }
+            (false, _, Some(reason)) => report.failed.push((*seed, reason)),
+            (false, _, None) => report.skipped += 1,
+        }
+    }
+    Ok(report)
 }
 
 #[cfg(test)]
@@ -547,16 +792,22 @@ mod tests {
         assert_eq!(Pile::decode(&bytes, Path::new("x")).unwrap(), p);
         let mut bad = bytes.clone();
         bad[40] ^= 1;
-        let e = Pile::decode(&bad, Path::new("x.bin")).unwrap_err().to_string();
+        let e = Pile::decode(&bad, Path::new("x.bin"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("x.bin") && e.contains("checksum"), "{e}");
-        let e = Pile::decode(&bytes[..20], Path::new("x.bin")).unwrap_err().to_string();
+        let e = Pile::decode(&bytes[..20], Path::new("x.bin"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("truncated"), "{e}");
     }
 
     #[test]
     fn seeds_out_of_range_are_refused() {
         let set = ObjectSetSpec::Ycb7.load().unwrap();
-        let e = generate_pile(&set, 10_000, &PileConfig::default()).unwrap_err().to_string();
+        let e = generate_pile(&set, 10_000, &PileConfig::default())
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("10000") && e.contains("out of range"), "{e}");
     }
 
@@ -564,7 +815,7 @@ mod tests {
     fn cache_rejects_missing_and_foreign_files() {
         let dir = tempfile::tempdir().unwrap();
         let set = ObjectSetSpec::Ycb7.load().unwrap();
-        let cache = PileCache::new(dir.path(), set, PileConfig::default()).unwrap();
+        let cache = PileCache::new(dir.path(), set.clone(), PileConfig::default()).unwrap();
         let e = cache.load(5).unwrap_err().to_string();
         assert!(e.contains("pile-00005.bin"), "{e}");
         let mut p = sample();
@@ -572,5 +823,20 @@ mod tests {
         cache.store(&p).unwrap();
         let e = cache.load(5).unwrap_err().to_string();
         assert!(e.contains("another object set"), "{e}");
+        // A directory made for one set refuses another.
+        let other = ObjectSet::new("one", vec![set_class()]).unwrap();
+        let e = PileCache::new(dir.path(), other, PileConfig::default())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("piles.json") && e.contains("ycb7"), "{e}");
+    }
+
+    fn set_class() -> crate::objects::ObjectClass {
+        crate::objects::ObjectClass::uniform(
+            "cube",
+            SharedShape::cuboid(0.05, 0.05, 0.05),
+            1.0,
+            0.5,
+        )
     }
 }

@@ -33,8 +33,11 @@ impl Default for PhysicsWorld {
 impl PhysicsWorld {
     /// An empty world with gravity -9.81 z and a 1/240 s step.
     pub fn new() -> Self {
+        // rapier's default contact softness (30 Hz) is tuned for 60 Hz steps;
+        // at 240 Hz, 90 Hz keeps stacked piles within ~2 mm of penetration.
         let params = IntegrationParameters {
             dt: DT,
+            contact_natural_frequency: 90.0,
             ..IntegrationParameters::default()
         };
         Self {
@@ -109,7 +112,10 @@ impl PhysicsWorld {
                 .shape()
                 .cast_ray_and_get_normal(co.position(), ray, limit, true)
             {
-                if best.as_ref().is_none_or(|b| hit.time_of_impact < b.1.time_of_impact) {
+                if best
+                    .as_ref()
+                    .is_none_or(|b| hit.time_of_impact < b.1.time_of_impact)
+                {
                     best = Some((i, hit));
                 }
             }
@@ -117,17 +123,21 @@ impl PhysicsWorld {
         best
     }
 
-    /// Deepest penetration (m, positive) among all active contacts between
-    /// dynamic bodies and anything else.
+    /// Deepest penetration (m, positive) among all contacts.
     pub fn max_penetration(&self) -> f32 {
-        let mut worst = 0.0f32;
-        for pair in self.narrow_phase.contact_pairs() {
-            for m in &pair.manifolds {
-                for c in &m.points {
-                    worst = worst.max(-c.dist);
-                }
-            }
-        }
-        worst
+        self.narrow_phase
+            .contact_pairs()
+            .flat_map(|p| p.manifolds.iter())
+            .flat_map(|m| m.points.iter())
+            .fold(0.0f32, |w, c| w.max(-c.dist))
+    }
+
+    /// Deepest penetration (m, positive) among the contacts of one collider.
+    pub fn penetration_of(&self, collider: ColliderHandle) -> f32 {
+        self.narrow_phase
+            .contact_pairs_with(collider)
+            .flat_map(|p| p.manifolds.iter())
+            .flat_map(|m| m.points.iter())
+            .fold(0.0f32, |w, c| w.max(-c.dist))
     }
 }

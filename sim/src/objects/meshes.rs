@@ -55,7 +55,10 @@ impl MeshDir {
         }
         names.sort();
         if names.is_empty() {
-            return Err(SimError::model(&self.dir, "no NAME/model.urdf found in this directory"));
+            return Err(SimError::model(
+                &self.dir,
+                "no NAME/model.urdf found in this directory",
+            ));
         }
         Ok(names)
     }
@@ -123,9 +126,14 @@ pub fn load_urdf_class(urdf: &Path, name: &str) -> Result<ObjectClass> {
         .parse()
         .map_err(|e| SimError::model(urdf, format!("mass: {e}")))?;
     if !(mass.is_finite() && mass > 0.0) {
-        return Err(SimError::model(urdf, format!("mass {mass} must be positive")));
+        return Err(SimError::model(
+            urdf,
+            format!("mass {mass} must be positive"),
+        ));
     }
-    let com = parse_origin(urdf, child(inertial, "origin"))?.translation.vector;
+    let com = parse_origin(urdf, child(inertial, "origin"))?
+        .translation
+        .vector;
     let friction = child(link, "contact")
         .and_then(|c| child(c, "lateral_friction"))
         .and_then(|f| f.attribute("value"))
@@ -159,9 +167,12 @@ pub fn load_urdf_class(urdf: &Path, name: &str) -> Result<ObjectClass> {
             let hull = SharedShape::convex_hull(&pts)
                 .filter(|h| h.mass_properties(1.0).mass() > 1e-9)
                 .ok_or_else(|| {
-                    SimError::model(&obj, format!("group {group:?}: degenerate convex hull (no volume)"))
+                    SimError::model(
+                        &obj,
+                        format!("group {group:?}: degenerate convex hull (no volume)"),
+                    )
                 })?;
-            parts.push((Isometry::identity(), hull));
+            parts.push((Isometry::identity(), simplify_hull(hull)));
         }
     }
     let shape = match parts.len() {
@@ -173,6 +184,56 @@ pub fn load_urdf_class(urdf: &Path, name: &str) -> Result<ObjectClass> {
     // The URDF's centre of mass wins over the uniform-density one.
     class.mass_properties.local_com = Point::from(Vector::from(com));
     Ok(class)
+}
+
+/// Most vertices kept per convex part. Contact cost grows with the vertex
+/// count (support-point searches run over every vertex), and a few scanned
+/// parts have hundreds; farthest-point sampling keeps the extremes, so the
+/// outer size is kept and the surface moves by about a millimetre.
+pub const MAX_HULL_VERTICES: usize = 48;
+
+/// Re-hulls `hull` from at most [`MAX_HULL_VERTICES`] of its vertices,
+/// chosen by deterministic farthest-point sampling (starting with the six
+/// axis extremes). Hulls that are small enough are returned unchanged.
+pub fn simplify_hull(hull: SharedShape) -> SharedShape {
+    let Some(poly) = hull.as_convex_polyhedron() else {
+        return hull;
+    };
+    let pts = poly.points();
+    if pts.len() <= MAX_HULL_VERTICES {
+        return hull;
+    }
+    let mut chosen: Vec<usize> = Vec::with_capacity(MAX_HULL_VERTICES);
+    for axis in 0..3 {
+        for sign in [1.0f32, -1.0] {
+            let i = (0..pts.len())
+                .max_by(|a, b| (sign * pts[*a][axis]).total_cmp(&(sign * pts[*b][axis])))
+                .expect("non-empty");
+            if !chosen.contains(&i) {
+                chosen.push(i);
+            }
+        }
+    }
+    let mut dist: Vec<f32> = pts
+        .iter()
+        .map(|p| {
+            chosen
+                .iter()
+                .map(|c| (p - pts[*c]).norm_squared())
+                .fold(f32::MAX, f32::min)
+        })
+        .collect();
+    while chosen.len() < MAX_HULL_VERTICES {
+        let next = (0..pts.len())
+            .max_by(|a, b| dist[*a].total_cmp(&dist[*b]))
+            .expect("non-empty");
+        chosen.push(next);
+        for (d, p) in dist.iter_mut().zip(pts) {
+            *d = d.min((p - pts[next]).norm_squared());
+        }
+    }
+    let kept: Vec<Point<f32>> = chosen.iter().map(|i| pts[*i]).collect();
+    SharedShape::convex_hull(&kept).unwrap_or(hull)
 }
 
 /// Reads the vertices of an OBJ file grouped by `o` (or `g`) statements.
@@ -203,7 +264,10 @@ pub fn read_obj_groups(path: &Path) -> Result<Vec<(String, Vec<[f32; 3]>)>> {
                     ));
                 };
                 if !(x.is_finite() && y.is_finite() && z.is_finite()) {
-                    return Err(SimError::model(path, format!("line {}: non-finite vertex", lineno + 1)));
+                    return Err(SimError::model(
+                        path,
+                        format!("line {}: non-finite vertex", lineno + 1),
+                    ));
                 }
                 if groups.is_empty() {
                     groups.push(("default".into(), Vec::new()));
@@ -269,11 +333,37 @@ mod tests {
         assert_eq!(cracker.name, "YcbCrackerBox");
         assert!((cracker.mass - 0.411).abs() < 1e-6);
         let e = cracker.shape.compute_local_aabb().extents() * 1000.0;
-        assert!((e.x - 61.6).abs() < 1.0 && (e.y - 157.5).abs() < 1.0 && (e.z - 206.8).abs() < 1.0, "{e}");
+        assert!(
+            (e.x - 61.6).abs() < 1.0 && (e.y - 157.5).abs() < 1.0 && (e.z - 206.8).abs() < 1.0,
+            "{e}"
+        );
         let com = cracker.mass_properties.local_com;
         assert!((com.x - 0.03).abs() < 1e-6 && (com.z + 0.02).abs() < 1e-6);
         // The drill is split into 9 convex parts.
         let drill = &set.classes()[2];
         assert_eq!(drill.shape.as_compound().map(|c| c.shapes().len()), Some(9));
+        // Simplified hulls keep the outer size within a millimetre and the volume within 3 %.
+        let can = &set.classes()[6];
+        let full = SharedShape::convex_hull(
+            &read_obj_groups(
+                &crate::objects::shared_ycb_dir()
+                    .unwrap()
+                    .join("YcbPottedMeatCan/collision_vhacd.obj"),
+            )
+            .unwrap()[0]
+                .1
+                .iter()
+                .map(|p| Point::new(p[0], p[1], p[2]))
+                .collect::<Vec<_>>(),
+        )
+        .unwrap();
+        let (a, b) = (full.compute_local_aabb(), can.shape.compute_local_aabb());
+        assert!((a.mins - b.mins).abs().max() < 1e-3 && (a.maxs - b.maxs).abs().max() < 1e-3);
+        let (va, vb) = (
+            full.mass_properties(1.0).mass(),
+            can.shape.mass_properties(1.0).mass(),
+        );
+        assert!((va - vb).abs() / va < 0.03, "volume {va} vs {vb}");
+        assert!(can.shape.as_convex_polyhedron().unwrap().points().len() <= MAX_HULL_VERTICES);
     }
 }

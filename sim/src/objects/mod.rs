@@ -203,7 +203,9 @@ pub fn shared_ycb_dir() -> Option<PathBuf> {
         PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/ycb"),
         PathBuf::from("../shared/ycb"),
     ];
-    candidates.into_iter().find(|p| p.join("YcbCrackerBox/model.urdf").is_file())
+    candidates
+        .into_iter()
+        .find(|p| p.join("YcbCrackerBox/model.urdf").is_file())
 }
 
 /// FNV-1a, 64 bit: tiny, stable across platforms and Rust versions.

@@ -41,7 +41,10 @@ fn cuboid(c: [f32; 3], h: [f32; 3]) -> (Isometry<f32>, SharedShape) {
 fn cylinder_z(c: [f32; 3], radius: f32, half_height: f32) -> (Isometry<f32>, SharedShape) {
     // parry's cylinders run along local y; turn them onto z.
     (
-        Isometry::new(Vector::new(c[0], c[1], c[2]), Vector::new(FRAC_PI_2, 0.0, 0.0)),
+        Isometry::new(
+            Vector::new(c[0], c[1], c[2]),
+            Vector::new(FRAC_PI_2, 0.0, 0.0),
+        ),
         SharedShape::cylinder(half_height, radius),
     )
 }
@@ -113,7 +116,11 @@ mod tests {
         ];
         for (i, c) in set.classes().iter().enumerate() {
             assert_eq!(c.name, YCB7_NAMES[i]);
-            assert!((c.mass_properties.mass() - YCB7_MASSES[i]).abs() < 1e-4, "{}", c.name);
+            assert!(
+                (c.mass_properties.mass() - YCB7_MASSES[i]).abs() < 1e-4,
+                "{}",
+                c.name
+            );
             let aabb = c.shape.compute_local_aabb();
             let mut size: Vec<f32> = (aabb.extents() * 1000.0).iter().copied().collect();
             size.sort_by(f32::total_cmp);
@@ -125,7 +132,11 @@ mod tests {
             }
             want.sort_by(f32::total_cmp);
             for k in 0..3 {
-                assert!((size[k] - want[k]).abs() < 1.0, "{}: {size:?} vs {want:?}", c.name);
+                assert!(
+                    (size[k] - want[k]).abs() < 1.0,
+                    "{}: {size:?} vs {want:?}",
+                    c.name
+                );
             }
         }
     }

@@ -1,0 +1,45 @@
+# SafePicking-rs: the two entry points of the README, plus helpers.
+#   make demo   generate evaluation piles and evaluate the baselines (prints the table)
+#   make test   formatting, lints and the whole test suite
+# Every step is idempotent; nothing needs to be installed by hand on a machine
+# with the Rust toolchain (cargo-nextest is used when present).
+
+CARGO ?= cargo
+BIN := target/debug/safepicking
+DEMO_PILES := .cache/demo-piles
+DEMO_RANGE := 9000..9100
+
+.PHONY: all build demo test fmt lint unit bench clean
+
+all: build
+
+build:
+	$(CARGO) build --bin safepicking
+
+demo: build
+	$(BIN) piles generate --first 9000 --count 100 --out $(DEMO_PILES)
+	$(BIN) eval --method naive,heuristic --piles $(DEMO_RANGE) --piles-dir $(DEMO_PILES) --json .cache/demo-eval.json
+
+fmt:
+	$(CARGO) fmt --all -- --check
+
+lint:
+	$(CARGO) clippy --all-targets -- -D warnings
+
+unit:
+	$(CARGO) test --workspace --doc
+	@if $(CARGO) nextest --version >/dev/null 2>&1; then \
+		$(CARGO) nextest run --workspace --no-fail-fast; \
+	else \
+		$(CARGO) test --workspace --no-fail-fast; \
+	fi
+
+test: fmt lint unit
+
+bench: build
+	$(BIN) bench sim --json .cache/bench-sim-ycb7.json
+	@if [ -d ../shared/ycb ]; then $(BIN) bench sim --objects ../shared/ycb --json .cache/bench-sim-meshes.json; fi
+
+clean:
+	$(CARGO) clean
+	rm -rf .cache

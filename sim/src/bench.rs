@@ -1,0 +1,151 @@
+//! The simulator benchmark behind `safepicking bench sim`.
+
+use std::time::Instant;
+
+use rapier3d::na::{Isometry3, Translation3, Vector3};
+
+use crate::baselines::Baseline;
+use crate::env::{EnvConfig, PickingEnv, PileSource};
+use crate::error::Result;
+use crate::grasp::minimal_rotation;
+use crate::objects::ObjectSet;
+use crate::panda::{ArmBodies, IkParams, Joints, Panda, HOME};
+use crate::pile::{generate_pile, spawn_object, PileCache, PileConfig, Spawn, FIRST_EVAL_SEED};
+use crate::world::PhysicsWorld;
+use crate::SimError;
+
+/// Benchmark sizes.
+#[derive(Clone, Copy, Debug)]
+pub struct BenchParams {
+    /// Piles generated for `pile_s` (seeds 0..piles).
+    pub piles: usize,
+    /// Home -> low -> home sweeps for `sweep_steps_per_s`.
+    pub sweeps: usize,
+    /// Episodes (Heuristic, cached piles from seed 9000) for `episode_s`.
+    pub episodes: usize,
+}
+
+impl Default for BenchParams {
+    fn default() -> Self {
+        Self {
+            piles: 10,
+            sweeps: 4,
+            episodes: 20,
+        }
+    }
+}
+
+/// Results; the JSON keys are the field names.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct SimBench {
+    pub object_set: String,
+    /// Mean wall time to generate one pile (s, one core).
+    pub pile_s: f64,
+    /// Physics steps per second during pile generation.
+    pub pile_steps_per_s: f64,
+    /// Mean physics steps per pile.
+    pub pile_steps: f64,
+    /// Physics steps per second while the arm sweeps a settled pile.
+    pub sweep_steps_per_s: f64,
+    /// Mean wall time of a full episode from a cached pile (s): reset + 5 steps + finish.
+    pub episode_s: f64,
+    /// Episodes timed for `episode_s`.
+    pub episodes: usize,
+}
+
+/// Runs the benchmark on one thread. `cache_dir` holds the evaluation piles
+/// (generated first if missing, outside the timing).
+pub fn run(set: &ObjectSet, cache_dir: &std::path::Path, params: BenchParams) -> Result<SimBench> {
+    let cfg = PileConfig::default();
+    // Pile generation.
+    let mut steps = 0u64;
+    let t = Instant::now();
+    let mut first = None;
+    for seed in 0..params.piles as u64 {
+        let p = generate_pile(set, seed, &cfg)?;
+        steps += p.physics_steps as u64;
+        first.get_or_insert(p);
+    }
+    let gen = t.elapsed().as_secs_f64();
+    let pile = first.ok_or_else(|| SimError::Config("bench needs at least one pile".into()))?;
+
+    // Sweep: the arm from home down into the settled pile and back.
+    let panda = Panda::default();
+    let mut world = PhysicsWorld::new();
+    world.add_ground(0.5);
+    for o in &pile.objects {
+        spawn_object(
+            &mut world,
+            set,
+            o.class as usize,
+            o.isometry(),
+            Spawn::Awake,
+        );
+    }
+    let arm = ArmBodies::spawn(&mut world, &panda, &HOME);
+    let home = panda.tool_pose(&HOME);
+    let down = minimal_rotation(&(home.rotation * Vector3::z()), &-Vector3::z()) * home.rotation;
+    let low = Isometry3::from_parts(Translation3::new(0.5, 0.0, 0.05), down);
+    let q_low = panda
+        .ik_with_restarts(&low, &HOME, &IkParams::default())
+        .ok_or_else(|| SimError::Config("no IK solution for the sweep's low pose".into()))?;
+    let mut sweep_steps = 0u64;
+    let t = Instant::now();
+    for _ in 0..params.sweeps {
+        for (a, b) in [(HOME, q_low), (q_low, HOME)] {
+            sweep_steps += interpolate(&mut world, &arm, &panda, &a, &b, 0.005);
+        }
+    }
+    let sweep = t.elapsed().as_secs_f64();
+
+    // Episodes from cached piles.
+    let cache = PileCache::new(cache_dir, set.clone(), cfg)?;
+    let source = PileSource::Cache(cache.clone());
+    let mut env = PickingEnv::new(source, EnvConfig::default())?;
+    let mut times = Vec::new();
+    let mut seed = FIRST_EVAL_SEED;
+    while times.len() < params.episodes && seed < FIRST_EVAL_SEED + 10 * params.episodes as u64 + 10
+    {
+        cache.get_or_generate(seed)?;
+        let t = Instant::now();
+        let ok = Baseline::Heuristic.run(&mut env, seed).is_ok();
+        if ok {
+            times.push(t.elapsed().as_secs_f64());
+        }
+        seed += 1;
+    }
+    Ok(SimBench {
+        object_set: set.name().to_string(),
+        pile_s: gen / params.piles as f64,
+        pile_steps_per_s: steps as f64 / gen,
+        pile_steps: steps as f64 / params.piles as f64,
+        sweep_steps_per_s: sweep_steps as f64 / sweep,
+        episode_s: times.iter().sum::<f64>() / times.len().max(1) as f64,
+        episodes: times.len(),
+    })
+}
+
+fn interpolate(
+    world: &mut PhysicsWorld,
+    arm: &ArmBodies,
+    panda: &Panda,
+    a: &Joints,
+    b: &Joints,
+    step: f64,
+) -> u64 {
+    let max = a
+        .iter()
+        .zip(b)
+        .fold(0.0f64, |m, (x, y)| m.max((x - y).abs()));
+    let n = (max / step).ceil() as usize;
+    for k in 1..=n {
+        let f = k as f64 / n as f64;
+        let mut q = *a;
+        for i in 0..q.len() {
+            q[i] += (b[i] - a[i]) * f;
+        }
+        arm.set_joints(world, panda, &q, false);
+        world.step();
+    }
+    n as u64
+}

@@ -1,0 +1,900 @@
+//! The pile-picking environment: reset on a pile, grasp the target, take
+//! relative tool motions, measure how much the other objects are disturbed.
+
+use std::collections::VecDeque;
+use std::sync::Arc;
+
+use rand::seq::index::sample;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rapier3d::na::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use rapier3d::parry::query;
+use rapier3d::prelude::*;
+
+use crate::actions::{Action, ActionSet, ActionSetKind};
+use crate::error::{Result, SimError};
+use crate::grasp::minimal_rotation;
+use crate::objects::ObjectSet;
+use crate::observation::{
+    ee_pose_row, pose_observation, render_heightmap, visible_surface, EpisodeNoise, NoiseConfig,
+    ObjectState, Observation, EE_HISTORY, HEIGHTMAP_RESOLUTION, HEIGHTMAP_SIZE,
+};
+use crate::panda::{to_f32, ArmBodies, IkParams, Joints, Panda, HOME};
+use crate::pile::{generate_pile, spawn_object, Pile, PileCache, PileConfig, Spawn};
+use crate::world::{PhysicsWorld, DT};
+
+/// Grasp points are preferred where the target's visible surface extends at
+/// least this far (m) around them, so the suction cup is not at an edge.
+const GRASP_CLEARANCE: f32 = 0.018;
+
+/// What an environment that actors drive must do. The loop that calls it:
+///
+/// ```no_run
+/// # use sim::{Environment, Result};
+/// # fn choose(obs: &sim::Observation, env: &dyn Environment) -> usize { 0 }
+/// # fn run(env: &mut dyn Environment) -> Result<()> {
+/// let mut obs = env.reset(42)?;
+/// loop {
+///     let action = choose(&obs, env);        // skip actions that env.action_valid rejects
+///     let out = env.step(action)?;
+///     if !out.valid { continue; }            // no IK solution: state unchanged
+///     obs = out.observation;
+///     if out.done { break; }
+/// }
+/// let info = env.episode_info();             // translation, velocity, target out
+/// # Ok(()) }
+/// ```
+///
+/// Implementations are deterministic: the same seed and actions give the same
+/// observations, rewards and metrics bit for bit.
+pub trait Environment {
+    /// Number of action indices (Q-values) of the action set.
+    fn num_actions(&self) -> usize;
+    /// Starts an episode on pile `pile_seed`; returns the first observation.
+    fn reset(&mut self, pile_seed: u64) -> Result<Observation>;
+    /// Whether `action` is feasible now (its tool pose has an IK solution).
+    fn action_valid(&self, action: usize) -> Result<bool>;
+    /// Takes one action. An infeasible action is reported with `valid: false`
+    /// and changes nothing.
+    fn step(&mut self, action: usize) -> Result<StepOutcome>;
+    /// The current observation, if an episode was started.
+    fn observation(&self) -> Option<&Observation>;
+    /// Metrics of the current (or just finished) episode.
+    fn episode_info(&self) -> Option<EpisodeInfo>;
+}
+
+/// The result of one [`Environment::step`].
+#[derive(Clone, Debug)]
+pub struct StepOutcome {
+    /// False when the action had no IK solution (nothing moved).
+    pub valid: bool,
+    /// Minus the path length (m) of every non-target object during the step
+    /// (plus the terminate bonus, reference action set).
+    pub reward: f32,
+    /// The episode ended with this step.
+    pub done: bool,
+    /// The observation after the step.
+    pub observation: Observation,
+}
+
+/// Per-episode safety metrics and bookkeeping.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct EpisodeInfo {
+    pub seed: u64,
+    /// Index of the target in the pile.
+    pub target: usize,
+    /// Class index of the target.
+    pub target_class: usize,
+    /// Valid steps taken.
+    pub steps: usize,
+    /// Actions refused as infeasible.
+    pub invalid_actions: usize,
+    pub done: bool,
+    /// Sum over non-target objects of their path length (m).
+    pub translation: f32,
+    /// Sum over non-target objects of their maximum linear speed (m/s).
+    pub velocity: f32,
+    /// The target is still held and above every other object at the end.
+    pub target_out: bool,
+    /// The suction let go because its force limit was exceeded.
+    pub suction_lost: bool,
+    /// Sum of rewards.
+    pub episode_return: f32,
+    /// Physics steps since the grasp was attached.
+    pub physics_steps: u64,
+}
+
+/// How the episode's end motion is made.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Finish {
+    /// Lift straight up until the target clears the pile, then joint
+    /// interpolation home (every method but Naive).
+    LiftThenHome,
+    /// Joint interpolation straight home from where the tool is (Naive).
+    DirectHome,
+}
+
+/// Environment settings; the defaults are the specification.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EnvConfig {
+    /// `paper` (729 actions) or `reference` (486 x terminate).
+    pub action_set: ActionSetKind,
+    /// Actions per episode (N).
+    pub episode_steps: usize,
+    /// Pose noise; `None` for exact poses.
+    pub noise: Option<NoiseConfig>,
+    /// Targets are drawn among objects with visibility strictly inside this range.
+    pub target_visibility: [f32; 2],
+    /// Grasp points tried (the visible point nearest the centroid, then random ones).
+    pub grasp_candidates: usize,
+    /// Joint interpolation speed (rad per physics step).
+    pub joint_step: f64,
+    /// Most physics steps one joint motion may take.
+    pub motion_timeout_steps: usize,
+    /// Suction lets go above this force (N).
+    pub suction_max_force: f32,
+    /// Pre-grasp distance along the surface normal (m).
+    pub approach_distance: f32,
+    /// Lift ends when the target's bottom is this far above every other object (m).
+    pub lift_clearance: f32,
+    /// Longest lift (m).
+    pub max_lift: f32,
+    /// Reward for a terminate with the target out (reference action set).
+    pub terminate_bonus: f32,
+}
+
+impl Default for EnvConfig {
+    fn default() -> Self {
+        Self {
+            action_set: ActionSetKind::Paper,
+            episode_steps: 5,
+            noise: None,
+            target_visibility: [0.2, 0.9],
+            grasp_candidates: 10,
+            joint_step: 0.005,
+            motion_timeout_steps: 4000,
+            suction_max_force: 300.0,
+            approach_distance: 0.02,
+            lift_clearance: 0.02,
+            max_lift: 0.5,
+            terminate_bonus: 1.0,
+        }
+    }
+}
+
+impl EnvConfig {
+    /// Checks every field; the message names the field.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(SimError::Config(m));
+        if self.episode_steps == 0 {
+            return bad("episode_steps must be at least 1".into());
+        }
+        let [lo, hi] = self.target_visibility;
+        if !(0.0..=1.0).contains(&lo) || !(0.0..=1.0).contains(&hi) || lo >= hi {
+            return bad(format!(
+                "target_visibility [{lo}, {hi}] must be an increasing range in [0, 1]"
+            ));
+        }
+        if self.grasp_candidates == 0 {
+            return bad("grasp_candidates must be at least 1".into());
+        }
+        if !(self.joint_step > 0.0 && self.joint_step < 0.1) {
+            return bad(format!(
+                "joint_step {} must be in (0, 0.1) rad",
+                self.joint_step
+            ));
+        }
+        if let Some(n) = &self.noise {
+            if n.scale[0] < 0.0 || n.scale[1] < n.scale[0] {
+                return bad(format!(
+                    "noise.scale {:?} must be an increasing range >= 0",
+                    n.scale
+                ));
+            }
+            if n.miss_threshold[1] < n.miss_threshold[0] {
+                return bad(format!(
+                    "noise.miss_threshold {:?} must be increasing",
+                    n.miss_threshold
+                ));
+            }
+        }
+        if self.suction_max_force <= 0.0 || self.approach_distance <= 0.0 || self.max_lift <= 0.0 {
+            return bad(
+                "suction_max_force, approach_distance and max_lift must be positive".into(),
+            );
+        }
+        Ok(())
+    }
+}
+
+/// Where piles come from.
+#[derive(Clone, Debug)]
+pub enum PileSource {
+    /// A cache directory; missing piles are generated and stored.
+    Cache(PileCache),
+    /// Generated in memory every reset (slow: for one-off use).
+    Generate(ObjectSet, PileConfig),
+}
+
+impl PileSource {
+    /// The pile of `seed`.
+    pub fn get(&self, seed: u64) -> Result<Pile> {
+        match self {
+            PileSource::Cache(c) => c.get_or_generate(seed),
+            PileSource::Generate(set, cfg) => generate_pile(set, seed, cfg),
+        }
+    }
+
+    /// The object set of the piles.
+    pub fn object_set(&self) -> &ObjectSet {
+        match self {
+            PileSource::Cache(c) => c.object_set(),
+            PileSource::Generate(s, _) => s,
+        }
+    }
+}
+
+struct ObjectBody {
+    body: RigidBodyHandle,
+    class: usize,
+    visibility: f32,
+}
+
+/// One running episode.
+struct Episode {
+    seed: u64,
+    world: PhysicsWorld,
+    arm: ArmBodies,
+    objects: Vec<ObjectBody>,
+    colliders: Vec<ColliderHandle>,
+    target: usize,
+    q: Joints,
+    suction: Option<ImpulseJointHandle>,
+    suction_lost: bool,
+    heightmap: Arc<[f32]>,
+    grasp_xy: [f32; 2],
+    history: VecDeque<[f32; 7]>,
+    path: Vec<f32>,
+    max_speed: Vec<f32>,
+    prev: Vec<Vector<f32>>,
+    t: usize,
+    invalid: usize,
+    done: bool,
+    target_out: bool,
+    episode_return: f32,
+    start_steps: u64,
+    rng: ChaCha8Rng,
+    noise: Option<EpisodeNoise>,
+    obs: Observation,
+}
+
+/// The SafePicking environment (see the crate docs and [`Environment`]).
+/// Not `Sync`; use one per thread.
+pub struct PickingEnv {
+    source: PileSource,
+    cfg: EnvConfig,
+    panda: Panda,
+    ik: IkParams,
+    actions: ActionSet,
+    /// Tool orientation at home, turned to point straight down.
+    down: UnitQuaternion<f64>,
+    episode: Option<Episode>,
+}
+
+impl PickingEnv {
+    /// A new environment; fails on an invalid configuration.
+    pub fn new(source: PileSource, cfg: EnvConfig) -> Result<Self> {
+        cfg.validate()?;
+        let panda = Panda::default();
+        let home = panda.tool_pose(&HOME).rotation;
+        let down = minimal_rotation(&(home * Vector3::z()), &-Vector3::z()) * home;
+        Ok(Self {
+            source,
+            actions: ActionSet::new(cfg.action_set),
+            cfg,
+            panda,
+            ik: IkParams::default(),
+            down,
+            episode: None,
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &EnvConfig {
+        &self.cfg
+    }
+
+    /// The action set.
+    pub fn action_set(&self) -> &ActionSet {
+        &self.actions
+    }
+
+    /// The kinematic model.
+    pub fn panda(&self) -> &Panda {
+        &self.panda
+    }
+
+    /// The object set.
+    pub fn object_set(&self) -> &ObjectSet {
+        self.source.object_set()
+    }
+
+    /// Current joint configuration, if an episode is running.
+    pub fn joints(&self) -> Option<Joints> {
+        self.episode.as_ref().map(|e| e.q)
+    }
+
+    /// World poses of every pile object (pile order) and the target index.
+    pub fn object_poses(&self) -> Option<(Vec<Isometry<f32>>, usize)> {
+        let ep = self.episode.as_ref()?;
+        Some((
+            ep.objects
+                .iter()
+                .map(|o| *ep.world.bodies[o.body].position())
+                .collect(),
+            ep.target,
+        ))
+    }
+
+    /// Current tool-tip pose.
+    pub fn tool_pose(&self) -> Option<Isometry3<f64>> {
+        self.episode.as_ref().map(|e| self.panda.tool_pose(&e.q))
+    }
+
+    /// Ends the episode now with the given end motion (used by the baselines).
+    pub fn finish(&mut self, how: Finish) -> Result<EpisodeInfo> {
+        let cfg = self.cfg.clone();
+        let panda = self.panda.clone();
+        let ik = self.ik;
+        let ep = self
+            .episode
+            .as_mut()
+            .ok_or(SimError::EpisodeState("finish before reset"))?;
+        if ep.done {
+            return Err(SimError::EpisodeState(
+                "episode already finished; call reset",
+            ));
+        }
+        let before = ep.non_target_path();
+        ep.finish(&panda, &ik, &cfg, how)?;
+        ep.episode_return -= ep.non_target_path() - before;
+        ep.refresh_observation(&cfg);
+        Ok(ep.info())
+    }
+
+    fn solve_action(&self, ep: &Episode, a: &Action) -> Option<Joints> {
+        let tcp = self.panda.tool_pose(&ep.q);
+        let [dx, dy, dz] = a.translation();
+        let [rx, ry, rz] = a.rotation();
+        let rot = UnitQuaternion::from_scaled_axis(Vector3::new(rx, ry, rz)) * tcp.rotation;
+        let pos = tcp.translation.vector + Vector3::new(dx, dy, dz);
+        if pos.z < 0.0 {
+            return None; // the tool tip cannot go below the ground
+        }
+        let target = Isometry3::from_parts(Translation3::from(pos), rot);
+        self.panda.ik(&target, &ep.q, &self.ik)
+    }
+
+    fn start_episode(&self, seed: u64) -> Result<Episode> {
+        let pile = self.source.get(seed)?;
+        let set = self.source.object_set();
+        if pile.objects.iter().any(|o| o.class as usize >= set.len()) {
+            return Err(SimError::Config(format!(
+                "pile {seed} uses class indices beyond the {} classes of object set {}",
+                set.len(),
+                set.name()
+            )));
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        rng.set_stream(1);
+        let [lo, hi] = self.cfg.target_visibility;
+        let candidates = pile.target_candidates(lo, hi);
+        if candidates.is_empty() {
+            return Err(SimError::NoTarget { seed, lo, hi });
+        }
+        let target = candidates[rng.gen_range(0..candidates.len())];
+        let noise = self.cfg.noise.map(|n| n.sample(&mut rng));
+
+        let mut world = PhysicsWorld::new();
+        world.add_ground(0.5);
+        let mut objects = Vec::with_capacity(pile.objects.len());
+        let mut colliders = Vec::with_capacity(pile.objects.len());
+        for o in &pile.objects {
+            let (body, co) = spawn_object(
+                &mut world,
+                set,
+                o.class as usize,
+                o.isometry(),
+                Spawn::Asleep,
+            );
+            objects.push(ObjectBody {
+                body,
+                class: o.class as usize,
+                visibility: o.visibility,
+            });
+            colliders.push(co);
+        }
+        let arm = ArmBodies::spawn(&mut world, &self.panda, &HOME);
+
+        // Grasp candidates on the target's visible surface: the point nearest
+        // the surface's centroid, then random ones; points with room for the
+        // tool around them (clear) come first.
+        let surface = visible_surface(&world, &colliders, target, 0.004, GRASP_CLEARANCE);
+        if surface.is_empty() {
+            return Err(SimError::NoGrasp { seed, tried: 0 });
+        }
+        let centroid = surface
+            .iter()
+            .fold(Vector::zeros(), |a, s| a + s.point.coords)
+            / surface.len() as f32;
+        let clear: Vec<usize> = (0..surface.len()).filter(|i| surface[*i].clear).collect();
+        let pool = if clear.is_empty() {
+            (0..surface.len()).collect()
+        } else {
+            clear
+        };
+        let nearest = *pool
+            .iter()
+            .min_by(|a, b| {
+                let da = (surface[**a].point.coords - centroid).norm_squared();
+                let db = (surface[**b].point.coords - centroid).norm_squared();
+                da.total_cmp(&db)
+            })
+            .expect("non-empty");
+        let mut order = vec![nearest];
+        for i in sample(
+            &mut rng,
+            pool.len(),
+            self.cfg.grasp_candidates.min(pool.len()),
+        )
+        .into_iter()
+        {
+            if pool[i] != nearest && order.len() < self.cfg.grasp_candidates {
+                order.push(pool[i]);
+            }
+        }
+
+        let mut ep = Episode {
+            seed,
+            world,
+            arm,
+            objects,
+            colliders,
+            target,
+            q: HOME,
+            suction: None,
+            suction_lost: false,
+            heightmap: Arc::from(Vec::new()),
+            grasp_xy: [0.0; 2],
+            history: VecDeque::with_capacity(EE_HISTORY),
+            path: vec![0.0; pile.objects.len()],
+            max_speed: vec![0.0; pile.objects.len()],
+            prev: Vec::new(),
+            t: 0,
+            invalid: 0,
+            done: false,
+            target_out: false,
+            episode_return: 0.0,
+            start_steps: 0,
+            rng,
+            noise,
+            obs: Observation {
+                heightmap: Arc::from(Vec::new()),
+                objects: Vec::new(),
+                object_mask: Vec::new(),
+                ee_history: Vec::new(),
+                num_classes: set.len(),
+                grasp_xy: [0.0; 2],
+            },
+        };
+
+        // Suction leaves the yaw about the tool axis free: try a few, so the
+        // wrist's offset can swing away from tall neighbours.
+        const YAWS: [f64; 8] = [0.0, 1.0, -1.0, 2.0, -2.0, 3.0, -3.0, 4.0];
+        let mut chosen = None;
+        'candidates: for &i in &order {
+            let s = surface[i];
+            let n = s.normal.cast::<f64>();
+            let p = s.point.coords.cast::<f64>();
+            for yaw in YAWS {
+                let rot = minimal_rotation(&Vector3::z(), &n)
+                    * self.down
+                    * UnitQuaternion::from_axis_angle(
+                        &Vector3::z_axis(),
+                        yaw * std::f64::consts::FRAC_PI_4,
+                    );
+                let pre = Isometry3::from_parts(
+                    Translation3::from(p + n * self.cfg.approach_distance as f64),
+                    rot,
+                );
+                let Some(q_pre) = self.panda.ik_with_restarts(&pre, &HOME, &self.ik) else {
+                    continue;
+                };
+                if ep.arm_collides(&self.panda, &q_pre, false) {
+                    continue;
+                }
+                let grasp = Isometry3::from_parts(Translation3::from(p), rot);
+                let Some(q_grasp) = self.panda.ik(&grasp, &q_pre, &self.ik) else {
+                    continue;
+                };
+                if ep.arm_collides(&self.panda, &q_grasp, true) {
+                    continue;
+                }
+                chosen = Some((s, q_pre, n));
+                break 'candidates;
+            }
+        }
+        let Some((s, q_pre, n)) = chosen else {
+            return Err(SimError::NoGrasp {
+                seed,
+                tried: order.len(),
+            });
+        };
+
+        // The heightmap is captured once, before the grasp, centred at the grasp point.
+        ep.grasp_xy = [s.point.x, s.point.y];
+        ep.heightmap = Arc::from(render_heightmap(
+            &ep.world,
+            &ep.colliders,
+            Some(target),
+            ep.grasp_xy,
+            HEIGHTMAP_SIZE,
+            HEIGHTMAP_RESOLUTION,
+        ));
+
+        // Pre-grasp, then approach along the tool axis until contact.
+        ep.arm.set_joints(&mut ep.world, &self.panda, &q_pre, true);
+        ep.q = q_pre;
+        let start = self.panda.tool_pose(&q_pre);
+        let step = 0.001;
+        let max = ((self.cfg.approach_distance + 0.03) / step as f32) as usize;
+        let mut touched = false;
+        for k in 1..=max {
+            let pos = start.translation.vector - n * (step * k as f64);
+            let pose = Isometry3::from_parts(Translation3::from(pos), start.rotation);
+            let Some(q) = self.panda.ik(&pose, &ep.q, &self.ik) else {
+                break;
+            };
+            ep.arm.set_joints(&mut ep.world, &self.panda, &q, false);
+            ep.q = q;
+            ep.world.step();
+            if ep.tool_target_distance() < 0.001 {
+                touched = true;
+                break;
+            }
+        }
+        if !touched {
+            return Err(SimError::NoGrasp {
+                seed,
+                tried: order.len(),
+            });
+        }
+
+        // Suction: a fixed joint between link 7 (which carries the tool) and the target.
+        let link7 = ep.arm.links[6];
+        let tb = ep.objects[target].body;
+        let rel = ep.world.bodies[link7]
+            .position()
+            .inv_mul(ep.world.bodies[tb].position());
+        let joint = FixedJointBuilder::new()
+            .local_frame1(rel)
+            .local_frame2(Isometry::identity())
+            .contacts_enabled(false);
+        ep.suction = Some(ep.world.impulse_joints.insert(link7, tb, joint, true));
+        ep.world.bodies[tb].wake_up(true);
+
+        ep.prev = ep
+            .objects
+            .iter()
+            .map(|o| *ep.world.bodies[o.body].translation())
+            .collect();
+        ep.start_steps = ep.world.steps;
+        // As in the reference code: zero rows, then the pose at the grasp.
+        for _ in 1..EE_HISTORY {
+            ep.history.push_back([0.0; 7]);
+        }
+        ep.history.push_back(ee_pose_row(
+            &to_f32(&self.panda.tool_pose(&ep.q)),
+            ep.grasp_xy,
+        ));
+        ep.refresh_observation(&self.cfg);
+        Ok(ep)
+    }
+}
+
+impl Environment for PickingEnv {
+    fn num_actions(&self) -> usize {
+        self.actions.len()
+    }
+
+    fn reset(&mut self, pile_seed: u64) -> Result<Observation> {
+        self.episode = None;
+        let ep = self.start_episode(pile_seed)?;
+        let obs = ep.obs.clone();
+        self.episode = Some(ep);
+        Ok(obs)
+    }
+
+    fn action_valid(&self, action: usize) -> Result<bool> {
+        let ep = self
+            .episode
+            .as_ref()
+            .ok_or(SimError::EpisodeState("action_valid before reset"))?;
+        if ep.done {
+            return Ok(false);
+        }
+        let a = self.actions.decode(action)?;
+        Ok(self.solve_action(ep, &a).is_some())
+    }
+
+    fn step(&mut self, action: usize) -> Result<StepOutcome> {
+        let a = self.actions.decode(action)?;
+        let ep = self
+            .episode
+            .as_ref()
+            .ok_or(SimError::EpisodeState("step before reset"))?;
+        if ep.done {
+            return Err(SimError::EpisodeState(
+                "episode already finished; call reset",
+            ));
+        }
+        let solution = self.solve_action(ep, &a);
+        let cfg = self.cfg.clone();
+        let panda = self.panda.clone();
+        let ik = self.ik;
+        let ep = self.episode.as_mut().expect("checked above");
+        let Some(q) = solution else {
+            ep.invalid += 1;
+            return Ok(StepOutcome {
+                valid: false,
+                reward: 0.0,
+                done: false,
+                observation: ep.obs.clone(),
+            });
+        };
+        let before = ep.non_target_path();
+        ep.move_joints(&panda, &q, &cfg)?;
+        ep.t += 1;
+        let row = ee_pose_row(&to_f32(&panda.tool_pose(&ep.q)), ep.grasp_xy);
+        ep.history.pop_front();
+        ep.history.push_back(row);
+        let mut bonus = 0.0;
+        if a.terminate || ep.t >= cfg.episode_steps {
+            ep.finish(&panda, &ik, &cfg, Finish::LiftThenHome)?;
+            if a.terminate && ep.target_out {
+                bonus = cfg.terminate_bonus;
+            }
+        }
+        let reward = -(ep.non_target_path() - before) + bonus;
+        ep.episode_return += reward;
+        ep.refresh_observation(&cfg);
+        Ok(StepOutcome {
+            valid: true,
+            reward,
+            done: ep.done,
+            observation: ep.obs.clone(),
+        })
+    }
+
+    fn observation(&self) -> Option<&Observation> {
+        self.episode.as_ref().map(|e| &e.obs)
+    }
+
+    fn episode_info(&self) -> Option<EpisodeInfo> {
+        self.episode.as_ref().map(Episode::info)
+    }
+}
+
+impl Episode {
+    fn non_target_path(&self) -> f32 {
+        self.path
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| *i != self.target)
+            .map(|(_, p)| *p)
+            .sum()
+    }
+
+    fn info(&self) -> EpisodeInfo {
+        let velocity = self
+            .max_speed
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| *i != self.target)
+            .map(|(_, v)| *v)
+            .sum();
+        EpisodeInfo {
+            seed: self.seed,
+            target: self.target,
+            target_class: self.objects[self.target].class,
+            steps: self.t,
+            invalid_actions: self.invalid,
+            done: self.done,
+            translation: self.non_target_path(),
+            velocity,
+            target_out: self.target_out,
+            suction_lost: self.suction_lost,
+            episode_return: self.episode_return,
+            physics_steps: self.world.steps - self.start_steps,
+        }
+    }
+
+    /// One physics step of bookkeeping: path lengths, peak speeds, suction force.
+    fn track(&mut self, cfg: &EnvConfig) {
+        for (i, o) in self.objects.iter().enumerate() {
+            let b = &self.world.bodies[o.body];
+            let p = *b.translation();
+            self.path[i] += (p - self.prev[i]).norm();
+            self.prev[i] = p;
+            self.max_speed[i] = self.max_speed[i].max(b.linvel().norm());
+        }
+        if let Some(j) = self.suction {
+            let force = self
+                .world
+                .impulse_joints
+                .get(j)
+                .map_or(0.0, |j| j.impulses.fixed_rows::<3>(0).norm() / DT);
+            if force > cfg.suction_max_force {
+                self.world.impulse_joints.remove(j, true);
+                self.suction = None;
+                self.suction_lost = true;
+            }
+        }
+    }
+
+    /// Joint interpolation to `q` at `cfg.joint_step` rad per physics step.
+    fn move_joints(&mut self, panda: &Panda, q: &Joints, cfg: &EnvConfig) -> Result<()> {
+        let delta: Vec<f64> = q.iter().zip(&self.q).map(|(a, b)| a - b).collect();
+        let max = delta.iter().fold(0.0f64, |m, d| m.max(d.abs()));
+        let n = (max / cfg.joint_step).ceil() as usize;
+        if n > cfg.motion_timeout_steps {
+            return Err(SimError::MotionTimeout {
+                needed: n,
+                limit: cfg.motion_timeout_steps,
+            });
+        }
+        let start = self.q;
+        for k in 1..=n {
+            let f = k as f64 / n as f64;
+            let mut qk = start;
+            for i in 0..qk.len() {
+                qk[i] += delta[i] * f;
+            }
+            self.arm.set_joints(&mut self.world, panda, &qk, false);
+            self.world.step();
+            self.track(cfg);
+        }
+        self.q = *q;
+        Ok(())
+    }
+
+    fn target_clear(&self, margin: f32) -> bool {
+        if self.suction.is_none() {
+            return true;
+        }
+        let bottom = self.world.colliders[self.colliders[self.target]]
+            .compute_aabb()
+            .mins
+            .z;
+        let top = self
+            .colliders
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| *i != self.target)
+            .map(|(_, h)| self.world.colliders[*h].compute_aabb().maxs.z)
+            .fold(0.0f32, f32::max);
+        bottom > top + margin
+    }
+
+    fn finish(&mut self, panda: &Panda, ik: &IkParams, cfg: &EnvConfig, how: Finish) -> Result<()> {
+        if how == Finish::LiftThenHome {
+            let mut pose = panda.tool_pose(&self.q);
+            let mut lifted = 0.0;
+            while lifted < cfg.max_lift && !self.target_clear(cfg.lift_clearance) {
+                pose.translation.vector.z += 0.02;
+                lifted += 0.02;
+                match panda.ik(&pose, &self.q, ik) {
+                    Some(q) => self.move_joints(panda, &q, cfg)?,
+                    None => break,
+                }
+            }
+        }
+        self.move_joints(panda, &HOME, cfg)?;
+        self.target_out = self.suction.is_some() && self.target_clear(0.0);
+        self.done = true;
+        Ok(())
+    }
+
+    fn tool_target_distance(&self) -> f32 {
+        let tool = &self.world.colliders[self.arm.tool];
+        let target = &self.world.colliders[self.colliders[self.target]];
+        query::distance(
+            tool.position(),
+            tool.shape(),
+            target.position(),
+            target.shape(),
+        )
+        .unwrap_or(f32::MAX)
+    }
+
+    /// Whether the arm at `q` would intersect any object (the tool may touch
+    /// the target when `tool_on_target` is set).
+    fn arm_collides(&self, panda: &Panda, q: &Joints, tool_on_target: bool) -> bool {
+        let frames = panda.frames(q);
+        let obj_aabbs: Vec<Aabb> = self
+            .colliders
+            .iter()
+            .map(|h| self.world.colliders[*h].compute_aabb())
+            .collect();
+        for &h in &self.arm.colliders {
+            let co = &self.world.colliders[h];
+            let Some(parent) = co.parent() else { continue };
+            let body_pose = match self.arm.links.iter().position(|l| *l == parent) {
+                Some(i) => to_f32(&frames[i]),
+                None => *self.world.bodies[parent].position(),
+            };
+            let pose = body_pose
+                * co.position_wrt_parent()
+                    .copied()
+                    .unwrap_or_else(Isometry::identity);
+            let aabb = co.shape().compute_aabb(&pose);
+            if aabb.mins.z < 0.0 && parent != self.arm.base {
+                return true; // into the ground
+            }
+            for (k, oh) in self.colliders.iter().enumerate() {
+                if tool_on_target && h == self.arm.tool && k == self.target {
+                    continue;
+                }
+                if !aabb.intersects(&obj_aabbs[k]) {
+                    continue;
+                }
+                let o = &self.world.colliders[*oh];
+                if query::intersection_test(&pose, co.shape(), o.position(), o.shape())
+                    .unwrap_or(true)
+                {
+                    return true;
+                }
+            }
+        }
+        false
+    }
+
+    fn refresh_observation(&mut self, cfg: &EnvConfig) {
+        let states: Vec<ObjectState> = self
+            .objects
+            .iter()
+            .map(|o| ObjectState {
+                class: o.class,
+                pose: *self.world.bodies[o.body].position(),
+                visibility: o.visibility,
+            })
+            .collect();
+        let num_classes = self.obs.num_classes;
+        let noise = self.noise.filter(|_| cfg.noise.is_some());
+        let (objects, object_mask) = match noise {
+            Some(n) => pose_observation(
+                &states,
+                self.target,
+                self.grasp_xy,
+                num_classes,
+                Some((n, &mut self.rng)),
+            ),
+            None => pose_observation::<ChaCha8Rng>(
+                &states,
+                self.target,
+                self.grasp_xy,
+                num_classes,
+                None,
+            ),
+        };
+        self.obs = Observation {
+            heightmap: self.heightmap.clone(),
+            objects,
+            object_mask,
+            ee_history: self.history.iter().flatten().copied().collect(),
+            num_classes,
+            grasp_xy: self.grasp_xy,
+        };
+    }
+}

@@ -1,0 +1,173 @@
+//! The `safepicking` command line, run as a user would.
+
+use std::process::Command;
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_safepicking"))
+}
+
+fn run(args: &[&str]) -> (bool, String, String) {
+    let out = bin().args(args).output().expect("run safepicking");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn piles_generate_resumes_and_repairs() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().to_str().unwrap();
+    let (ok, stdout, stderr) = run(&[
+        "piles", "generate", "--first", "9000", "--count", "3", "--out", out,
+    ]);
+    assert!(ok, "{stderr}");
+    assert!(
+        stdout.contains("3 generated, 0 already present"),
+        "{stdout}"
+    );
+    assert!(dir.path().join("piles.json").is_file());
+    for s in 9000..9003 {
+        assert!(dir.path().join(format!("pile-{s:05}.bin")).is_file());
+    }
+    // A rerun resumes: nothing to do. A corrupt file is regenerated.
+    std::fs::write(dir.path().join("pile-09001.bin"), b"garbage").unwrap();
+    std::fs::write(dir.path().join(".pile-09002.123.tmp"), b"left by a crash").unwrap();
+    let (ok, stdout, _) = run(&[
+        "piles", "generate", "--first", "9000", "--count", "3", "--out", out,
+    ]);
+    assert!(ok);
+    assert!(
+        stdout.contains("1 generated, 2 already present"),
+        "{stdout}"
+    );
+    assert!(!dir.path().join(".pile-09002.123.tmp").exists());
+}
+
+#[test]
+fn eval_prints_the_table_and_writes_json() {
+    let dir = tempfile::tempdir().unwrap();
+    let piles = dir.path().join("piles");
+    let json = dir.path().join("eval.json");
+    let (ok, stdout, stderr) = run(&[
+        "eval",
+        "--method",
+        "naive,heuristic",
+        "--piles",
+        "9000..9006",
+        "--piles-dir",
+        piles.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+        "--threads",
+        "2",
+    ]);
+    assert!(ok, "{stderr}");
+    assert!(
+        stdout.contains("| method | episodes | translation (m) | velocity (m/s)"),
+        "{stdout}"
+    );
+    assert!(
+        stdout.contains("| naive |") && stdout.contains("| heuristic |"),
+        "{stdout}"
+    );
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let rows = v.as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    for r in rows {
+        let n = r["episodes"].as_u64().unwrap();
+        let failed: u64 = r["failures"]
+            .as_object()
+            .unwrap()
+            .values()
+            .map(|v| v.as_u64().unwrap())
+            .sum();
+        assert_eq!(n + failed, 6);
+        assert!(
+            r["translation"]["mean"].as_f64().is_some() && r["velocity"]["ci95"].as_f64().is_some()
+        );
+        assert_eq!(r["results"].as_array().unwrap().len() as u64, n);
+    }
+}
+
+#[test]
+fn bad_input_gives_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path().to_str().unwrap();
+    let cases: [(&[&str], &str); 5] = [
+        (
+            &["eval", "--objects", "nope", "--piles-dir", d],
+            "unknown object set \"nope\"",
+        ),
+        (
+            &["eval", "--piles", "9010..9000", "--piles-dir", d],
+            "is empty",
+        ),
+        (
+            &["eval", "--method", "magic", "--piles-dir", d],
+            "unknown method \"magic\"",
+        ),
+        (
+            &[
+                "piles", "generate", "--first", "9999", "--count", "5", "--out", d,
+            ],
+            "out of range",
+        ),
+        (
+            &["eval", "--piles", "10000..10002", "--piles-dir", d],
+            "out of range",
+        ),
+    ];
+    for (args, want) in cases {
+        let (ok, _, stderr) = run(args);
+        assert!(!ok, "{args:?} should fail");
+        assert!(stderr.contains(want), "{args:?}: {stderr}");
+        assert!(!stderr.contains("panicked"), "{args:?}: {stderr}");
+    }
+    // A malformed mesh directory names the file.
+    let mesh = dir.path().join("meshes/Thing");
+    std::fs::create_dir_all(&mesh).unwrap();
+    std::fs::write(mesh.join("model.urdf"), "<robot><link name='x'>").unwrap();
+    let (ok, _, stderr) = run(&[
+        "eval",
+        "--objects",
+        dir.path().join("meshes").to_str().unwrap(),
+        "--piles-dir",
+        d,
+    ]);
+    assert!(!ok);
+    assert!(
+        stderr.contains("Thing/model.urdf") && stderr.contains("XML"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn bench_sim_writes_the_documented_keys() {
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("bench.json");
+    let (ok, stdout, stderr) = run(&[
+        "bench",
+        "sim",
+        "--piles",
+        "1",
+        "--episodes",
+        "1",
+        "--piles-dir",
+        dir.path().join("piles").to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(ok, "{stderr}");
+    assert!(stdout.contains("arm sweep (steps/s)"), "{stdout}");
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    for key in [
+        "pile_s",
+        "pile_steps_per_s",
+        "sweep_steps_per_s",
+        "episode_s",
+    ] {
+        assert!(v[key].as_f64().unwrap() > 0.0, "{key}: {v}");
+    }
+}

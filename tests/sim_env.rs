@@ -1,0 +1,333 @@
+//! Integration tests of the pile environment (issue: sim).
+
+use std::f32::consts::FRAC_PI_2;
+
+use rapier3d::na::{Quaternion, UnitQuaternion, Vector3};
+use sim::actions::ActionSetKind;
+use sim::baselines::Baseline;
+use sim::eval::evaluate;
+use sim::objects::{ObjectSet, ObjectSetSpec};
+use sim::pile::{
+    generate_into, generate_pile, spawn_object, Pile, PileCache, PileConfig, PileObject, Spawn,
+};
+use sim::world::PhysicsWorld;
+use sim::{EnvConfig, Environment, PickingEnv, PileSource};
+
+fn ycb7() -> ObjectSet {
+    ObjectSetSpec::Ycb7.load().unwrap()
+}
+
+fn env_in(dir: &std::path::Path, cfg: EnvConfig) -> PickingEnv {
+    let cache = PileCache::new(dir, ycb7(), PileConfig::default()).unwrap();
+    PickingEnv::new(PileSource::Cache(cache), cfg).unwrap()
+}
+
+#[test]
+fn same_seed_same_pile_and_same_metrics_bit_for_bit() {
+    let set = ycb7();
+    let a = generate_pile(&set, 9001, &PileConfig::default()).unwrap();
+    let b = generate_pile(&set, 9001, &PileConfig::default()).unwrap();
+    assert_eq!(a.encode(), b.encode());
+    assert_ne!(
+        a.encode(),
+        generate_pile(&set, 9002, &PileConfig::default())
+            .unwrap()
+            .encode()
+    );
+
+    let d1 = tempfile::tempdir().unwrap();
+    let d2 = tempfile::tempdir().unwrap();
+    let mut e1 = env_in(d1.path(), EnvConfig::default());
+    let mut e2 = env_in(d2.path(), EnvConfig::default());
+    // The first seed with a reachable grasp.
+    let seed = (9000..9020)
+        .find(|s| e1.reset(*s).is_ok())
+        .expect("a reachable pile among the first 20");
+    let o1 = e1.reset(seed).unwrap();
+    let o2 = e2.reset(seed).unwrap();
+    assert_eq!(o1, o2);
+    let actions = [364, 365, 0, 728, 400];
+    for a in actions {
+        let s1 = e1.step(a).unwrap();
+        let s2 = e2.step(a).unwrap();
+        assert_eq!(s1.reward.to_bits(), s2.reward.to_bits());
+        assert_eq!(s1.observation, s2.observation);
+        assert_eq!((s1.valid, s1.done), (s2.valid, s2.done));
+    }
+    assert_eq!(e1.episode_info(), e2.episode_info());
+}
+
+#[test]
+fn generated_piles_are_valid() {
+    let set = ycb7();
+    let cfg = PileConfig::default();
+    for seed in [0, 1, 9500] {
+        let pile = generate_pile(&set, seed, &cfg).unwrap();
+        assert_eq!(pile.objects.len(), 8);
+        let mut world = PhysicsWorld::new();
+        world.add_ground(0.5);
+        let bodies: Vec<_> = pile
+            .objects
+            .iter()
+            .map(|o| {
+                spawn_object(
+                    &mut world,
+                    &set,
+                    o.class as usize,
+                    o.isometry(),
+                    Spawn::Awake,
+                )
+                .0
+            })
+            .collect();
+        for (o, b) in pile.objects.iter().zip(&bodies) {
+            // Inside the bin's footprint (grown by the release margin).
+            let p = o.position;
+            let lim = 0.2 + cfg.release_margin;
+            assert!(
+                (p[0] - 0.5).abs() < lim && p[1].abs() < lim,
+                "seed {seed}: {p:?} outside the bin"
+            );
+            assert!((0.0..=1.0).contains(&o.visibility));
+            let _ = b;
+        }
+        world.step();
+        let depth = world.max_penetration();
+        assert!(depth < 0.002, "seed {seed}: penetration {depth} m");
+        // At rest: half a second of simulation barely moves anything.
+        let start: Vec<_> = bodies
+            .iter()
+            .map(|b| *world.bodies[*b].translation())
+            .collect();
+        for _ in 0..120 {
+            world.step();
+        }
+        for (b, s) in bodies.iter().zip(&start) {
+            let d = (world.bodies[*b].translation() - s).norm();
+            assert!(d < 0.005, "seed {seed}: an object moved {d} m in 0.5 s");
+        }
+    }
+}
+
+/// A hand-made pile: a sugar box lying flat (target, visibility set to 0.5)
+/// and a wood block lying beside it in +y with a 1 cm gap.
+fn push_scene(dir: &std::path::Path) -> (PickingEnv, u64) {
+    let set = ycb7();
+    let cache = PileCache::new(dir, set.clone(), PileConfig::default()).unwrap();
+    let flat = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), FRAC_PI_2);
+    let q = |u: UnitQuaternion<f32>| {
+        let q: &Quaternion<f32> = u.quaternion();
+        [q.i, q.j, q.k, q.w]
+    };
+    let pile = Pile {
+        seed: 42,
+        object_set: set.fingerprint(),
+        physics_steps: 0,
+        objects: vec![
+            PileObject {
+                class: 1, // sugar box, 38 mm thin side now vertical
+                position: [0.5, 0.0, 0.019],
+                rotation: q(flat),
+                visibility: 0.5,
+            },
+            PileObject {
+                class: 6, // wood block, 85 x 85 cross-section
+                position: [0.5, 0.0445 + 0.0425 + 0.01, 0.0425],
+                rotation: q(flat),
+                visibility: 1.0,
+            },
+        ],
+    };
+    cache.store(&pile).unwrap();
+    (
+        PickingEnv::new(PileSource::Cache(cache), EnvConfig::default()).unwrap(),
+        42,
+    )
+}
+
+#[test]
+fn reward_is_minus_the_path_length_of_a_pushed_object() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut env, seed) = push_scene(dir.path());
+    let obs = env.reset(seed).unwrap();
+    assert_eq!(obs.object_mask.iter().filter(|m| **m).count(), 2);
+    let (before, target) = env.object_poses().unwrap();
+    assert_eq!(target, 0);
+    let push = env
+        .action_set()
+        .index_of([0, 1, 0, 0, 0, 0], false)
+        .unwrap();
+    let out = env.step(push).unwrap();
+    assert!(out.valid && !out.done);
+    let (after, _) = env.object_poses().unwrap();
+    let moved = (after[1].translation.vector - before[1].translation.vector).norm();
+    // The target moves 5 cm in +y; the block, 1 cm away, is pushed about 4 cm.
+    assert!(moved > 0.02 && moved < 0.05, "block moved {moved} m");
+    // Reward = -path length >= -(straight displacement) ... and a straight push
+    // has a path barely longer than its displacement.
+    assert!(
+        out.reward <= -moved + 1e-4,
+        "reward {} vs displacement {moved}",
+        out.reward
+    );
+    assert!(
+        out.reward >= -(1.1 * moved + 0.002),
+        "reward {} vs displacement {moved}",
+        out.reward
+    );
+    let info = env.episode_info().unwrap();
+    assert!((info.translation + out.reward).abs() < 1e-6);
+}
+
+#[test]
+fn infeasible_actions_are_reported_and_change_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut env, seed) = push_scene(dir.path());
+    env.reset(seed).unwrap();
+    // The grasp is on a 38 mm high box: 5 cm down puts the tool under the ground.
+    let down = env
+        .action_set()
+        .index_of([0, 0, -1, 0, 0, 0], false)
+        .unwrap();
+    assert!(!env.action_valid(down).unwrap());
+    let q = env.joints().unwrap();
+    let out = env.step(down).unwrap();
+    assert!(!out.valid && out.reward == 0.0 && !out.done);
+    assert_eq!(env.joints().unwrap(), q);
+    assert_eq!(env.episode_info().unwrap().invalid_actions, 1);
+    assert!(env.step(env.num_actions()).is_err());
+}
+
+#[test]
+fn observation_layout() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut env, seed) = push_scene(dir.path());
+    let obs = env.reset(seed).unwrap();
+    assert_eq!(obs.heightmap.len(), 2 * 128 * 128);
+    assert_eq!(obs.objects.len(), 8 * 15);
+    assert_eq!(obs.object_mask.len(), 8);
+    assert_eq!(obs.ee_history.len(), 35);
+    // The grasp point is the centre of the heightmap: the target is there.
+    let centre = 64 * 128 + 64;
+    assert_eq!(obs.heightmap[128 * 128 + centre], 1.0);
+    assert!(
+        (obs.heightmap[centre] - 0.038).abs() < 0.002,
+        "{}",
+        obs.heightmap[centre]
+    );
+    // Row 0 is the target: flag 1, class 1 (sugar box), xy relative to the grasp.
+    assert_eq!(obs.objects[0], 1.0);
+    assert_eq!(obs.objects[1 + 1], 1.0);
+    assert!(obs.objects[8].abs() < 0.05 && obs.objects[9].abs() < 0.05);
+    // Rows beyond the two objects are zero and masked.
+    assert!(obs.objects[30..].iter().all(|v| *v == 0.0));
+    // History: four zero rows, then the tool at the grasp (z = box top).
+    assert!(obs.ee_history[..28].iter().all(|v| *v == 0.0));
+    assert!(
+        (obs.ee_history[30] - 0.038).abs() < 0.003,
+        "{:?}",
+        &obs.ee_history[28..]
+    );
+}
+
+#[test]
+fn reference_action_set_terminates_with_a_bonus() {
+    let dir = tempfile::tempdir().unwrap();
+    let cache = PileCache::new(dir.path(), ycb7(), PileConfig::default()).unwrap();
+    let mut env = PickingEnv::new(
+        PileSource::Cache(cache),
+        EnvConfig {
+            action_set: ActionSetKind::Reference,
+            ..EnvConfig::default()
+        },
+    )
+    .unwrap();
+    assert_eq!(env.num_actions(), 972);
+    let seed = (9000..9020).find(|s| env.reset(*s).is_ok()).unwrap();
+    env.reset(seed).unwrap();
+    let up_stop = env.action_set().index_of([0, 0, 1, 0, 0, 0], true).unwrap();
+    let out = env.step(up_stop).unwrap();
+    assert!(out.done);
+    let info = env.episode_info().unwrap();
+    assert_eq!(info.steps, 1);
+    if info.target_out {
+        assert!((out.reward - (1.0 - info.translation)).abs() < 1e-5);
+    }
+    assert!(
+        env.step(up_stop).is_err(),
+        "stepping a finished episode is an error"
+    );
+}
+
+#[test]
+fn heuristic_disturbs_less_than_naive_on_50_evaluation_piles() {
+    let dir = tempfile::tempdir().unwrap();
+    let cache = PileCache::new(dir.path(), ycb7(), PileConfig::default()).unwrap();
+    let seeds: Vec<u64> = (9000..9050).collect();
+    generate_into(&cache, &seeds, &|| {}).unwrap();
+    let source = PileSource::Cache(cache);
+    let cfg = EnvConfig::default();
+    let naive = evaluate(
+        "naive",
+        &source,
+        &cfg,
+        &seeds,
+        |e, s| Baseline::Naive.run(e, s),
+        &|| {},
+    )
+    .unwrap();
+    let heur = evaluate(
+        "heuristic",
+        &source,
+        &cfg,
+        &seeds,
+        |e, s| Baseline::Heuristic.run(e, s),
+        &|| {},
+    )
+    .unwrap();
+    assert!(
+        naive.episodes >= 35,
+        "only {} of 50 piles gave an episode",
+        naive.episodes
+    );
+    assert_eq!(naive.episodes, heur.episodes);
+    eprintln!(
+        "naive {} / {}, heuristic {} / {}",
+        naive.translation, naive.velocity, heur.translation, heur.velocity
+    );
+    assert!(heur.translation.mean < naive.translation.mean);
+}
+
+#[test]
+fn shared_ycb_mesh_set_piles() {
+    let Some(dir) = sim::objects::shared_ycb_dir() else {
+        eprintln!("SKIPPED: ../shared/ycb not found; mesh pile not tested");
+        return;
+    };
+    let set = ObjectSetSpec::parse(dir.to_str().unwrap())
+        .unwrap()
+        .load()
+        .unwrap();
+    assert_eq!(set.len(), 7);
+    let pile = generate_pile(&set, 3, &PileConfig::default()).unwrap();
+    assert_eq!(pile.objects.len(), 8);
+    assert!(pile
+        .objects
+        .iter()
+        .all(|o| (o.position[0] - 0.5).abs() < 0.2 && o.position[1].abs() < 0.2));
+    // A choice of classes by name.
+    let spec = format!("{}:YcbCrackerBox,YcbChipsCan", dir.display());
+    let two = ObjectSetSpec::parse(&spec).unwrap().load().unwrap();
+    assert_eq!(
+        two.classes()
+            .iter()
+            .map(|c| c.name.as_str())
+            .collect::<Vec<_>>(),
+        ["YcbCrackerBox", "YcbChipsCan"]
+    );
+    let e = ObjectSetSpec::parse(&format!("{}:NoSuchThing", dir.display()))
+        .unwrap()
+        .load()
+        .unwrap_err();
+    assert!(e.to_string().contains("NoSuchThing"), "{e}");
+}
