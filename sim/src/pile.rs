@@ -79,7 +79,9 @@ pub struct PileConfig {
     /// finished pile deeper than this, or not at rest, is regenerated.
     pub max_penetration: f32,
     /// Once the bin is gone, object centres must stay within its footprint
-    /// grown by this margin (m): things that leaned on a wall tip outward a little.
+    /// grown by this margin (m). Things that leaned on a wall tip outward and
+    /// round objects may roll a little (the reference procedure allows it);
+    /// an object further out means the simulation blew up.
     pub release_margin: f32,
     /// Whole-pile attempts (continuing the seed's random stream) before failing.
     pub max_attempts: usize,
@@ -106,7 +108,7 @@ impl Default for PileConfig {
             max_redrops: 20,
             max_penetration: 0.002,
             max_attempts: 4,
-            release_margin: 0.15,
+            release_margin: 0.3,
             visibility_resolution: 0.003,
         }
     }
@@ -377,7 +379,7 @@ fn attempt(
     });
     if let Some(k) = outside {
         return Ok(Err(format!(
-            "object {k} rolled out of the bin's footprint once the bin was lowered"
+            "object {k} ended far outside the bin's footprint"
         )));
     }
     if !rested || depth > cfg.max_penetration {
