@@ -315,6 +315,7 @@ fn bench_sim(a: BenchSimArgs) -> Result<()> {
         r.sweep_steps_per_s
     );
     println!("| episode from cached pile (s) | {:.4} | - |", r.episode_s);
+    println!("| reset from cached pile (s) | {:.4} | - |", r.reset_s);
     if let Some(path) = a.json {
         std::fs::write(&path, serde_json::to_string_pretty(&r)?)
             .with_context(|| format!("writing {}", path.display()))?;

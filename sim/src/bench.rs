@@ -12,7 +12,7 @@ use crate::objects::ObjectSet;
 use crate::panda::{ArmBodies, IkParams, Joints, Panda, HOME};
 use crate::pile::{generate_pile, spawn_object, PileCache, PileConfig, Spawn, FIRST_EVAL_SEED};
 use crate::world::PhysicsWorld;
-use crate::SimError;
+use crate::{Environment, SimError};
 
 /// Benchmark sizes.
 #[derive(Clone, Copy, Debug)]
@@ -49,6 +49,9 @@ pub struct SimBench {
     pub sweep_steps_per_s: f64,
     /// Mean wall time of a full episode from a cached pile (s): reset + 5 steps + finish.
     pub episode_s: f64,
+    /// Mean wall time of the reset alone (s): load the cached pile, build the
+    /// scene, render the heightmap, find the grasp, approach and attach.
+    pub reset_s: f64,
     /// Episodes timed for `episode_s`.
     pub episodes: usize,
 }
@@ -103,14 +106,18 @@ pub fn run(set: &ObjectSet, cache_dir: &std::path::Path, params: BenchParams) ->
     let source = PileSource::Cache(cache.clone());
     let mut env = PickingEnv::new(source, EnvConfig::default())?;
     let mut times = Vec::new();
+    let mut resets = Vec::new();
     let mut seed = FIRST_EVAL_SEED;
-    while times.len() < params.episodes && seed < FIRST_EVAL_SEED + 10 * params.episodes as u64 + 10
-    {
+    let last = FIRST_EVAL_SEED + 10 * params.episodes as u64 + 10;
+    while times.len() < params.episodes && seed < last {
         cache.get_or_generate(seed)?;
         let t = Instant::now();
-        let ok = Baseline::Heuristic.run(&mut env, seed).is_ok();
-        if ok {
-            times.push(t.elapsed().as_secs_f64());
+        if env.reset(seed).is_ok() {
+            resets.push(t.elapsed().as_secs_f64());
+            let t = Instant::now();
+            if Baseline::Heuristic.run(&mut env, seed).is_ok() {
+                times.push(t.elapsed().as_secs_f64());
+            }
         }
         seed += 1;
     }
@@ -121,6 +128,7 @@ pub fn run(set: &ObjectSet, cache_dir: &std::path::Path, params: BenchParams) ->
         pile_steps: steps as f64 / params.piles as f64,
         sweep_steps_per_s: sweep_steps as f64 / sweep,
         episode_s: times.iter().sum::<f64>() / times.len().max(1) as f64,
+        reset_s: resets.iter().sum::<f64>() / resets.len().max(1) as f64,
         episodes: times.len(),
     })
 }

@@ -35,9 +35,13 @@ impl PhysicsWorld {
     pub fn new() -> Self {
         // rapier's default contact softness (30 Hz) is tuned for 60 Hz steps;
         // at 240 Hz, 90 Hz keeps stacked piles within ~2 mm of penetration.
+        // Three TGS substeps per 1/240 s step (720 Hz) settle piles as well as
+        // the default four (measured: drift and penetration of 60 settled
+        // piles) at ~7 % less cost.
         let params = IntegrationParameters {
             dt: DT,
             contact_natural_frequency: 90.0,
+            num_solver_iterations: std::num::NonZeroUsize::new(3).expect("nonzero"),
             ..IntegrationParameters::default()
         };
         Self {
