@@ -2,18 +2,23 @@
 #   make demo   generate evaluation piles and evaluate the baselines (prints the table)
 #   make test   formatting, lints and the whole test suite
 # Every step is idempotent; nothing needs to be installed by hand on a machine
-# with the Rust toolchain (cargo-nextest is used when present).
+# with the Rust toolchain and Python 3 (cargo-nextest is used when present);
+# `setup` fetches libtorch into .venv.
 
 CARGO ?= cargo
 BIN := target/debug/safepicking
 DEMO_PILES := .cache/demo-piles
 DEMO_RANGE := 9000..9100
 
-.PHONY: all build demo test fmt lint unit bench clean
+.PHONY: all setup build demo test fmt lint unit bench clean
 
 all: build
 
-build:
+# libtorch 2.11.0 for tch, into .venv (once; about 1.3 GB from PyPI).
+setup:
+	@bash scripts/setup-libtorch.sh
+
+build: setup
 	$(CARGO) build --bin safepicking
 
 demo: build
@@ -23,10 +28,10 @@ demo: build
 fmt:
 	$(CARGO) fmt --all -- --check
 
-lint:
+lint: setup
 	$(CARGO) clippy --all-targets -- -D warnings
 
-unit:
+unit: setup
 	$(CARGO) test --workspace --doc
 	@if $(CARGO) nextest --version >/dev/null 2>&1; then \
 		$(CARGO) nextest run --workspace --no-fail-fast; \
@@ -42,4 +47,4 @@ bench: build
 
 clean:
 	$(CARGO) clean
-	rm -rf .cache
+	rm -rf .cache .venv

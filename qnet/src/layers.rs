@@ -1,0 +1,227 @@
+//! Building blocks with PyTorch's parameter layout and initialisation, so
+//! parameter counts and names match the reference networks.
+
+use tch::nn::{Init, Path};
+use tch::{Kind, Tensor};
+
+/// A linear layer `y = x W^T + b`. [`Linear::partial`] applies a column range
+/// of `W`, so a layer over concatenated inputs can be evaluated part by part
+/// (the same math, without materialising the concatenation).
+#[derive(Debug)]
+pub struct Linear {
+    pub w: Tensor,
+    pub b: Tensor,
+}
+
+impl Linear {
+    /// PyTorch's default init: weights and bias uniform in +-1/sqrt(fan_in).
+    pub fn new(p: &Path, in_dim: i64, out_dim: i64) -> Self {
+        let bound = 1.0 / (in_dim as f64).sqrt();
+        Self {
+            w: p.var(
+                "weight",
+                &[out_dim, in_dim],
+                Init::Uniform {
+                    lo: -bound,
+                    up: bound,
+                },
+            ),
+            b: p.var(
+                "bias",
+                &[out_dim],
+                Init::Uniform {
+                    lo: -bound,
+                    up: bound,
+                },
+            ),
+        }
+    }
+
+    /// `x W^T + b`.
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        x.linear(&self.w, Some(&self.b))
+    }
+
+    /// `x W[:, start..start + len]^T` (no bias).
+    pub fn partial(&self, x: &Tensor, start: i64, len: i64) -> Tensor {
+        x.linear::<Tensor>(&self.w.narrow(1, start, len), None)
+    }
+}
+
+/// The reference heightmap encoder: six 3x3 convolutions (4, 8, 16, 24, 32, 64
+/// channels) with ReLU, 2x2 max-pooling after the first five, then 4x4 average
+/// pooling: `B x 2 x 128 x 128` -> `B x 64`.
+#[derive(Debug)]
+pub struct ConvEncoder {
+    layers: Vec<(Tensor, Tensor)>,
+}
+
+impl ConvEncoder {
+    pub fn new(p: &Path, in_channels: i64) -> Self {
+        let mut layers = Vec::new();
+        let mut c_in = in_channels;
+        for (i, c_out) in [4i64, 8, 16, 24, 32, 64].into_iter().enumerate() {
+            let q = p / format!("conv{i}");
+            let bound = 1.0 / ((c_in * 9) as f64).sqrt();
+            let w = q.var(
+                "weight",
+                &[c_out, c_in, 3, 3],
+                Init::Uniform {
+                    lo: -bound,
+                    up: bound,
+                },
+            );
+            let b = q.var(
+                "bias",
+                &[c_out],
+                Init::Uniform {
+                    lo: -bound,
+                    up: bound,
+                },
+            );
+            layers.push((w, b));
+            c_in = c_out;
+        }
+        Self { layers }
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        let n = self.layers.len();
+        let mut h = x.shallow_clone();
+        for (i, (w, b)) in self.layers.iter().enumerate() {
+            h = h.conv2d(w, Some(b), [1, 1], [1, 1], [1, 1], 1).relu();
+            h = if i + 1 < n {
+                h.max_pool2d([2, 2], [2, 2], [0, 0], [1, 1], false)
+            } else {
+                h.avg_pool2d([4, 4], [4, 4], [0, 0], false, true, None::<i64>)
+            };
+        }
+        h.flatten(1, -1)
+    }
+}
+
+/// One post-norm transformer encoder layer with ReLU, as PyTorch's
+/// `TransformerEncoderLayer` (dropout on attention weights, after attention,
+/// inside and after the feed-forward block).
+#[derive(Debug)]
+pub struct EncoderLayer {
+    in_proj_w: Tensor,
+    in_proj_b: Tensor,
+    out_proj: Linear,
+    linear1: Linear,
+    linear2: Linear,
+    norm1: (Tensor, Tensor),
+    norm2: (Tensor, Tensor),
+    heads: i64,
+    dropout: f64,
+}
+
+impl EncoderLayer {
+    pub fn new(p: &Path, d: i64, heads: i64, ff: i64, dropout: f64) -> Self {
+        let a = p / "self_attn";
+        let bound = (6.0 / (d + 3 * d) as f64).sqrt();
+        let out_proj = {
+            let q = &a / "out_proj";
+            let bound = 1.0 / (d as f64).sqrt();
+            Linear {
+                w: q.var(
+                    "weight",
+                    &[d, d],
+                    Init::Uniform {
+                        lo: -bound,
+                        up: bound,
+                    },
+                ),
+                b: q.zeros("bias", &[d]),
+            }
+        };
+        Self {
+            in_proj_w: a.var(
+                "in_proj_weight",
+                &[3 * d, d],
+                Init::Uniform {
+                    lo: -bound,
+                    up: bound,
+                },
+            ),
+            in_proj_b: a.zeros("in_proj_bias", &[3 * d]),
+            out_proj,
+            linear1: Linear::new(&(p / "linear1"), d, ff),
+            linear2: Linear::new(&(p / "linear2"), ff, d),
+            norm1: (p.ones("norm1_weight", &[d]), p.zeros("norm1_bias", &[d])),
+            norm2: (p.ones("norm2_weight", &[d]), p.zeros("norm2_bias", &[d])),
+            heads,
+            dropout,
+        }
+    }
+
+    /// `x`: `N x O x d`; `attend`: `N x 1 x 1 x O` booleans, true where a key
+    /// may be attended to (present objects).
+    pub fn forward(&self, x: &Tensor, attend: &Tensor, train: bool) -> Tensor {
+        let s = x.size();
+        let (n, o, d) = (s[0], s[1], s[2]);
+        let dh = d / self.heads;
+        let qkv = x.linear(&self.in_proj_w, Some(&self.in_proj_b));
+        let split = |i: i64| {
+            qkv.narrow(2, i * d, d)
+                .view([n, o, self.heads, dh])
+                .transpose(1, 2)
+        };
+        let (q, k, v) = (split(0), split(1), split(2));
+        let p = if train { self.dropout } else { 0.0 };
+        let att = Tensor::scaled_dot_product_attention(
+            &q,
+            &k,
+            &v,
+            Some(attend),
+            p,
+            false,
+            None::<f64>,
+            false,
+        );
+        let att = att.transpose(1, 2).reshape([n, o, d]);
+        let h = (x + self.out_proj.forward(&att).dropout(self.dropout, train)).layer_norm(
+            [d],
+            Some(&self.norm1.0),
+            Some(&self.norm1.1),
+            1e-5,
+            true,
+        );
+        let ff = self
+            .linear2
+            .forward(&self.linear1.forward(&h).relu().dropout(self.dropout, train))
+            .dropout(self.dropout, train);
+        (&h + ff).layer_norm([d], Some(&self.norm2.0), Some(&self.norm2.1), 1e-5, true)
+    }
+}
+
+/// A stack of [`EncoderLayer`]s followed by the masked mean over objects.
+#[derive(Debug)]
+pub struct ObjectTransformer {
+    layers: Vec<EncoderLayer>,
+}
+
+impl ObjectTransformer {
+    pub fn new(p: &Path, layers: usize, d: i64, heads: i64, ff: i64, dropout: f64) -> Self {
+        let p = p / "layers";
+        Self {
+            layers: (0..layers)
+                .map(|i| EncoderLayer::new(&(&p / i), d, heads, ff, dropout))
+                .collect(),
+        }
+    }
+
+    /// `x`: `N x O x d`, `mask`: `N x O` booleans (present objects). Returns
+    /// the mean over present objects of the encoded tokens, `N x d`.
+    pub fn forward_pooled(&self, x: &Tensor, mask: &Tensor, train: bool) -> Tensor {
+        let s = mask.size();
+        let attend = mask.view([s[0], 1, 1, s[1]]);
+        let mut h = x.shallow_clone();
+        for l in &self.layers {
+            h = l.forward(&h, &attend, train);
+        }
+        let m = mask.to_kind(Kind::Float).unsqueeze(-1);
+        (h * &m).sum_dim_intlist(1, false, Kind::Float)
+            / m.sum_dim_intlist(1, false, Kind::Float).clamp_min(1.0)
+    }
+}

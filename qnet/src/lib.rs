@@ -1,0 +1,318 @@
+//! SafePicking Q-networks in tch (libtorch), shared by the learner, the
+//! actors and the policy server.
+//!
+//! * [`QNet`]: one of four variants ([`ModelKind`]) scoring every action of a
+//!   batch of observations in one batched pass; Q-values are laid out as the
+//!   environment's action indices (`sim::actions`).
+//! * [`ObsBatch`]: observations stacked into tensors.
+//! * [`policy`]: the epsilon schedule and epsilon-greedy choice that skips
+//!   actions the environment reports infeasible.
+//! * [`blob`]: versioned, self-describing parameter blobs that actors load.
+//! * [`device`]: GPU when present, CPU otherwise, from the same binary.
+//!
+//! Thread safety: a `QNet` is `Send` but not `Sync` (libtorch modules are
+//! not); give each thread its own copy, loaded from a blob.
+
+pub mod batch;
+pub mod blob;
+pub mod device;
+pub mod error;
+pub mod layers;
+pub mod nets;
+pub mod policy;
+
+pub use batch::ObsBatch;
+pub use error::{QnetError, Result};
+
+use sim::actions::{ActionSet, ActionSetKind};
+use tch::nn::VarStore;
+use tch::{Device, Kind, Tensor};
+
+use nets::{Actions, ConvOnly, Encoded, Fusion, FusionLite, PoseOnly};
+
+/// The network variants (DESIGN.md section 2, "Network").
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ModelKind {
+    /// Pose+Raw: heightmap and object poses fused per object token (reference architecture).
+    Fusion,
+    /// Pose+Raw with the observation encoded once and a small per-action head.
+    FusionLite,
+    /// Raw-only: heightmap features, history and action through an MLP.
+    Conv,
+    /// Pose-only: the object transformer without the image branch.
+    Pose,
+}
+
+impl ModelKind {
+    /// All variants.
+    pub const ALL: [ModelKind; 4] = [
+        ModelKind::Fusion,
+        ModelKind::FusionLite,
+        ModelKind::Conv,
+        ModelKind::Pose,
+    ];
+
+    /// The name used in configuration and blobs.
+    pub fn name(self) -> &'static str {
+        match self {
+            ModelKind::Fusion => "fusion",
+            ModelKind::FusionLite => "fusion-lite",
+            ModelKind::Conv => "conv",
+            ModelKind::Pose => "pose",
+        }
+    }
+}
+
+impl std::fmt::Display for ModelKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for ModelKind {
+    type Err = QnetError;
+    fn from_str(s: &str) -> Result<Self> {
+        ModelKind::ALL
+            .into_iter()
+            .find(|k| k.name() == s)
+            .ok_or_else(|| {
+                QnetError::Config(format!(
+                    "unknown model {s:?}: expected fusion, fusion-lite, conv or pose"
+                ))
+            })
+    }
+}
+
+/// What a network is: variant, action set, number of object classes, dropout.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct NetConfig {
+    pub kind: ModelKind,
+    pub action_set: ActionSetKind,
+    /// Object classes C (one-hot width); 7 for the SafePicking set.
+    pub num_classes: usize,
+    /// Dropout of the transformer layers while training (PyTorch's default 0.1).
+    pub dropout: f64,
+}
+
+impl NetConfig {
+    /// A config with 7 classes and dropout 0.1.
+    pub fn new(kind: ModelKind, action_set: ActionSetKind) -> Self {
+        Self {
+            kind,
+            action_set,
+            num_classes: 7,
+            dropout: 0.1,
+        }
+    }
+
+    /// Outputs per motion: 1 (`paper`) or 2, continue/terminate (`reference`).
+    pub fn head(&self) -> i64 {
+        match self.action_set {
+            ActionSetKind::Paper => 1,
+            ActionSetKind::Reference => 2,
+        }
+    }
+}
+
+enum Net {
+    Fusion(Fusion),
+    FusionLite(FusionLite),
+    Conv(ConvOnly),
+    Pose(PoseOnly),
+}
+
+/// A Q-network with its parameters on one device.
+pub struct QNet {
+    vs: VarStore,
+    net: Net,
+    cfg: NetConfig,
+    /// `M x 6` motion features of the action set, on the device.
+    motions: Tensor,
+    num_q: usize,
+}
+
+impl std::fmt::Debug for QNet {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("QNet")
+            .field("cfg", &self.cfg)
+            .field("device", &self.vs.device())
+            .finish()
+    }
+}
+
+impl QNet {
+    /// A freshly initialised network (libtorch's global RNG: call
+    /// `tch::manual_seed` first for a reproducible initialisation).
+    pub fn new(cfg: NetConfig, device: Device) -> Self {
+        let vs = VarStore::new(device);
+        let p = vs.root();
+        let c = cfg.num_classes as i64;
+        let h = cfg.head();
+        let net = match cfg.kind {
+            ModelKind::Fusion => Net::Fusion(Fusion::new(&p, c, h, cfg.dropout)),
+            ModelKind::FusionLite => Net::FusionLite(FusionLite::new(&p, c, h, cfg.dropout)),
+            ModelKind::Conv => Net::Conv(ConvOnly::new(&p, h)),
+            ModelKind::Pose => Net::Pose(PoseOnly::new(&p, c, h, cfg.dropout)),
+        };
+        let set = ActionSet::new(cfg.action_set);
+        let m = set.num_motions() as i64;
+        let motions = Tensor::from_slice(&set.motion_features())
+            .view([m, 6])
+            .to_device(device);
+        Self {
+            vs,
+            net,
+            cfg,
+            motions,
+            num_q: set.len(),
+        }
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &NetConfig {
+        &self.cfg
+    }
+
+    /// The device.
+    pub fn device(&self) -> Device {
+        self.vs.device()
+    }
+
+    /// The parameters.
+    pub fn var_store(&self) -> &VarStore {
+        &self.vs
+    }
+
+    /// Number of Q-values (action indices).
+    pub fn num_actions(&self) -> usize {
+        self.num_q
+    }
+
+    /// Number of scalar parameters.
+    pub fn num_parameters(&self) -> i64 {
+        self.vs
+            .trainable_variables()
+            .iter()
+            .map(|t| t.numel() as i64)
+            .sum()
+    }
+
+    fn encode(&self, obs: &ObsBatch, train: bool) -> Encoded {
+        match &self.net {
+            Net::Fusion(n) => n.encode(obs),
+            Net::FusionLite(n) => n.encode(obs, train),
+            Net::Conv(n) => n.encode(obs),
+            Net::Pose(n) => n.encode(obs),
+        }
+    }
+
+    fn score(&self, enc: &Encoded, actions: Actions, train: bool) -> Tensor {
+        match &self.net {
+            Net::Fusion(n) => n.score(enc, actions, train),
+            Net::FusionLite(n) => n.score(enc, actions, train),
+            Net::Conv(n) => n.score(enc, actions, train),
+            Net::Pose(n) => n.score(enc, actions, train),
+        }
+    }
+
+    /// Q-values of every action, `B x num_actions`, in evaluation mode
+    /// without gradients.
+    pub fn q_values(&self, obs: &ObsBatch) -> Tensor {
+        tch::no_grad(|| {
+            let enc = self.encode(obs, false);
+            self.score(&enc, Actions::All(&self.motions), false)
+                .reshape([obs.len(), self.num_q as i64])
+        })
+    }
+
+    /// Q-values of one observation, as a vector indexed by action.
+    pub fn q_values_one(&self, obs: &sim::Observation) -> Result<Vec<f32>> {
+        let b = ObsBatch::from_observations(&[obs], self.cfg.num_classes, self.device())?;
+        let q = self.q_values(&b).to_device(Device::Cpu).view([-1]);
+        Ok(Vec::<f32>::try_from(&q)?)
+    }
+
+    /// Q-values of the taken `actions` (int64, `B`), `B`; with `train`, with
+    /// dropout and gradients (the online network in a DQN update).
+    pub fn q_taken(&self, obs: &ObsBatch, actions: &Tensor, train: bool) -> Tensor {
+        let h = self.cfg.head();
+        let motion = actions.divide_scalar_mode(h, "floor");
+        let head = actions.remainder(h);
+        let enc = self.encode(obs, train);
+        let a = self.motions.index_select(0, &motion);
+        let q = self
+            .score(&enc, Actions::Paired(&a), train)
+            .view([obs.len(), h]);
+        q.gather(1, &head.unsqueeze(1), false).squeeze_dim(1)
+    }
+
+    /// The largest Q-value over all actions of each observation, `B`, in
+    /// evaluation mode without gradients; motions are scored `chunk` at a
+    /// time to bound memory (the result does not depend on `chunk`).
+    pub fn q_max(&self, obs: &ObsBatch, chunk: usize) -> Tensor {
+        tch::no_grad(|| {
+            let enc = self.encode(obs, false);
+            let m = self.motions.size()[0];
+            let chunk = (chunk.max(1) as i64).min(m);
+            let mut best: Option<Tensor> = None;
+            let mut start = 0;
+            while start < m {
+                let len = chunk.min(m - start);
+                let q = self.score(
+                    &enc,
+                    Actions::All(&self.motions.narrow(0, start, len)),
+                    false,
+                );
+                let q = q.reshape([obs.len(), -1]).amax([1], false);
+                best = Some(match best {
+                    Some(b) => b.maximum(&q),
+                    None => q,
+                });
+                start += len;
+            }
+            best.expect("at least one motion")
+        })
+    }
+
+    /// Copies every parameter from `other` (same configuration).
+    pub fn copy_from(&mut self, other: &QNet) -> Result<()> {
+        self.vs.copy(&other.vs)?;
+        Ok(())
+    }
+
+    /// Polyak averaging: `self = tau * other + (1 - tau) * self`.
+    pub fn soft_update_from(&mut self, other: &QNet, tau: f64) {
+        let src = other.vs.variables();
+        tch::no_grad(|| {
+            for (name, mut dst) in self.vs.variables() {
+                if let Some(s) = src.get(&name) {
+                    let v = s * tau + &dst * (1.0 - tau);
+                    dst.copy_(&v);
+                }
+            }
+        });
+    }
+
+    /// Whether every parameter is finite.
+    pub fn all_finite(&self) -> bool {
+        self.vs
+            .trainable_variables()
+            .iter()
+            .all(|t| t.isfinite().all().int64_value(&[]) == 1)
+    }
+
+    /// Parameters sorted by name (the blob and checkpoint order).
+    pub fn named_parameters(&self) -> Vec<(String, Tensor)> {
+        let mut v: Vec<(String, Tensor)> = self.vs.variables().into_iter().collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    }
+
+    /// Float tensor on this network's device.
+    pub fn tensor_f32(&self, data: &[f32]) -> Tensor {
+        Tensor::from_slice(data)
+            .to_kind(Kind::Float)
+            .to_device(self.device())
+    }
+}
