@@ -49,6 +49,33 @@ enum PilesCommand {
 enum BenchCommand {
     /// Pile generation, physics and episode speed of the simulator.
     Sim(BenchSimArgs),
+    /// DQN update speed and action-choice latency of a Q-network.
+    Learner(BenchLearnerArgs),
+}
+
+#[derive(Args)]
+struct BenchLearnerArgs {
+    /// Network: fusion, fusion-lite, conv or pose.
+    #[arg(long, default_value = "fusion")]
+    model: qnet::ModelKind,
+    /// Action set: paper (729 actions) or reference (972).
+    #[arg(long, default_value = "paper")]
+    actions: ActionSetKind,
+    /// Batch size.
+    #[arg(long, default_value_t = 128)]
+    batch: usize,
+    /// Timed updates (after a warm-up).
+    #[arg(long, default_value_t = 5)]
+    updates: usize,
+    /// Fraction of terminal transitions (0: every next state is evaluated, the worst case).
+    #[arg(long, default_value_t = 0.0)]
+    terminal: f64,
+    /// Device: auto, cpu, cuda, cuda:N.
+    #[arg(long, default_value = "auto")]
+    device: String,
+    /// Write the results as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -147,6 +174,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Piles(PilesCommand::Generate(a)) => piles_generate(a),
         Command::Eval(a) => eval(a),
         Command::Bench(BenchCommand::Sim(a)) => bench_sim(a),
+        Command::Bench(BenchCommand::Learner(a)) => bench_learner(a),
     }
 }
 
@@ -316,6 +344,48 @@ fn bench_sim(a: BenchSimArgs) -> Result<()> {
     );
     println!("| episode from cached pile (s) | {:.4} | - |", r.episode_s);
     println!("| reset from cached pile (s) | {:.4} | - |", r.reset_s);
+    if let Some(path) = a.json {
+        std::fs::write(&path, serde_json::to_string_pretty(&r)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+        println!("\nwrote {}", path.display());
+    }
+    Ok(())
+}
+
+fn bench_learner(a: BenchLearnerArgs) -> Result<()> {
+    if !(0.0..=1.0).contains(&a.terminal) {
+        bail!("--terminal must be in [0, 1]");
+    }
+    if a.batch == 0 {
+        bail!("--batch must be at least 1");
+    }
+    let device = qnet::device::parse(&a.device)?;
+    eprintln!(
+        "benchmarking {} ({} actions, batch {}) on {device:?} with {} threads",
+        a.model,
+        a.actions,
+        a.batch,
+        tch::get_num_threads()
+    );
+    let r = learner::bench::run(learner::bench::LearnerBenchParams {
+        model: a.model,
+        actions: a.actions,
+        batch: a.batch,
+        updates: a.updates,
+        acts: 20,
+        terminal_fraction: a.terminal,
+        device,
+    })?;
+    println!("| measure | value |");
+    println!("|---|---|");
+    println!("| parameters | {} |", r.parameters);
+    println!("| update (s) | {:.4} |", r.update_s);
+    println!("| updates/s | {:.2} |", r.updates_per_s);
+    println!(
+        "| target max over all actions, per update (s) | {:.4} |",
+        r.target_s
+    );
+    println!("| action choice, 1 observation (s) | {:.5} |", r.act_s);
     if let Some(path) = a.json {
         std::fs::write(&path, serde_json::to_string_pretty(&r)?)
             .with_context(|| format!("writing {}", path.display()))?;

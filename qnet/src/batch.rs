@@ -150,3 +150,39 @@ impl ObsBatch {
         }
     }
 }
+
+/// A random but well-formed observation with `objects` present rows (the
+/// first is the target), for benchmarks and tests. Deterministic in `rng`.
+pub fn synthetic_observation<R: rand::Rng>(
+    rng: &mut R,
+    objects: usize,
+    num_classes: usize,
+) -> Observation {
+    let objects = objects.clamp(1, MAX_OBJECTS);
+    let n = HEIGHTMAP_SIZE * HEIGHTMAP_SIZE;
+    let mut heightmap = Vec::with_capacity(2 * n);
+    heightmap.extend((0..n).map(|_| rng.gen_range(0.0f32..0.2)));
+    heightmap.extend((0..n).map(|_| f32::from(rng.gen_bool(0.1))));
+    let row = 1 + num_classes + POSE_DIM;
+    let mut rows = vec![0.0f32; MAX_OBJECTS * row];
+    let mut mask = vec![false; MAX_OBJECTS];
+    for k in 0..objects {
+        let r = &mut rows[k * row..(k + 1) * row];
+        r[0] = f32::from(k == 0);
+        r[1 + rng.gen_range(0..num_classes)] = 1.0;
+        for v in &mut r[1 + num_classes..] {
+            *v = rng.gen_range(-0.2f32..0.2);
+        }
+        mask[k] = true;
+    }
+    Observation {
+        heightmap: std::sync::Arc::from(heightmap),
+        objects: rows,
+        object_mask: mask,
+        ee_history: (0..EE_HISTORY * POSE_DIM)
+            .map(|_| rng.gen_range(-0.2f32..0.2))
+            .collect(),
+        num_classes,
+        grasp_xy: [0.5, 0.0],
+    }
+}

@@ -87,7 +87,10 @@ impl ConvEncoder {
 
     pub fn forward(&self, x: &Tensor) -> Tensor {
         let n = self.layers.len();
-        let mut h = x.shallow_clone();
+        // Channels-last memory layout: oneDNN's convolutions run about twice
+        // as fast on it for these few-channel images (measured, CPU). The
+        // values are the same; only the strides differ.
+        let mut h = x.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2]);
         for (i, (w, b)) in self.layers.iter().enumerate() {
             h = h.conv2d(w, Some(b), [1, 1], [1, 1], [1, 1], 1).relu();
             h = if i + 1 < n {
@@ -155,9 +158,9 @@ impl EncoderLayer {
         }
     }
 
-    /// `x`: `N x O x d`; `attend`: `N x 1 x 1 x O` booleans, true where a key
-    /// may be attended to (present objects).
-    pub fn forward(&self, x: &Tensor, attend: &Tensor, train: bool) -> Tensor {
+    /// `x`: `N x O x d`; `key_bias`: `N x 1 x 1 x O`, 0 where a key may be
+    /// attended to (present objects) and -inf elsewhere.
+    pub fn forward(&self, x: &Tensor, key_bias: &Tensor, train: bool) -> Tensor {
         let s = x.size();
         let (n, o, d) = (s[0], s[1], s[2]);
         let dh = d / self.heads;
@@ -168,18 +171,13 @@ impl EncoderLayer {
                 .transpose(1, 2)
         };
         let (q, k, v) = (split(0), split(1), split(2));
-        let p = if train { self.dropout } else { 0.0 };
-        let att = Tensor::scaled_dot_product_attention(
-            &q,
-            &k,
-            &v,
-            Some(attend),
-            p,
-            false,
-            None::<f64>,
-            false,
-        );
-        let att = att.transpose(1, 2).reshape([n, o, d]);
+        let scores = q.matmul(&k.transpose(-2, -1)) * (1.0 / (dh as f64).sqrt()) + key_bias;
+        // Softmax over the (8) keys written out: libtorch's softmax kernel is
+        // slow for such short rows (a quarter of the time of a forward pass).
+        let e = (&scores - scores.amax([-1], true)).exp();
+        let weights =
+            (&e / e.sum_dim_intlist(-1, true, tch::Kind::Float)).dropout(self.dropout, train);
+        let att = weights.matmul(&v).transpose(1, 2).reshape([n, o, d]);
         let h = (x + self.out_proj.forward(&att).dropout(self.dropout, train)).layer_norm(
             [d],
             Some(&self.norm1.0),
@@ -215,10 +213,13 @@ impl ObjectTransformer {
     /// the mean over present objects of the encoded tokens, `N x d`.
     pub fn forward_pooled(&self, x: &Tensor, mask: &Tensor, train: bool) -> Tensor {
         let s = mask.size();
-        let attend = mask.view([s[0], 1, 1, s[1]]);
+        let key_bias = Tensor::zeros([s[0], 1, 1, s[1]], (Kind::Float, x.device())).masked_fill(
+            &mask.logical_not().view([s[0], 1, 1, s[1]]),
+            f64::NEG_INFINITY,
+        );
         let mut h = x.shallow_clone();
         for l in &self.layers {
-            h = l.forward(&h, &attend, train);
+            h = l.forward(&h, &key_bias, train);
         }
         let m = mask.to_kind(Kind::Float).unsqueeze(-1);
         (h * &m).sum_dim_intlist(1, false, Kind::Float)

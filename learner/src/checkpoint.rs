@@ -1,0 +1,194 @@
+//! Learner checkpoints.
+//!
+//! A checkpoint is a directory `ckpt-IIIIIIIIII` (the iteration, ten digits)
+//! holding `state.json` (format version, iteration, network and learner
+//! configuration), `online.blob` and `target.blob` (parameter blobs, see
+//! `qnet::blob`), `adam.bin` (optimizer moments) and a `DONE` marker. It is
+//! written under a temporary name, completed with `DONE`, then renamed, so a
+//! crash leaves either the previous checkpoint or a complete new one; only
+//! directories with `DONE` are ever loaded.
+//!
+//! `adam.bin` (little endian): magic "SPADAM" 0x00 0x01, u64 step, u32 number
+//! of parameters, then for each parameter (sorted by name) its first and then
+//! its second moment as float32, and a CRC-32 of everything before it.
+
+use std::path::{Path, PathBuf};
+
+use qnet::{blob, NetConfig};
+use tch::{Device, Kind, Tensor};
+
+use crate::dqn::{Dqn, DqnConfig};
+use crate::error::{LearnerError, Result};
+
+const FORMAT_VERSION: u32 = 1;
+const ADAM_MAGIC: [u8; 8] = *b"SPADAM\x00\x01";
+
+#[derive(serde::Serialize, serde::Deserialize)]
+struct State {
+    format_version: u32,
+    iteration: u64,
+    net: NetConfig,
+    dqn: DqnConfig,
+}
+
+fn write(path: &Path, bytes: &[u8]) -> Result<()> {
+    std::fs::write(path, bytes).map_err(|e| LearnerError::io(path, e))
+}
+
+fn read(path: &Path) -> Result<Vec<u8>> {
+    std::fs::read(path).map_err(|e| LearnerError::io(path, e))
+}
+
+fn floats(t: &Tensor) -> Vec<f32> {
+    Vec::<f32>::try_from(t.to_device(Device::Cpu).to_kind(Kind::Float).flatten(0, -1))
+        .expect("float tensor")
+}
+
+/// Writes a checkpoint of `dqn` into `dir` and keeps the newest `keep`
+/// (at least one). Refuses non-finite parameters, so the last good
+/// checkpoint is never replaced by a broken one. Returns the new directory.
+pub fn save(dir: &Path, dqn: &Dqn, keep: usize) -> Result<PathBuf> {
+    if !dqn.online.all_finite() || !dqn.target.all_finite() {
+        return Err(LearnerError::NonFiniteParameters {
+            iteration: dqn.iteration,
+        });
+    }
+    std::fs::create_dir_all(dir).map_err(|e| LearnerError::io(dir, e))?;
+    let name = format!("ckpt-{:010}", dqn.iteration);
+    let tmp = dir.join(format!(".tmp-{name}-{}", std::process::id()));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(|e| LearnerError::io(&tmp, e))?;
+    }
+    std::fs::create_dir(&tmp).map_err(|e| LearnerError::io(&tmp, e))?;
+    let state = State {
+        format_version: FORMAT_VERSION,
+        iteration: dqn.iteration,
+        net: *dqn.online.config(),
+        dqn: dqn.cfg,
+    };
+    write(
+        &tmp.join("state.json"),
+        &serde_json::to_vec_pretty(&state).expect("json"),
+    )?;
+    write(
+        &tmp.join("online.blob"),
+        &blob::encode(&dqn.online, dqn.iteration),
+    )?;
+    write(
+        &tmp.join("target.blob"),
+        &blob::encode(&dqn.target, dqn.iteration),
+    )?;
+    let mut adam = Vec::new();
+    adam.extend_from_slice(&ADAM_MAGIC);
+    adam.extend_from_slice(&dqn.adam.step.to_le_bytes());
+    adam.extend_from_slice(&(dqn.adam.m.len() as u32).to_le_bytes());
+    for (m, v) in dqn.adam.m.iter().zip(&dqn.adam.v) {
+        for x in floats(m).into_iter().chain(floats(v)) {
+            adam.extend_from_slice(&x.to_le_bytes());
+        }
+    }
+    let crc = crc32fast::hash(&adam);
+    adam.extend_from_slice(&crc.to_le_bytes());
+    write(&tmp.join("adam.bin"), &adam)?;
+    write(&tmp.join("DONE"), dqn.iteration.to_string().as_bytes())?;
+    let fin = dir.join(&name);
+    if fin.exists() {
+        std::fs::remove_dir_all(&fin).map_err(|e| LearnerError::io(&fin, e))?;
+    }
+    std::fs::rename(&tmp, &fin).map_err(|e| LearnerError::io(&fin, e))?;
+    let all = list(dir)?;
+    for (_, old) in all.iter().rev().skip(keep.max(1)) {
+        std::fs::remove_dir_all(old).map_err(|e| LearnerError::io(old, e))?;
+    }
+    Ok(fin)
+}
+
+/// Complete checkpoints in `dir`, oldest first, with their iterations.
+pub fn list(dir: &Path) -> Result<Vec<(u64, PathBuf)>> {
+    let mut out = Vec::new();
+    let rd = match std::fs::read_dir(dir) {
+        Ok(rd) => rd,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(out),
+        Err(e) => return Err(LearnerError::io(dir, e)),
+    };
+    for entry in rd.flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if let Some(it) = name
+            .strip_prefix("ckpt-")
+            .and_then(|s| s.parse::<u64>().ok())
+        {
+            if entry.path().join("DONE").is_file() {
+                out.push((it, entry.path()));
+            }
+        }
+    }
+    out.sort();
+    Ok(out)
+}
+
+/// The newest complete checkpoint in `dir`, if any.
+pub fn latest(dir: &Path) -> Result<Option<PathBuf>> {
+    Ok(list(dir)?.pop().map(|(_, p)| p))
+}
+
+/// Loads a checkpoint directory onto `device`: networks, optimizer state and
+/// iteration exactly as saved.
+pub fn load(path: &Path, device: Device) -> Result<Dqn> {
+    if !path.join("DONE").is_file() {
+        return Err(LearnerError::ckpt(path, "incomplete (no DONE marker)"));
+    }
+    let state: State = serde_json::from_slice(&read(&path.join("state.json"))?)
+        .map_err(|e| LearnerError::ckpt(path, format!("state.json: {e}")))?;
+    if state.format_version != FORMAT_VERSION {
+        return Err(LearnerError::ckpt(
+            path,
+            format!(
+                "format version {} (this build reads {FORMAT_VERSION})",
+                state.format_version
+            ),
+        ));
+    }
+    let mut dqn = Dqn::new(state.net, state.dqn, device)?;
+    blob::load_into(&mut dqn.online, &read(&path.join("online.blob"))?)
+        .map_err(|e| LearnerError::ckpt(path, format!("online.blob: {e}")))?;
+    blob::load_into(&mut dqn.target, &read(&path.join("target.blob"))?)
+        .map_err(|e| LearnerError::ckpt(path, format!("target.blob: {e}")))?;
+    let adam = read(&path.join("adam.bin"))?;
+    let bad = |m: &str| LearnerError::ckpt(path, format!("adam.bin: {m}"));
+    if adam.len() < 24 || adam[..8] != ADAM_MAGIC {
+        return Err(bad("not an optimizer state file"));
+    }
+    let (body, crc) = adam.split_at(adam.len() - 4);
+    if crc32fast::hash(body) != u32::from_le_bytes(crc.try_into().expect("4 bytes")) {
+        return Err(bad("checksum mismatch"));
+    }
+    let step = u64::from_le_bytes(body[8..16].try_into().expect("8 bytes"));
+    let n = u32::from_le_bytes(body[16..20].try_into().expect("4 bytes")) as usize;
+    if n != dqn.adam.m.len() {
+        return Err(bad("parameter count differs from the network"));
+    }
+    let data: Vec<f32> = body[20..]
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
+        .collect();
+    let total: usize = dqn.adam.m.iter().map(|t| 2 * t.numel()).sum();
+    if data.len() != total {
+        return Err(bad("size differs from the network"));
+    }
+    let mut off = 0;
+    tch::no_grad(|| {
+        for (m, v) in dqn.adam.m.iter_mut().zip(dqn.adam.v.iter_mut()) {
+            for t in [m, v] {
+                let k = t.numel();
+                let src = Tensor::from_slice(&data[off..off + k])
+                    .view(t.size().as_slice())
+                    .to_device(device);
+                t.copy_(&src);
+                off += k;
+            }
+        }
+    });
+    dqn.adam.step = step;
+    dqn.iteration = state.iteration;
+    Ok(dqn)
+}
