@@ -31,12 +31,15 @@ fmt:
 lint: setup
 	$(CARGO) clippy --all-targets -- -D warnings
 
+# One libtorch thread per test process: the runner already runs tests in
+# parallel, and OpenMP threads spinning on an oversubscribed machine made the
+# suite 14x slower (measured: 257 s against 18 s).
 unit: setup
-	$(CARGO) test --workspace --doc
+	OMP_NUM_THREADS=1 $(CARGO) test --workspace --doc
 	@if $(CARGO) nextest --version >/dev/null 2>&1; then \
-		$(CARGO) nextest run --workspace --no-fail-fast; \
+		OMP_NUM_THREADS=1 $(CARGO) nextest run --workspace --no-fail-fast; \
 	else \
-		$(CARGO) test --workspace --no-fail-fast; \
+		OMP_NUM_THREADS=1 $(CARGO) test --workspace --no-fail-fast; \
 	fi
 
 test: fmt lint unit

@@ -171,3 +171,33 @@ fn bench_sim_writes_the_documented_keys() {
         assert!(v[key].as_f64().unwrap() > 0.0, "{key}: {v}");
     }
 }
+
+#[test]
+fn bench_learner_writes_the_documented_keys() {
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("bench.json");
+    let (ok, stdout, stderr) = run(&[
+        "bench",
+        "learner",
+        "--model",
+        "conv",
+        "--batch",
+        "8",
+        "--updates",
+        "1",
+        "--device",
+        "cpu",
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(ok, "{stderr}");
+    assert!(stdout.contains("| update (s) |"), "{stdout}");
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    for key in ["update_s", "updates_per_s", "act_s"] {
+        assert!(v[key].as_f64().unwrap() > 0.0, "{key}: {v}");
+    }
+    let (ok, _, stderr) = run(&["bench", "learner", "--model", "transformer-xl"]);
+    assert!(!ok && stderr.contains("unknown model"), "{stderr}");
+    let (ok, _, stderr) = run(&["bench", "learner", "--device", "tpu"]);
+    assert!(!ok && stderr.contains("unknown device"), "{stderr}");
+}
