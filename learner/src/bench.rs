@@ -71,17 +71,18 @@ pub fn run(p: LearnerBenchParams) -> Result<LearnerBench> {
         .collect();
     let batch = Batch::new(&ts, 7, n, p.device)?;
     dqn.update(&batch)?; // warm-up
-    let mut target_s = 0.0;
+    let n = p.updates.max(1);
     let t = Instant::now();
-    for _ in 0..p.updates.max(1) {
-        let t0 = Instant::now();
-        let _ = dqn.targets(&batch);
-        target_s += t0.elapsed().as_secs_f64();
+    for _ in 0..n {
         dqn.update(&batch)?;
     }
-    // The timed loop ran the targets twice (once alone, once inside update).
-    let total = t.elapsed().as_secs_f64() - target_s;
-    let updates = p.updates.max(1) as f64;
+    let total = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    for _ in 0..n {
+        let _ = dqn.targets(&batch);
+    }
+    let target_s = t.elapsed().as_secs_f64();
+    let updates = n as f64;
     let act_net: &QNet = &dqn.online;
     act_net.q_values_one(&obs[0])?; // warm-up
     let t = Instant::now();

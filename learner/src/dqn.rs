@@ -24,7 +24,9 @@ pub struct DqnConfig {
     pub gamma: f64,
     pub adam: AdamConfig,
     pub target: TargetUpdate,
-    /// Motions scored per pass when taking the target network's max (memory bound).
+    /// Motions scored per pass when taking the target network's max. Small
+    /// passes stay in cache: for `fusion` at batch 128 on 2 cores, 9 motions
+    /// a pass took 1.1-1.3 s against 2.4 s for 81 and 4.1 s for all 729.
     pub max_chunk: usize,
 }
 
@@ -34,7 +36,7 @@ impl Default for DqnConfig {
             gamma: 0.9,
             adam: AdamConfig::default(),
             target: TargetUpdate::Soft { tau: 0.005 },
-            max_chunk: 81,
+            max_chunk: 9,
         }
     }
 }
