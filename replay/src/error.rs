@@ -1,0 +1,63 @@
+//! Errors of the replay core; timeouts and closure are variants callers match.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+/// Which side of the rate limiter waited.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Side {
+    Insert,
+    Sample,
+}
+
+impl std::fmt::Display for Side {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Side::Insert => "insert",
+            Side::Sample => "sample",
+        })
+    }
+}
+
+/// What can go wrong in the replay core.
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    /// The rate limiter kept the caller waiting past its timeout.
+    #[error("{side} timed out after {waited:?}: {reason}")]
+    Timeout {
+        side: Side,
+        waited: Duration,
+        reason: String,
+    },
+    /// The table is shutting down.
+    #[error("the replay table is closed")]
+    Closed,
+    /// An item or request is malformed; nothing was stored.
+    #[error("invalid {what}: {msg}")]
+    Invalid { what: &'static str, msg: String },
+    /// Configuration that cannot work.
+    #[error("invalid configuration: {0}")]
+    Config(String),
+    /// A checkpoint is missing, partial or corrupt.
+    #[error("checkpoint {path}: {msg}")]
+    Checkpoint { path: PathBuf, msg: String },
+    /// I/O with the path it happened on.
+    #[error("I/O error on {path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+impl ReplayError {
+    pub(crate) fn invalid(what: &'static str, msg: impl Into<String>) -> Self {
+        ReplayError::Invalid {
+            what,
+            msg: msg.into(),
+        }
+    }
+}
+
+/// Result alias of the crate.
+pub type Result<T, E = ReplayError> = std::result::Result<T, E>;

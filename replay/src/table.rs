@@ -1,0 +1,572 @@
+//! A replay table: episode-shaped storage, a selector, the rate limiter, and
+//! blocking insert and sample with timeouts. Thread-safe (`&self` methods,
+//! one mutex and a condition variable); insert and sample block the calling
+//! thread, so async callers run them on a blocking pool.
+
+use std::collections::{BTreeMap, HashMap};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use sim::observation::{EE_HISTORY, HEIGHTMAP_SIZE, MAX_OBJECTS, POSE_DIM};
+use sim::Observation;
+
+use crate::error::{ReplayError, Result, Side};
+use crate::limiter::{RateLimiter, RateLimiterConfig};
+use crate::selectors::{Selector, SelectorConfig};
+
+/// Table settings; the defaults are DESIGN.md's.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TableConfig {
+    /// Capacity in transitions; the oldest are evicted first.
+    pub capacity: usize,
+    pub selector: SelectorConfig,
+    pub limiter: RateLimiterConfig,
+    /// Importance-weight exponent beta (0.5 = the reference agent's 1/sqrt(p)).
+    pub beta: f64,
+    /// Transitions per sample call (for the deadlock check).
+    pub sample_batch: usize,
+    /// Number of action indices, to reject out-of-range actions.
+    pub num_actions: usize,
+    /// Object classes C of the observations.
+    pub num_classes: usize,
+    /// Seed of the sampling random stream.
+    pub seed: u64,
+}
+
+impl Default for TableConfig {
+    fn default() -> Self {
+        Self {
+            capacity: 50_000,
+            selector: SelectorConfig::default(),
+            limiter: RateLimiterConfig::default(),
+            beta: 0.5,
+            sample_batch: 128,
+            num_actions: 729,
+            num_classes: 7,
+            seed: 0,
+        }
+    }
+}
+
+impl TableConfig {
+    /// Checks every field, including configurations that could deadlock.
+    pub fn validate(&self) -> Result<()> {
+        if self.capacity == 0 {
+            return Err(ReplayError::Config("capacity must be at least 1".into()));
+        }
+        if self.sample_batch == 0 {
+            return Err(ReplayError::Config(
+                "sample_batch must be at least 1".into(),
+            ));
+        }
+        if !(0.0..=1.0).contains(&self.beta) {
+            return Err(ReplayError::Config(format!(
+                "beta {} must be in [0, 1]",
+                self.beta
+            )));
+        }
+        if let SelectorConfig::Prioritized { alpha } = self.selector {
+            if !(alpha >= 0.0 && alpha.is_finite()) {
+                return Err(ReplayError::Config(format!("alpha {alpha} must be >= 0")));
+            }
+        }
+        self.limiter.validate(self.sample_batch, self.capacity)
+    }
+}
+
+/// One environment step as a writer sends it. The observation the step
+/// starts from is sent only with step 0; every later step starts from the
+/// previous step's `next_observation`, which the table already holds, so each
+/// observation travels and is stored once.
+#[derive(Clone, Debug)]
+pub struct InsertStep {
+    /// Writer-unique episode id.
+    pub episode: u64,
+    /// Step index within the episode, from 0, without gaps.
+    pub step: u32,
+    /// The first observation (step 0 only).
+    pub observation: Option<Observation>,
+    pub action: u32,
+    pub reward: f32,
+    pub terminal: bool,
+    /// The observation after the step (absent when terminal).
+    pub next_observation: Option<Observation>,
+    /// Parameter version the actor acted with.
+    pub policy_version: u64,
+}
+
+/// One sampled transition.
+#[derive(Clone, Debug)]
+pub struct Sampled {
+    pub key: u64,
+    pub probability: f64,
+    /// Importance weight, normalised by the batch maximum.
+    pub weight: f32,
+    pub observation: Arc<Observation>,
+    pub action: u32,
+    pub reward: f32,
+    /// `None` when the transition is terminal.
+    pub next_observation: Option<Arc<Observation>>,
+    pub policy_version: u64,
+}
+
+/// Sizes, counts, rates, waiting times and bytes.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct TableInfo {
+    pub size: usize,
+    pub capacity: usize,
+    pub episodes: usize,
+    pub inserts: u64,
+    pub samples: u64,
+    pub evictions: u64,
+    pub ratio: f64,
+    pub insert_wait_s: f64,
+    pub sample_wait_s: f64,
+    /// Bytes of stored observation data (shared heightmaps counted once).
+    pub bytes: u64,
+    pub rejected: u64,
+}
+
+#[derive(Clone, Debug)]
+struct Item {
+    episode: u64,
+    step: u32,
+    action: u32,
+    reward: f32,
+    terminal: bool,
+    policy_version: u64,
+}
+
+#[derive(Debug)]
+struct Episode {
+    /// Observation `t` of the episode (the last one is the latest next observation).
+    observations: Vec<Arc<Observation>>,
+    live_items: usize,
+    terminal: bool,
+}
+
+pub(crate) struct State {
+    pub(crate) cfg: TableConfig,
+    episodes: HashMap<u64, Episode>,
+    items: BTreeMap<u64, Item>,
+    selector: Box<dyn Selector>,
+    pub(crate) limiter: RateLimiter,
+    rng: ChaCha8Rng,
+    next_key: u64,
+    evictions: u64,
+    bytes: u64,
+    rejected: u64,
+    closed: bool,
+}
+
+/// The replay table.
+pub struct Table {
+    state: Mutex<State>,
+    changed: Condvar,
+}
+
+fn obs_bytes(o: &Observation, shared_with_previous: bool) -> u64 {
+    // Heights as f32 and the mask as one byte a pixel, as on the wire.
+    let hm = if shared_with_previous {
+        0
+    } else {
+        (HEIGHTMAP_SIZE * HEIGHTMAP_SIZE * 5) as u64
+    };
+    hm + 4 * (o.objects.len() + o.ee_history.len() + 2) as u64 + o.object_mask.len() as u64
+}
+
+/// Checks an observation's shapes and values for a table with `num_classes`.
+pub fn check_observation(o: &Observation, num_classes: usize) -> Result<()> {
+    let bad = |m: String| Err(ReplayError::invalid("observation", m));
+    let hw = 2 * HEIGHTMAP_SIZE * HEIGHTMAP_SIZE;
+    if o.heightmap.len() != hw {
+        return bad(format!(
+            "heightmap has {} values, expected {hw}",
+            o.heightmap.len()
+        ));
+    }
+    if o.num_classes != num_classes {
+        return bad(format!(
+            "{} classes, the table holds {num_classes}",
+            o.num_classes
+        ));
+    }
+    let row = 1 + num_classes + POSE_DIM;
+    if o.objects.len() != MAX_OBJECTS * row || o.object_mask.len() != MAX_OBJECTS {
+        return bad(format!(
+            "objects has {} values and object_mask {}, expected {} and {MAX_OBJECTS}",
+            o.objects.len(),
+            o.object_mask.len(),
+            MAX_OBJECTS * row
+        ));
+    }
+    if o.ee_history.len() != EE_HISTORY * POSE_DIM {
+        return bad(format!(
+            "ee_history has {} values, expected {}",
+            o.ee_history.len(),
+            EE_HISTORY * POSE_DIM
+        ));
+    }
+    let finite = o
+        .heightmap
+        .iter()
+        .chain(&o.objects)
+        .chain(&o.ee_history)
+        .chain(&o.grasp_xy)
+        .all(|v| v.is_finite());
+    if !finite {
+        return bad("non-finite values".into());
+    }
+    let mask_ok = o.heightmap[HEIGHTMAP_SIZE * HEIGHTMAP_SIZE..]
+        .iter()
+        .all(|v| *v == 0.0 || *v == 1.0);
+    if !mask_ok {
+        return bad("target mask values other than 0 and 1".into());
+    }
+    Ok(())
+}
+
+impl Table {
+    /// An empty table; fails on a configuration that cannot work.
+    pub fn new(cfg: TableConfig) -> Result<Self> {
+        cfg.validate()?;
+        Ok(Self {
+            state: Mutex::new(State {
+                selector: cfg.selector.build(),
+                limiter: RateLimiter::new(cfg.limiter),
+                rng: ChaCha8Rng::seed_from_u64(cfg.seed),
+                cfg,
+                episodes: HashMap::new(),
+                items: BTreeMap::new(),
+                next_key: 0,
+                evictions: 0,
+                bytes: 0,
+                rejected: 0,
+                closed: false,
+            }),
+            changed: Condvar::new(),
+        })
+    }
+
+    fn lock(&self) -> MutexGuard<'_, State> {
+        // A panic while holding the lock cannot leave the state half-updated
+        // in a way that matters more than losing the table; keep serving.
+        self.state.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Wakes every waiter and makes later calls fail with `Closed`.
+    pub fn close(&self) {
+        self.lock().closed = true;
+        self.changed.notify_all();
+    }
+
+    /// Validates and stores one step, blocking while the rate limiter says
+    /// the samplers are behind (up to `timeout`). Returns the new item's key.
+    /// A rejected step changes nothing.
+    pub fn insert(&self, s: InsertStep, timeout: Duration) -> Result<u64> {
+        let mut st = self.lock();
+        if let Err(e) = st.check(&s) {
+            st.rejected += 1;
+            return Err(e);
+        }
+        let start = Instant::now();
+        while !st.limiter.can_insert(1) {
+            if st.closed {
+                return Err(ReplayError::Closed);
+            }
+            let waited = start.elapsed();
+            if waited >= timeout {
+                st.limiter.insert_wait += waited;
+                return Err(ReplayError::Timeout {
+                    side: Side::Insert,
+                    waited,
+                    reason: st.limiter.insert_block_reason(),
+                });
+            }
+            st = self
+                .changed
+                .wait_timeout(st, timeout - waited)
+                .unwrap_or_else(|p| p.into_inner())
+                .0;
+            // The episode may have been evicted meanwhile.
+            if let Err(e) = st.check(&s) {
+                st.rejected += 1;
+                return Err(e);
+            }
+        }
+        if st.closed {
+            return Err(ReplayError::Closed);
+        }
+        st.limiter.insert_wait += start.elapsed();
+        let key = st.store(s);
+        drop(st);
+        self.changed.notify_all();
+        Ok(key)
+    }
+
+    /// Samples `n` transitions, blocking until the rate limiter allows it (up
+    /// to `timeout`). Importance weights use the table's beta, normalised by
+    /// the batch maximum.
+    pub fn sample(&self, n: usize, timeout: Duration) -> Result<Vec<Sampled>> {
+        if n == 0 {
+            return Err(ReplayError::invalid("sample request", "batch size 0"));
+        }
+        let mut st = self.lock();
+        if st.closed {
+            return Err(ReplayError::Closed);
+        }
+        let start = Instant::now();
+        while !st.limiter.can_sample(n as u64) || st.items.is_empty() {
+            if st.closed {
+                return Err(ReplayError::Closed);
+            }
+            let waited = start.elapsed();
+            if waited >= timeout {
+                st.limiter.sample_wait += waited;
+                return Err(ReplayError::Timeout {
+                    side: Side::Sample,
+                    waited,
+                    reason: st.limiter.sample_block_reason(),
+                });
+            }
+            st = self
+                .changed
+                .wait_timeout(st, timeout - waited)
+                .unwrap_or_else(|p| p.into_inner())
+                .0;
+        }
+        st.limiter.sample_wait += start.elapsed();
+        if st.closed {
+            return Err(ReplayError::Closed);
+        }
+        let out = st.draw(n);
+        drop(st);
+        self.changed.notify_all();
+        Ok(out)
+    }
+
+    /// Sets new priorities. Keys that were evicted are skipped and counted in
+    /// the result; keys never issued and non-finite or negative priorities
+    /// are an error and nothing is changed.
+    pub fn update_priorities(&self, updates: &[(u64, f64)]) -> Result<UpdateOutcome> {
+        let mut st = self.lock();
+        for (k, p) in updates {
+            if *k >= st.next_key {
+                st.rejected += 1;
+                return Err(ReplayError::invalid(
+                    "priority update",
+                    format!("unknown key {k} (never issued)"),
+                ));
+            }
+            if !(p.is_finite() && *p >= 0.0) {
+                st.rejected += 1;
+                return Err(ReplayError::invalid(
+                    "priority update",
+                    format!("key {k}: priority {p} must be finite and >= 0"),
+                ));
+            }
+        }
+        let mut out = UpdateOutcome::default();
+        for (k, p) in updates {
+            if st.selector.update(*k, *p) {
+                out.updated += 1;
+            } else {
+                out.evicted += 1;
+            }
+        }
+        Ok(out)
+    }
+
+    /// Current statistics.
+    pub fn info(&self) -> TableInfo {
+        let st = self.lock();
+        TableInfo {
+            size: st.items.len(),
+            capacity: st.cfg.capacity,
+            episodes: st.episodes.len(),
+            inserts: st.limiter.inserts,
+            samples: st.limiter.samples,
+            evictions: st.evictions,
+            ratio: st.limiter.ratio(),
+            insert_wait_s: st.limiter.insert_wait.as_secs_f64(),
+            sample_wait_s: st.limiter.sample_wait.as_secs_f64(),
+            bytes: st.bytes,
+            rejected: st.rejected,
+        }
+    }
+
+    /// The priority of an item, if stored.
+    pub fn priority(&self, key: u64) -> Option<f64> {
+        self.lock().selector.priority(key)
+    }
+
+    /// Keys of the stored items, oldest first.
+    pub fn keys(&self) -> Vec<u64> {
+        self.lock().items.keys().copied().collect()
+    }
+}
+
+/// What [`Table::update_priorities`] did.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct UpdateOutcome {
+    pub updated: usize,
+    /// Keys whose items were evicted since they were sampled.
+    pub evicted: usize,
+}
+
+impl State {
+    fn check(&self, s: &InsertStep) -> Result<()> {
+        if self.closed {
+            return Err(ReplayError::Closed);
+        }
+        let bad = |m: String| Err(ReplayError::invalid("step", m));
+        if !s.reward.is_finite() {
+            return bad(format!(
+                "episode {} step {}: reward {} is not finite",
+                s.episode, s.step, s.reward
+            ));
+        }
+        if s.action as usize >= self.cfg.num_actions {
+            return bad(format!(
+                "action {} out of range 0..{}",
+                s.action, self.cfg.num_actions
+            ));
+        }
+        match (s.terminal, &s.next_observation) {
+            (false, None) => return bad("a non-terminal step needs its next observation".into()),
+            (true, Some(_)) => return bad("a terminal step has no next observation".into()),
+            _ => {}
+        }
+        if let Some(o) = &s.next_observation {
+            check_observation(o, self.cfg.num_classes)?;
+        }
+        match (s.step, self.episodes.get(&s.episode)) {
+            (0, Some(_)) => bad(format!("episode {} already exists", s.episode)),
+            (0, None) => match &s.observation {
+                Some(o) => check_observation(o, self.cfg.num_classes),
+                None => bad("step 0 needs the first observation".into()),
+            },
+            (_, None) => bad(format!(
+                "episode {} is unknown (evicted, or the table restarted): start a new episode",
+                s.episode
+            )),
+            (k, Some(ep)) => {
+                if s.observation.is_some() {
+                    return bad("only step 0 carries the first observation".into());
+                }
+                if ep.terminal {
+                    return bad(format!("episode {} already ended", s.episode));
+                }
+                let want = ep.observations.len() as u32 - 1;
+                if k != want {
+                    return bad(format!(
+                        "episode {}: step {k} out of order, expected {want}",
+                        s.episode
+                    ));
+                }
+                Ok(())
+            }
+        }
+    }
+
+    fn store(&mut self, s: InsertStep) -> u64 {
+        let ep = self.episodes.entry(s.episode).or_insert_with(|| Episode {
+            observations: Vec::new(),
+            live_items: 0,
+            terminal: false,
+        });
+        let mut added = 0u64;
+        if let Some(o) = s.observation {
+            added += obs_bytes(&o, false);
+            ep.observations.push(Arc::new(o));
+        }
+        if let Some(mut o) = s.next_observation {
+            // The heightmap is captured once per episode: share identical ones.
+            let prev = ep.observations.last().expect("step 0 stored first");
+            let shared = prev.heightmap[..] == o.heightmap[..];
+            if shared {
+                o.heightmap = prev.heightmap.clone();
+            }
+            added += obs_bytes(&o, shared);
+            ep.observations.push(Arc::new(o));
+        }
+        ep.live_items += 1;
+        ep.terminal |= s.terminal;
+        self.bytes += added;
+        let key = self.next_key;
+        self.next_key += 1;
+        self.items.insert(
+            key,
+            Item {
+                episode: s.episode,
+                step: s.step,
+                action: s.action,
+                reward: s.reward,
+                terminal: s.terminal,
+                policy_version: s.policy_version,
+            },
+        );
+        self.selector.insert(key, f64::NAN);
+        self.limiter.inserts += 1;
+        while self.items.len() > self.cfg.capacity {
+            self.evict_oldest();
+        }
+        key
+    }
+
+    fn evict_oldest(&mut self) {
+        let Some((&key, _)) = self.items.iter().next() else {
+            return;
+        };
+        let item = self.items.remove(&key).expect("present");
+        self.selector.remove(key);
+        self.evictions += 1;
+        if let Some(ep) = self.episodes.get_mut(&item.episode) {
+            ep.live_items -= 1;
+            if ep.live_items == 0 {
+                let mut freed = 0;
+                let mut prev: Option<&Arc<Observation>> = None;
+                for o in &ep.observations {
+                    let shared = prev.is_some_and(|p| Arc::ptr_eq(&p.heightmap, &o.heightmap));
+                    freed += obs_bytes(o, shared);
+                    prev = Some(o);
+                }
+                self.bytes = self.bytes.saturating_sub(freed);
+                self.episodes.remove(&item.episode);
+            }
+        }
+    }
+
+    fn draw(&mut self, n: usize) -> Vec<Sampled> {
+        let size = self.items.len() as f64;
+        let beta = self.cfg.beta;
+        let mut out = Vec::with_capacity(n);
+        for _ in 0..n {
+            let sel = self.selector.sample(&mut self.rng).expect("non-empty");
+            let item = &self.items[&sel.key];
+            let ep = &self.episodes[&item.episode];
+            let t = item.step as usize;
+            out.push(Sampled {
+                key: sel.key,
+                probability: sel.probability,
+                weight: (size * sel.probability).powf(-beta) as f32,
+                observation: ep.observations[t].clone(),
+                action: item.action,
+                reward: item.reward,
+                next_observation: (!item.terminal).then(|| ep.observations[t + 1].clone()),
+                policy_version: item.policy_version,
+            });
+        }
+        let max = out.iter().map(|s| s.weight).fold(0.0f32, f32::max);
+        if max > 0.0 && max.is_finite() {
+            for s in &mut out {
+                s.weight /= max;
+            }
+        }
+        self.limiter.samples += n as u64;
+        out
+    }
+}

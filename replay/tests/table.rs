@@ -1,0 +1,310 @@
+//! Replay table behaviour: selectors, eviction, rate limiting, bad input.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use replay::limiter::RateLimiterConfig;
+use replay::selectors::{Prioritized, Selector, SelectorConfig, Uniform};
+use replay::table::{InsertStep, Table, TableConfig};
+use replay::{ReplayError, Side};
+use sim::Observation;
+
+/// An observation whose heightmap is `h` everywhere and whose first object row holds `tag`.
+fn obs(h: f32, tag: f32) -> Observation {
+    let n = 128 * 128;
+    let mut hm = vec![h; 2 * n];
+    hm[n..].iter_mut().for_each(|v| *v = 0.0);
+    let mut objects = vec![0.0; 8 * 15];
+    objects[0] = 1.0;
+    objects[1] = 1.0;
+    objects[8] = tag;
+    let mut mask = vec![false; 8];
+    mask[0] = true;
+    Observation {
+        heightmap: Arc::from(hm),
+        objects,
+        object_mask: mask,
+        ee_history: vec![0.0; 35],
+        num_classes: 7,
+        grasp_xy: [0.5, 0.0],
+    }
+}
+
+/// Steps of one episode of `len` steps (the last terminal); object tag = step.
+fn episode(id: u64, len: u32) -> Vec<InsertStep> {
+    (0..len)
+        .map(|t| InsertStep {
+            episode: id,
+            step: t,
+            observation: (t == 0).then(|| obs(0.1, 0.0)),
+            action: t,
+            reward: -(t as f32) / 10.0,
+            terminal: t + 1 == len,
+            next_observation: (t + 1 < len).then(|| obs(0.1, (t + 1) as f32)),
+            policy_version: 7,
+        })
+        .collect()
+}
+
+fn no_limit(capacity: usize, selector: SelectorConfig) -> TableConfig {
+    TableConfig {
+        capacity,
+        selector,
+        limiter: RateLimiterConfig {
+            samples_per_insert: 1.0,
+            min_size_to_sample: 1,
+            error_buffer: 1e12,
+        },
+        ..TableConfig::default()
+    }
+}
+
+const T: Duration = Duration::from_secs(5);
+
+#[test]
+fn prioritized_frequencies_follow_priorities() {
+    for alpha in [1.0, 0.5] {
+        let mut s = Prioritized::new(alpha);
+        let prios = [1.0, 2.0, 3.0, 4.0, 0.0];
+        for (k, p) in prios.iter().enumerate() {
+            s.insert(k as u64 + 10, 1.0);
+            s.update(k as u64 + 10, *p);
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let n = 100_000;
+        let mut count = [0usize; 5];
+        for _ in 0..n {
+            let sel = s.sample(&mut rng).unwrap();
+            count[(sel.key - 10) as usize] += 1;
+        }
+        let w: Vec<f64> = prios
+            .iter()
+            .map(|p: &f64| if *p > 0.0 { p.powf(alpha) } else { 0.0 })
+            .collect();
+        let total: f64 = w.iter().sum();
+        for k in 0..5 {
+            let want = w[k] / total;
+            let got = count[k] as f64 / n as f64;
+            assert!(
+                (got - want).abs() < 0.01,
+                "alpha {alpha} key {k}: {got} vs {want}"
+            );
+        }
+        // Removing an item removes its mass; new items get the max priority.
+        s.remove(13);
+        s.insert(99, f64::NAN);
+        assert_eq!(s.priority(99), Some(4.0));
+    }
+    let mut u = Uniform::default();
+    for k in 0..4 {
+        u.insert(k, 1.0);
+    }
+    u.remove(1);
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let mut count = [0usize; 4];
+    for _ in 0..30_000 {
+        count[u.sample(&mut rng).unwrap().key as usize] += 1;
+    }
+    assert_eq!(count[1], 0);
+    for k in [0, 2, 3] {
+        assert!((count[k] as f64 / 30_000.0 - 1.0 / 3.0).abs() < 0.015);
+    }
+}
+
+#[test]
+fn transitions_link_observations_and_weights_are_normalised() {
+    let table = Table::new(no_limit(100, SelectorConfig::Prioritized { alpha: 0.6 })).unwrap();
+    for s in episode(1, 4) {
+        table.insert(s, T).unwrap();
+    }
+    table
+        .update_priorities(&[(0, 0.1), (1, 1.0), (2, 2.0), (3, 5.0)])
+        .unwrap();
+    let batch = table.sample(64, T).unwrap();
+    for s in &batch {
+        let t = s.key as usize;
+        assert_eq!(s.action as usize, t);
+        assert_eq!(s.observation.objects[8], t as f32);
+        match &s.next_observation {
+            Some(n) => assert_eq!(n.objects[8], (t + 1) as f32),
+            None => assert_eq!(t, 3, "only the last step is terminal"),
+        }
+        assert!(s.weight > 0.0 && s.weight <= 1.0);
+        assert_eq!(s.policy_version, 7);
+    }
+    assert!(batch.iter().any(|s| (s.weight - 1.0).abs() < 1e-6));
+    // One heightmap per episode: four transitions, five observations, one map.
+    let info = table.info();
+    assert!(
+        info.bytes < 128 * 128 * 5 + 5 * 1024,
+        "{} bytes",
+        info.bytes
+    );
+}
+
+#[test]
+fn eviction_is_oldest_first_and_frees_whole_episodes() {
+    let table = Table::new(no_limit(5, SelectorConfig::Uniform)).unwrap();
+    for e in 0..4 {
+        for s in episode(e, 2) {
+            table.insert(s, T).unwrap();
+        }
+    }
+    assert_eq!(table.keys(), vec![3, 4, 5, 6, 7]);
+    let info = table.info();
+    assert_eq!((info.size, info.evictions, info.episodes), (5, 3, 3));
+    // Priorities for evicted keys are skipped, for never-issued keys refused.
+    let out = table.update_priorities(&[(0, 1.0), (4, 2.0)]).unwrap();
+    assert_eq!((out.updated, out.evicted), (1, 1));
+    let e = table
+        .update_priorities(&[(8, 1.0)])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("unknown key 8"), "{e}");
+    // Continuing an evicted episode is refused with advice.
+    let mut late = episode(0, 3).remove(2);
+    late.step = 2;
+    let e = table.insert(late, T).unwrap_err().to_string();
+    assert!(e.contains("unknown") && e.contains("new episode"), "{e}");
+}
+
+#[test]
+fn malformed_steps_are_refused_and_counted() {
+    let table = Table::new(TableConfig::default()).unwrap();
+    let mut s = episode(1, 3);
+    let mut nan = s[0].clone();
+    nan.reward = f32::NAN;
+    assert!(matches!(
+        table.insert(nan, T),
+        Err(ReplayError::Invalid { .. })
+    ));
+    let mut shape = s[0].clone();
+    shape.next_observation.as_mut().unwrap().ee_history.pop();
+    let e = table.insert(shape, T).unwrap_err().to_string();
+    assert!(e.contains("ee_history"), "{e}");
+    let mut act = s[0].clone();
+    act.action = 729;
+    assert!(table
+        .insert(act, T)
+        .unwrap_err()
+        .to_string()
+        .contains("action 729"));
+    table.insert(s.remove(0), T).unwrap();
+    let skip = s.remove(1);
+    let e = table.insert(skip, T).unwrap_err().to_string();
+    assert!(e.contains("out of order"), "{e}");
+    let e = table
+        .update_priorities(&[(0, f64::NAN)])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("finite"), "{e}");
+    assert_eq!(table.info().rejected, 5);
+    assert_eq!(table.info().size, 1);
+}
+
+#[test]
+fn the_limiter_times_out_cleanly_on_both_sides() {
+    let cfg = TableConfig {
+        limiter: RateLimiterConfig {
+            samples_per_insert: 2.0,
+            min_size_to_sample: 4,
+            error_buffer: 6.0,
+        },
+        sample_batch: 8,
+        ..TableConfig::default()
+    };
+    let table = Table::new(cfg).unwrap();
+    let t0 = Instant::now();
+    match table.sample(8, Duration::from_millis(100)) {
+        Err(ReplayError::Timeout {
+            side: Side::Sample,
+            reason,
+            ..
+        }) => assert!(reason.contains("not enough data"), "{reason}"),
+        other => panic!("{other:?}"),
+    }
+    assert!(t0.elapsed() >= Duration::from_millis(100));
+    // Inserts run ahead by at most error_buffer / spi = 3 items past the minimum.
+    let mut n = 0;
+    let err = loop {
+        let steps = episode(n, 1);
+        match table.insert(steps.into_iter().next().unwrap(), Duration::from_millis(50)) {
+            Ok(_) => n += 1,
+            Err(e) => break e,
+        }
+    };
+    assert!(
+        matches!(
+            err,
+            ReplayError::Timeout {
+                side: Side::Insert,
+                ..
+            }
+        ),
+        "{err}"
+    );
+    assert_eq!(n, 7);
+    assert!(table.info().insert_wait_s >= 0.05);
+    // Closing wakes and refuses.
+    table.close();
+    assert!(matches!(table.sample(8, T), Err(ReplayError::Closed)));
+}
+
+#[test]
+fn the_ratio_holds_under_concurrent_writers_and_a_sampler() {
+    let spi = 4.0;
+    let cfg = TableConfig {
+        capacity: 10_000,
+        limiter: RateLimiterConfig {
+            samples_per_insert: spi,
+            min_size_to_sample: 20,
+            error_buffer: 40.0,
+        },
+        sample_batch: 16,
+        ..TableConfig::default()
+    };
+    let table = Arc::new(Table::new(cfg).unwrap());
+    let writers: Vec<_> = (0..2u64)
+        .map(|w| {
+            let table = table.clone();
+            std::thread::spawn(move || {
+                for e in 0..40 {
+                    for s in episode(w * 1000 + e, 5) {
+                        table.insert(s, Duration::from_secs(10)).unwrap();
+                    }
+                }
+            })
+        })
+        .collect();
+    let sampler = {
+        let table = table.clone();
+        std::thread::spawn(move || {
+            let mut worst: f64 = 0.0;
+            loop {
+                match table.sample(16, Duration::from_millis(300)) {
+                    Ok(b) => assert_eq!(b.len(), 16),
+                    Err(ReplayError::Timeout {
+                        side: Side::Sample, ..
+                    }) => return worst,
+                    Err(e) => panic!("{e}"),
+                }
+                let i = table.info();
+                if i.inserts >= 20 {
+                    let diff = i.inserts as f64 * spi - i.samples as f64;
+                    worst = worst.max((diff - spi * 20.0).abs());
+                }
+            }
+        })
+    };
+    for w in writers {
+        w.join().unwrap();
+    }
+    let worst = sampler.join().unwrap();
+    let info = table.info();
+    assert_eq!(info.inserts, 400);
+    // Within the band (plus at most one batch in flight between checks).
+    assert!(worst <= 40.0 + 16.0, "deviation {worst}");
+    assert!((info.ratio - spi).abs() < 0.5, "ratio {}", info.ratio);
+}
