@@ -18,6 +18,8 @@
 //! # Ok::<(), replay::ReplayError>(())
 //! ```
 
+pub mod checkpoint;
+pub mod codec;
 pub mod error;
 pub mod limiter;
 pub mod selectors;

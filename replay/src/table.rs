@@ -409,6 +409,148 @@ impl Table {
     }
 }
 
+const SNAPSHOT_MAGIC: [u8; 8] = *b"SPRPLY\x00\x01";
+
+impl Table {
+    /// Serialises the whole table (data, priorities, limiter counters, the
+    /// sampling stream's position) consistently under the lock. The format
+    /// is private to this crate's checkpoints; see [`crate::checkpoint`].
+    pub fn snapshot(&self) -> Vec<u8> {
+        let st = self.lock();
+        let mut b = Vec::new();
+        b.extend_from_slice(&SNAPSHOT_MAGIC);
+        for v in [
+            st.next_key,
+            st.limiter.inserts,
+            st.limiter.samples,
+            st.evictions,
+            st.rejected,
+        ] {
+            b.extend_from_slice(&v.to_le_bytes());
+        }
+        for d in [st.limiter.insert_wait, st.limiter.sample_wait] {
+            b.extend_from_slice(&d.as_secs_f64().to_le_bytes());
+        }
+        b.extend_from_slice(&st.rng.get_word_pos().to_le_bytes());
+        let mut ids: Vec<&u64> = st.episodes.keys().collect();
+        ids.sort();
+        b.extend_from_slice(&(ids.len() as u32).to_le_bytes());
+        for id in ids {
+            let ep = &st.episodes[id];
+            b.extend_from_slice(&id.to_le_bytes());
+            b.push(u8::from(ep.terminal));
+            b.extend_from_slice(&(ep.observations.len() as u32).to_le_bytes());
+            let mut prev: Option<&Arc<Observation>> = None;
+            for o in &ep.observations {
+                let shared = prev.is_some_and(|p| Arc::ptr_eq(&p.heightmap, &o.heightmap));
+                crate::codec::encode_into(&mut b, o, shared);
+                prev = Some(o);
+            }
+        }
+        b.extend_from_slice(&(st.items.len() as u32).to_le_bytes());
+        for (k, it) in &st.items {
+            b.extend_from_slice(&k.to_le_bytes());
+            b.extend_from_slice(&it.episode.to_le_bytes());
+            b.extend_from_slice(&it.step.to_le_bytes());
+            b.extend_from_slice(&it.action.to_le_bytes());
+            b.extend_from_slice(&it.reward.to_le_bytes());
+            b.push(u8::from(it.terminal));
+            b.extend_from_slice(&it.policy_version.to_le_bytes());
+            b.extend_from_slice(&st.selector.priority(*k).unwrap_or(f64::NAN).to_le_bytes());
+        }
+        let crc = crc32fast::hash(&b);
+        b.extend_from_slice(&crc.to_le_bytes());
+        b
+    }
+
+    /// Rebuilds a table from [`Table::snapshot`] bytes with configuration
+    /// `cfg` (a smaller capacity evicts the oldest items). The limiter
+    /// counters continue where they were, so a restored service resumes
+    /// without a catch-up burst.
+    pub fn from_snapshot(cfg: TableConfig, bytes: &[u8]) -> Result<Self> {
+        use crate::codec::{decode, Reader};
+        let bad = |m: String| ReplayError::invalid("snapshot", m);
+        if bytes.len() < 12 || bytes[..8] != SNAPSHOT_MAGIC {
+            return Err(bad("not a replay snapshot (bad magic or version)".into()));
+        }
+        let (body, crc) = bytes.split_at(bytes.len() - 4);
+        if crc32fast::hash(body) != u32::from_le_bytes(crc.try_into().expect("4")) {
+            return Err(bad("checksum mismatch (corrupt or truncated)".into()));
+        }
+        let table = Table::new(cfg)?;
+        {
+            let mut st = table.lock();
+            let mut r = Reader::new(&body[8..]);
+            st.next_key = r.u64()?;
+            st.limiter.inserts = r.u64()?;
+            st.limiter.samples = r.u64()?;
+            st.evictions = r.u64()?;
+            st.rejected = r.u64()?;
+            st.limiter.insert_wait = Duration::from_secs_f64(r.f64()?.max(0.0));
+            st.limiter.sample_wait = Duration::from_secs_f64(r.f64()?.max(0.0));
+            let word = u128::from_le_bytes(r.take(16)?.try_into().expect("16"));
+            st.rng.set_word_pos(word);
+            let n_ep = r.u32()?;
+            for _ in 0..n_ep {
+                let id = r.u64()?;
+                let terminal = r.u8()? == 1;
+                let n_obs = r.u32()?;
+                let mut observations: Vec<Arc<Observation>> = Vec::with_capacity(n_obs as usize);
+                let mut bytes_ep = 0;
+                for _ in 0..n_obs {
+                    let prev = observations.last().map(|a| a.as_ref());
+                    let o = decode(&mut r, prev)?;
+                    let shared = prev.is_some_and(|p| Arc::ptr_eq(&p.heightmap, &o.heightmap));
+                    bytes_ep += obs_bytes(&o, shared);
+                    observations.push(Arc::new(o));
+                }
+                st.bytes += bytes_ep;
+                st.episodes.insert(
+                    id,
+                    Episode {
+                        observations,
+                        live_items: 0,
+                        terminal,
+                    },
+                );
+            }
+            let n_items = r.u32()?;
+            for _ in 0..n_items {
+                let key = r.u64()?;
+                let item = Item {
+                    episode: r.u64()?,
+                    step: r.u32()?,
+                    action: r.u32()?,
+                    reward: r.f32()?,
+                    terminal: r.u8()? == 1,
+                    policy_version: r.u64()?,
+                };
+                let priority = r.f64()?;
+                let next_key = st.next_key;
+                let ep = st
+                    .episodes
+                    .get_mut(&item.episode)
+                    .ok_or_else(|| bad(format!("item {key} refers to a missing episode")))?;
+                let next_needed = item.step as usize + usize::from(!item.terminal);
+                if next_needed >= ep.observations.len() || key >= next_key {
+                    return Err(bad(format!("item {key} is inconsistent with its episode")));
+                }
+                ep.live_items += 1;
+                st.selector.insert(key, priority);
+                st.items.insert(key, item);
+            }
+            if r.pos != r.bytes.len() {
+                return Err(bad("trailing bytes".into()));
+            }
+            st.episodes.retain(|_, e| e.live_items > 0);
+            while st.items.len() > st.cfg.capacity {
+                st.evict_oldest();
+            }
+        }
+        Ok(table)
+    }
+}
+
 /// What [`Table::update_priorities`] did.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct UpdateOutcome {

@@ -308,3 +308,70 @@ fn the_ratio_holds_under_concurrent_writers_and_a_sampler() {
     assert!(worst <= 40.0 + 16.0, "deviation {worst}");
     assert!((info.ratio - spi).abs() < 0.5, "ratio {}", info.ratio);
 }
+
+#[test]
+fn checkpoints_round_trip_and_partial_ones_are_ignored() {
+    use replay::checkpoint;
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = TableConfig {
+        limiter: RateLimiterConfig {
+            samples_per_insert: 2.0,
+            min_size_to_sample: 3,
+            error_buffer: 100.0,
+        },
+        sample_batch: 8,
+        ..TableConfig::default()
+    };
+    let table = Table::new(cfg).unwrap();
+    for e in 0..3 {
+        for s in episode(e, 3) {
+            table.insert(s, T).unwrap();
+        }
+    }
+    let first = table.sample(8, T).unwrap();
+    table
+        .update_priorities(
+            &first
+                .iter()
+                .map(|s| (s.key, 0.25 + s.key as f64))
+                .collect::<Vec<_>>(),
+        )
+        .unwrap();
+    let good = checkpoint::save(&table, dir.path(), 3).unwrap();
+    let back = checkpoint::load(&good, cfg).unwrap();
+    let (a, b) = (table.info(), back.info());
+    assert_eq!(
+        (a.size, a.inserts, a.samples, a.episodes, a.bytes),
+        (b.size, b.inserts, b.samples, b.episodes, b.bytes)
+    );
+    for k in table.keys() {
+        assert_eq!(table.priority(k), back.priority(k));
+    }
+    // The same next batch from both (data, priorities and the random stream restored).
+    let x = table.sample(8, T).unwrap();
+    let y = back.sample(8, T).unwrap();
+    assert_eq!(
+        x.iter().map(|s| s.key).collect::<Vec<_>>(),
+        y.iter().map(|s| s.key).collect::<Vec<_>>()
+    );
+    for (s, t) in x.iter().zip(&y) {
+        assert_eq!(*s.observation, *t.observation);
+        assert_eq!(s.next_observation.as_deref(), t.next_observation.as_deref());
+        assert_eq!(s.weight, t.weight);
+    }
+    // A newer but partial checkpoint (no DONE) is ignored.
+    let partial = dir.path().join("ckpt-000000000099");
+    std::fs::create_dir(&partial).unwrap();
+    std::fs::write(partial.join("table.bin"), b"half").unwrap();
+    let (p, restored) = checkpoint::restore_latest(dir.path(), cfg)
+        .unwrap()
+        .unwrap();
+    assert_eq!(p, good);
+    assert_eq!(restored.info().inserts, 9);
+    // Corruption is an error naming the checkpoint.
+    let mut bytes = std::fs::read(good.join("table.bin")).unwrap();
+    bytes[100] ^= 1;
+    std::fs::write(good.join("table.bin"), bytes).unwrap();
+    let e = checkpoint::load(&good, cfg).err().unwrap().to_string();
+    assert!(e.contains("ckpt-") && e.contains("checksum"), "{e}");
+}
