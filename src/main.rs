@@ -121,7 +121,7 @@ struct EvalArgs {
     piles: String,
     #[command(flatten)]
     objects: ObjectsArg,
-    /// Pile cache directory (default: .cache/piles/<object-set fingerprint>).
+    /// Pile cache directory (default: .cache/piles/<pile fingerprint>).
     #[arg(long)]
     piles_dir: Option<PathBuf>,
     /// Action set: paper or reference.
@@ -220,7 +220,8 @@ fn parse_range(s: &str) -> Result<Vec<u64>> {
 }
 
 fn default_cache(set: &ObjectSet) -> PathBuf {
-    Path::new(".cache/piles").join(format!("{:016x}", set.fingerprint()))
+    let fp = sim::pile::pile_fingerprint(set, &PileConfig::default());
+    Path::new(".cache/piles").join(format!("{fp:016x}"))
 }
 
 fn piles_generate(a: GenerateArgs) -> Result<()> {

@@ -121,7 +121,7 @@ fn push_scene(dir: &std::path::Path) -> (PickingEnv, u64) {
     };
     let pile = Pile {
         seed: 42,
-        object_set: set.fingerprint(),
+        object_set: sim::pile::pile_fingerprint(&set, &PileConfig::default()),
         physics_steps: 0,
         objects: vec![
             PileObject {

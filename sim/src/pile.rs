@@ -142,11 +142,26 @@ impl PileObject {
 #[derive(Clone, Debug, PartialEq)]
 pub struct Pile {
     pub seed: u64,
-    /// Fingerprint of the object set it was made with.
+    /// [`pile_fingerprint`] of the object set and procedure it was made with.
     pub object_set: u64,
     /// Physics steps the generation took.
     pub physics_steps: u32,
     pub objects: Vec<PileObject>,
+}
+
+/// Version of the pile procedure; bump it whenever a change would give
+/// different piles for the same seed, so stale caches are not reused.
+pub const GENERATOR_VERSION: u32 = 1;
+
+/// A stable fingerprint of what determines a pile besides its seed: the
+/// object set, the procedure's settings and [`GENERATOR_VERSION`]. Pile
+/// files and cache manifests record it.
+pub fn pile_fingerprint(set: &ObjectSet, cfg: &PileConfig) -> u64 {
+    let mut h = crate::objects::Fnv::new();
+    h.write(&set.fingerprint().to_le_bytes());
+    h.write(&GENERATOR_VERSION.to_le_bytes());
+    h.write(format!("{cfg:?}").as_bytes());
+    h.finish()
 }
 
 /// Checks that a seed is in `0..MAX_SEED`.
@@ -416,7 +431,7 @@ fn attempt(
         .collect();
     Ok(Ok(Pile {
         seed,
-        object_set: set.fingerprint(),
+        object_set: pile_fingerprint(set, cfg),
         physics_steps: 0,
         objects,
     }))
@@ -584,25 +599,28 @@ impl PileCache {
     pub fn new(dir: impl Into<PathBuf>, set: ObjectSet, config: PileConfig) -> Result<Self> {
         let dir = dir.into();
         std::fs::create_dir_all(&dir).map_err(|e| SimError::io(&dir, e))?;
-        let fingerprint = set.fingerprint();
+        let fingerprint = pile_fingerprint(&set, &config);
         let manifest = dir.join("piles.json");
         let want = serde_json::json!({
             "format": "safepicking pile directory, files pile-SSSSS.bin (see sim::pile docs)",
             "format_version": MAGIC[7],
             "object_set": set.name(),
-            "object_set_fingerprint": format!("{fingerprint:016x}"),
+            "generator_version": GENERATOR_VERSION,
+            "pile_fingerprint": format!("{fingerprint:016x}"),
             "classes": set.classes().iter().map(|c| c.name.clone()).collect::<Vec<_>>(),
         });
         match std::fs::read(&manifest) {
             Ok(bytes) => {
                 let got: serde_json::Value = serde_json::from_slice(&bytes)
                     .map_err(|e| SimError::pile_file(&manifest, format!("not valid JSON: {e}")))?;
-                if got["object_set_fingerprint"] != want["object_set_fingerprint"] {
+                if got["pile_fingerprint"] != want["pile_fingerprint"] {
                     return Err(SimError::pile_file(
                         &manifest,
                         format!(
-                            "this directory holds piles of object set {} (fingerprint {}), not {} ({fingerprint:016x})",
-                            got["object_set"], got["object_set_fingerprint"], set.name()
+                            "this directory holds piles of object set {} made by pile procedure {} \
+                             (fingerprint {}), not of {} with this build's procedure ({fingerprint:016x}); \
+                             use another directory or delete this one",
+                            got["object_set"], got["generator_version"], got["pile_fingerprint"], set.name()
                         ),
                     ));
                 }
@@ -654,7 +672,10 @@ impl PileCache {
         if pile.object_set != self.fingerprint {
             return Err(SimError::pile_file(
                 &path,
-                format!("was made with another object set (not {})", self.set.name()),
+                format!(
+                    "was made with another object set or pile procedure (not {} with this build's)",
+                    self.set.name()
+                ),
             ));
         }
         if pile

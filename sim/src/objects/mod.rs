@@ -209,19 +209,23 @@ pub fn shared_ycb_dir() -> Option<PathBuf> {
 }
 
 /// FNV-1a, 64 bit: tiny, stable across platforms and Rust versions.
-pub(crate) struct Fnv(u64);
+pub struct Fnv(u64);
 
 impl Fnv {
-    pub(crate) fn new() -> Self {
+    /// A fresh hash.
+    #[allow(clippy::new_without_default)]
+    pub fn new() -> Self {
         Fnv(0xcbf2_9ce4_8422_2325)
     }
-    pub(crate) fn write(&mut self, bytes: &[u8]) {
+    /// Hashes more bytes.
+    pub fn write(&mut self, bytes: &[u8]) {
         for b in bytes {
             self.0 ^= u64::from(*b);
             self.0 = self.0.wrapping_mul(0x0100_0000_01b3);
         }
     }
-    pub(crate) fn finish(&self) -> u64 {
+    /// The hash so far.
+    pub fn finish(&self) -> u64 {
         self.0
     }
 }
