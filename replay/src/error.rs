@@ -41,6 +41,9 @@ pub enum ReplayError {
     /// A checkpoint is missing, partial or corrupt.
     #[error("checkpoint {path}: {msg}")]
     Checkpoint { path: PathBuf, msg: String },
+    /// A remote call failed (client side): the gRPC status code and message.
+    #[error("replay service {code:?}: {message}")]
+    Rpc { code: tonic::Code, message: String },
     /// I/O with the path it happened on.
     #[error("I/O error on {path}: {source}")]
     Io {

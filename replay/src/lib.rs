@@ -21,6 +21,7 @@
 pub mod checkpoint;
 pub mod codec;
 pub mod error;
+pub mod grpc;
 pub mod limiter;
 pub mod selectors;
 pub mod table;

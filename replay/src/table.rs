@@ -257,6 +257,29 @@ impl Table {
         self.state.lock().unwrap_or_else(|p| p.into_inner())
     }
 
+    /// Drops every item and episode and zeroes the counters (same
+    /// configuration); waiters re-check the limiter.
+    pub fn reset(&self) {
+        let mut st = self.lock();
+        let cfg = st.cfg;
+        st.episodes.clear();
+        st.items.clear();
+        st.selector = cfg.selector.build();
+        st.limiter = RateLimiter::new(cfg.limiter);
+        st.rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+        st.next_key = 0;
+        st.evictions = 0;
+        st.bytes = 0;
+        st.rejected = 0;
+        drop(st);
+        self.changed.notify_all();
+    }
+
+    /// Counts a request refused before it reached the table (for metrics).
+    pub fn count_rejected(&self) {
+        self.lock().rejected += 1;
+    }
+
     /// Wakes every waiter and makes later calls fail with `Closed`.
     pub fn close(&self) {
         self.lock().closed = true;

@@ -1,0 +1,10 @@
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    // protoc comes from a crates.io package: nothing to install by hand.
+    std::env::set_var("PROTOC", protoc_bin_vendored::protoc_bin_path()?);
+    let out = std::path::PathBuf::from(std::env::var("OUT_DIR")?);
+    tonic_build::configure()
+        .file_descriptor_set_path(out.join("descriptor.bin"))
+        .compile_protos(&["replay.proto"], &["."])?;
+    println!("cargo:rerun-if-changed=replay.proto");
+    Ok(())
+}

@@ -1,0 +1,278 @@
+//! The client library: the replay writer that actors use and the sampler
+//! that the learner uses, as one blocking client for the synchronous actor
+//! and learner loops (it owns a small tokio runtime). Connection failures
+//! are retried with exponential backoff; a call that fails because the
+//! service is unavailable is retried once the connection is back.
+
+use std::time::Duration;
+
+use proto::replay as pb;
+use proto::replay::replay_client::ReplayClient;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::transport::{Channel, Endpoint};
+
+use super::convert::{step_to_proto, transition_from_proto};
+use crate::error::{ReplayError, Result};
+use crate::table::{InsertStep, Sampled};
+
+/// Client settings.
+#[derive(Clone, Debug)]
+pub struct ClientConfig {
+    /// Unacknowledged inserts in flight on one stream.
+    pub window: usize,
+    /// Connection attempts before giving up (each after a longer wait).
+    pub max_retries: u32,
+    /// First backoff; doubled each attempt up to `max_backoff`.
+    pub backoff: Duration,
+    pub max_backoff: Duration,
+    pub connect_timeout: Duration,
+    pub max_message_bytes: usize,
+}
+
+impl Default for ClientConfig {
+    fn default() -> Self {
+        Self {
+            window: 16,
+            max_retries: 8,
+            backoff: Duration::from_millis(100),
+            max_backoff: Duration::from_secs(5),
+            connect_timeout: Duration::from_secs(5),
+            max_message_bytes: 64 << 20,
+        }
+    }
+}
+
+fn rpc(s: tonic::Status) -> ReplayError {
+    ReplayError::Rpc {
+        code: s.code(),
+        message: s.message().to_string(),
+    }
+}
+
+fn retryable(e: &ReplayError) -> bool {
+    matches!(
+        e,
+        ReplayError::Rpc {
+            code: tonic::Code::Unavailable | tonic::Code::Unknown,
+            ..
+        }
+    )
+}
+
+/// A blocking replay client. Not `Sync`; one per thread.
+pub struct BlockingClient {
+    rt: tokio::runtime::Runtime,
+    addr: String,
+    cfg: ClientConfig,
+    client: Option<ReplayClient<Channel>>,
+}
+
+/// The outcome of one step in [`BlockingClient::insert`].
+pub type InsertOutcome = std::result::Result<u64, String>;
+
+impl BlockingClient {
+    /// Connects to `addr` (`http://host:port`), retrying with backoff.
+    pub fn connect(addr: &str, cfg: ClientConfig) -> Result<Self> {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .map_err(|e| ReplayError::Io {
+                path: "tokio runtime".into(),
+                source: e,
+            })?;
+        let mut c = Self {
+            rt,
+            addr: addr.to_string(),
+            cfg,
+            client: None,
+        };
+        c.ensure()?;
+        Ok(c)
+    }
+
+    fn ensure(&mut self) -> Result<&mut ReplayClient<Channel>> {
+        if self.client.is_none() {
+            let endpoint = Endpoint::from_shared(self.addr.clone())
+                .map_err(|e| ReplayError::Config(format!("bad address {}: {e}", self.addr)))?
+                .connect_timeout(self.cfg.connect_timeout);
+            let mut wait = self.cfg.backoff;
+            let mut last = String::new();
+            for attempt in 0..=self.cfg.max_retries {
+                if attempt > 0 {
+                    std::thread::sleep(wait);
+                    wait = (wait * 2).min(self.cfg.max_backoff);
+                }
+                match self.rt.block_on(endpoint.connect()) {
+                    Ok(ch) => {
+                        let max = self.cfg.max_message_bytes;
+                        self.client = Some(
+                            ReplayClient::new(ch)
+                                .max_decoding_message_size(max)
+                                .max_encoding_message_size(max),
+                        );
+                        break;
+                    }
+                    Err(e) => last = e.to_string(),
+                }
+            }
+            if self.client.is_none() {
+                return Err(ReplayError::Rpc {
+                    code: tonic::Code::Unavailable,
+                    message: format!(
+                        "cannot connect to {} after {} attempts: {last}",
+                        self.addr,
+                        self.cfg.max_retries + 1
+                    ),
+                });
+            }
+        }
+        Ok(self.client.as_mut().expect("connected"))
+    }
+
+    /// Runs `f`; on an unavailable service, reconnects (with backoff) and retries once.
+    fn call<T>(
+        &mut self,
+        f: impl Fn(&tokio::runtime::Runtime, ReplayClient<Channel>) -> Result<T>,
+    ) -> Result<T> {
+        let client = self.ensure()?.clone();
+        match f(&self.rt, client) {
+            Err(e) if retryable(&e) => {
+                self.client = None;
+                let client = self.ensure()?.clone();
+                f(&self.rt, client)
+            }
+            r => r,
+        }
+    }
+
+    /// Streams `steps` with at most `window` unacknowledged and returns, per
+    /// step in order, its key or the server's reason for refusing it. Blocks
+    /// until every step is acknowledged.
+    pub fn insert(&mut self, steps: &[InsertStep]) -> Result<Vec<InsertOutcome>> {
+        let window = self.cfg.window.max(1);
+        let reqs: Vec<pb::InsertRequest> = steps
+            .iter()
+            .enumerate()
+            .map(|(i, s)| pb::InsertRequest {
+                seq: i as u64,
+                step: Some(step_to_proto(s)),
+            })
+            .collect();
+        self.call(|rt, mut client| {
+            rt.block_on(async {
+                let (tx, rx) = mpsc::channel(window);
+                let send = {
+                    let reqs = reqs.clone();
+                    async move {
+                        for r in reqs {
+                            if tx.send(r).await.is_err() {
+                                break;
+                            }
+                        }
+                    }
+                };
+                let recv = async {
+                    let mut acks = client
+                        .insert(ReceiverStream::new(rx))
+                        .await
+                        .map_err(rpc)?
+                        .into_inner();
+                    let mut out = Vec::with_capacity(reqs.len());
+                    while let Some(a) = acks.message().await.map_err(rpc)? {
+                        if a.seq != out.len() as u64 {
+                            return Err(ReplayError::invalid(
+                                "insert ack",
+                                format!("seq {} out of order", a.seq),
+                            ));
+                        }
+                        out.push(if a.error.is_empty() {
+                            Ok(a.key)
+                        } else {
+                            Err(a.error)
+                        });
+                        if out.len() == reqs.len() {
+                            break;
+                        }
+                    }
+                    if out.len() != reqs.len() {
+                        return Err(ReplayError::Rpc {
+                            code: tonic::Code::Unavailable,
+                            message: format!(
+                                "stream closed after {} of {} acks",
+                                out.len(),
+                                reqs.len()
+                            ),
+                        });
+                    }
+                    Ok(out)
+                };
+                let ((), out) = tokio::join!(send, recv);
+                out
+            })
+        })
+    }
+
+    /// One batch of `n` transitions (waiting at most `timeout` for the rate limiter).
+    pub fn sample(&mut self, n: u32, timeout: Duration) -> Result<Vec<Sampled>> {
+        self.call(|rt, mut client| {
+            rt.block_on(async {
+                let req = pb::SampleRequest {
+                    batch_size: n,
+                    batches: 1,
+                    timeout_ms: timeout.as_millis().clamp(1, u32::MAX as u128) as u32,
+                };
+                let mut stream = client.sample(req).await.map_err(rpc)?.into_inner();
+                let batch = stream.message().await.map_err(rpc)?.ok_or_else(|| {
+                    ReplayError::invalid("sample stream", "closed without a batch")
+                })?;
+                batch
+                    .transitions
+                    .iter()
+                    .map(transition_from_proto)
+                    .collect()
+            })
+        })
+    }
+
+    /// New priorities; returns (updated, evicted).
+    pub fn update_priorities(&mut self, updates: &[(u64, f64)]) -> Result<(u32, u32)> {
+        let req = pb::UpdatePrioritiesRequest {
+            updates: updates
+                .iter()
+                .map(|(k, p)| pb::PriorityUpdate {
+                    key: *k,
+                    priority: *p,
+                })
+                .collect(),
+        };
+        self.call(|rt, mut client| {
+            let r = rt
+                .block_on(client.update_priorities(req.clone()))
+                .map_err(rpc)?
+                .into_inner();
+            Ok((r.updated, r.evicted))
+        })
+    }
+
+    /// Server statistics.
+    pub fn info(&mut self) -> Result<pb::InfoResponse> {
+        self.call(|rt, mut client| {
+            Ok(rt
+                .block_on(client.info(pb::InfoRequest {}))
+                .map_err(rpc)?
+                .into_inner())
+        })
+    }
+
+    /// Asks the server for a checkpoint; returns its path.
+    pub fn checkpoint(&mut self) -> Result<String> {
+        self.call(|rt, mut client| {
+            Ok(rt
+                .block_on(client.checkpoint(pb::CheckpointRequest {}))
+                .map_err(rpc)?
+                .into_inner()
+                .path)
+        })
+    }
+}

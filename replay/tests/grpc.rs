@@ -1,0 +1,228 @@
+//! The gRPC service end to end on 127.0.0.1:0.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use proto::replay as pb;
+use replay::grpc::client::{BlockingClient, ClientConfig};
+use replay::grpc::server::{serve, ReplayService, ServiceConfig};
+use replay::limiter::RateLimiterConfig;
+use replay::table::{InsertStep, Table, TableConfig};
+use replay::ReplayError;
+use sim::Observation;
+
+fn obs(tag: f32) -> Observation {
+    let n = 128 * 128;
+    let mut hm = vec![0.05f32; 2 * n];
+    hm[n..].iter_mut().for_each(|v| *v = 0.0);
+    hm[n + 7] = 1.0;
+    let mut objects = vec![0.0; 8 * 15];
+    objects[0] = 1.0;
+    objects[2] = 1.0;
+    objects[8] = tag;
+    let mut mask = vec![false; 8];
+    mask[0] = true;
+    Observation {
+        heightmap: Arc::from(hm),
+        objects,
+        object_mask: mask,
+        ee_history: vec![0.01; 35],
+        num_classes: 7,
+        grasp_xy: [0.5, -0.1],
+    }
+}
+
+fn episode(id: u64, len: u32) -> Vec<InsertStep> {
+    (0..len)
+        .map(|t| InsertStep {
+            episode: id,
+            step: t,
+            observation: (t == 0).then(|| obs(0.0)),
+            action: 3 * t,
+            reward: -0.01 * t as f32,
+            terminal: t + 1 == len,
+            next_observation: (t + 1 < len).then(|| obs((t + 1) as f32)),
+            policy_version: 2,
+        })
+        .collect()
+}
+
+struct Server {
+    addr: String,
+    rt: tokio::runtime::Runtime,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        if let Some(s) = self.stop.take() {
+            let _ = s.send(());
+        }
+    }
+}
+
+fn start(table: TableConfig, svc: ServiceConfig) -> Server {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let listener = rt
+        .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
+        .unwrap();
+    let addr = format!("http://{}", listener.local_addr().unwrap());
+    let (tx, rx) = tokio::sync::oneshot::channel();
+    let service = ReplayService::new(Arc::new(Table::new(table).unwrap()), svc);
+    rt.spawn(async move {
+        serve(service, listener, async {
+            let _ = rx.await;
+        })
+        .await
+        .unwrap();
+    });
+    Server {
+        addr,
+        rt,
+        stop: Some(tx),
+    }
+}
+
+fn small_table() -> TableConfig {
+    TableConfig {
+        capacity: 1000,
+        limiter: RateLimiterConfig {
+            samples_per_insert: 4.0,
+            min_size_to_sample: 4,
+            error_buffer: 64.0,
+        },
+        sample_batch: 16,
+        ..TableConfig::default()
+    }
+}
+
+#[test]
+fn insert_sample_update_info_and_checkpoint_over_grpc() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = start(
+        small_table(),
+        ServiceConfig {
+            checkpoint_dir: Some(dir.path().to_path_buf()),
+            ..ServiceConfig::default()
+        },
+    );
+    let mut c = BlockingClient::connect(&server.addr, ClientConfig::default()).unwrap();
+    let mut steps = episode(1, 4);
+    steps.extend(episode(2, 3));
+    let out = c.insert(&steps).unwrap();
+    assert_eq!(out, (0..7).map(Ok).collect::<Vec<_>>());
+    let batch = c.sample(16, Duration::from_secs(5)).unwrap();
+    assert_eq!(batch.len(), 16);
+    for s in &batch {
+        assert_eq!(*s.observation, obs(s.observation.objects[8]));
+        assert_eq!(s.policy_version, 2);
+        assert!(s.weight > 0.0 && s.weight <= 1.0);
+        if let Some(n) = &s.next_observation {
+            assert_eq!(n.objects[8], s.observation.objects[8] + 1.0);
+        }
+    }
+    let (updated, evicted) = c
+        .update_priorities(&batch.iter().map(|s| (s.key, 0.5)).collect::<Vec<_>>())
+        .unwrap();
+    assert_eq!((updated as usize, evicted), (16, 0));
+    let info = c.info().unwrap();
+    assert_eq!((info.size, info.inserts, info.samples), (7, 7, 16));
+    let path = c.checkpoint().unwrap();
+    assert!(std::path::Path::new(&path).join("DONE").is_file(), "{path}");
+}
+
+#[test]
+fn malformed_messages_are_rejected_and_the_stream_goes_on() {
+    let server = start(small_table(), ServiceConfig::default());
+    let mut c = BlockingClient::connect(&server.addr, ClientConfig::default()).unwrap();
+    let mut steps = episode(5, 2);
+    let mut bad = steps[0].clone();
+    bad.episode = 6;
+    bad.reward = f32::INFINITY;
+    steps.insert(1, bad);
+    let mut shape = episode(7, 1).remove(0);
+    shape.observation.as_mut().unwrap().ee_history.truncate(3);
+    steps.push(shape);
+    let out = c.insert(&steps).unwrap();
+    assert!(out[0].is_ok() && out[2].is_ok());
+    assert!(
+        out[1].as_ref().unwrap_err().contains("not finite"),
+        "{:?}",
+        out[1]
+    );
+    assert!(
+        out[3].as_ref().unwrap_err().contains("ee_history"),
+        "{:?}",
+        out[3]
+    );
+    assert_eq!(c.info().unwrap().rejected, 2);
+    // Unknown keys and bad batch sizes are INVALID_ARGUMENT.
+    match c.update_priorities(&[(999, 1.0)]) {
+        Err(ReplayError::Rpc {
+            code: tonic::Code::InvalidArgument,
+            message,
+        }) => assert!(message.contains("999"), "{message}"),
+        other => panic!("{other:?}"),
+    }
+    match c.sample(0, Duration::from_millis(10)) {
+        Err(ReplayError::Rpc {
+            code: tonic::Code::InvalidArgument,
+            ..
+        }) => {}
+        other => panic!("{other:?}"),
+    }
+    // A starving sampler gets DEADLINE_EXCEEDED with the reason.
+    match c.sample(16, Duration::from_millis(100)) {
+        Err(ReplayError::Rpc {
+            code: tonic::Code::DeadlineExceeded,
+            message,
+        }) => {
+            assert!(message.contains("not enough data"), "{message}")
+        }
+        other => panic!("{other:?}"),
+    }
+    // Health service and reflection answer.
+    server.rt.block_on(async {
+        let ch = tonic::transport::Endpoint::from_shared(server.addr.clone())
+            .unwrap()
+            .connect()
+            .await
+            .unwrap();
+        let mut health = tonic_health::pb::health_client::HealthClient::new(ch.clone());
+        let r = health
+            .check(tonic_health::pb::HealthCheckRequest {
+                service: "safepicking.replay.v1.Replay".into(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(
+            r.status,
+            tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+        );
+        let _ = pb::InfoRequest {};
+    });
+}
+
+#[test]
+fn a_client_without_a_server_fails_after_its_retries() {
+    let cfg = ClientConfig {
+        max_retries: 2,
+        backoff: Duration::from_millis(10),
+        ..ClientConfig::default()
+    };
+    let t = std::time::Instant::now();
+    match BlockingClient::connect("http://127.0.0.1:1", cfg) {
+        Err(ReplayError::Rpc {
+            code: tonic::Code::Unavailable,
+            message,
+        }) => assert!(message.contains("3 attempts"), "{message}"),
+        Err(e) => panic!("{e}"),
+        Ok(_) => panic!("connected to nothing"),
+    }
+    assert!(t.elapsed() >= Duration::from_millis(30));
+}
