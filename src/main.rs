@@ -37,6 +37,34 @@ enum Command {
     /// Benchmarks.
     #[command(subcommand)]
     Bench(BenchCommand),
+    /// The replay-buffer service.
+    #[command(subcommand)]
+    Replay(ReplayCommand),
+}
+
+#[derive(Subcommand)]
+enum ReplayCommand {
+    /// Serve a replay table over gRPC (metrics over HTTP; checkpoint on SIGTERM).
+    Serve(ReplayServeArgs),
+}
+
+#[derive(Args)]
+struct ReplayServeArgs {
+    /// TOML configuration (see `--print-config` for every field and its default).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Override the gRPC address (`listen`).
+    #[arg(long)]
+    listen: Option<String>,
+    /// Override the metrics address (`metrics_listen`).
+    #[arg(long)]
+    metrics_listen: Option<String>,
+    /// Override the checkpoint directory (`checkpoint_dir`).
+    #[arg(long)]
+    checkpoint_dir: Option<String>,
+    /// Print the resolved configuration as TOML and exit.
+    #[arg(long)]
+    print_config: bool,
 }
 
 #[derive(Subcommand)]
@@ -175,6 +203,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Eval(a) => eval(a),
         Command::Bench(BenchCommand::Sim(a)) => bench_sim(a),
         Command::Bench(BenchCommand::Learner(a)) => bench_learner(a),
+        Command::Replay(ReplayCommand::Serve(a)) => replay_serve(a),
     }
 }
 
@@ -393,4 +422,62 @@ fn bench_learner(a: BenchLearnerArgs) -> Result<()> {
         println!("\nwrote {}", path.display());
     }
     Ok(())
+}
+
+fn replay_serve(a: ReplayServeArgs) -> Result<()> {
+    use replay::grpc::runner::{run, ServeConfig};
+    let mut cfg: ServeConfig = match &a.config {
+        Some(p) => {
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            toml::from_str(&text)
+                .with_context(|| format!("invalid configuration {}", p.display()))?
+        }
+        None => ServeConfig::default(),
+    };
+    if let Some(v) = a.listen {
+        cfg.listen = v;
+    }
+    if let Some(v) = a.metrics_listen {
+        cfg.metrics_listen = v;
+    }
+    if let Some(v) = a.checkpoint_dir {
+        cfg.checkpoint_dir = v;
+    }
+    cfg.validate()?;
+    if a.print_config {
+        print!("{}", toml::to_string(&cfg)?);
+        return Ok(());
+    }
+    let rt = tokio::runtime::Runtime::new()?;
+    rt.block_on(async move {
+        let grpc = tokio::net::TcpListener::bind(&cfg.listen)
+            .await
+            .with_context(|| format!("binding {}", cfg.listen))?;
+        let metrics = if cfg.metrics_listen.is_empty() {
+            None
+        } else {
+            Some(
+                tokio::net::TcpListener::bind(&cfg.metrics_listen)
+                    .await
+                    .with_context(|| format!("binding {}", cfg.metrics_listen))?,
+            )
+        };
+        println!("replay listening on {}", grpc.local_addr()?);
+        if let Some(m) = &metrics {
+            println!("metrics on http://{}/metrics", m.local_addr()?);
+        }
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+        let shutdown = async move {
+            tokio::select! {
+                _ = term.recv() => {}
+                _ = tokio::signal::ctrl_c() => {}
+            }
+            eprintln!("shutting down: finishing requests and writing a checkpoint");
+        };
+        if let Some(p) = run(cfg, grpc, metrics, shutdown).await? {
+            println!("final checkpoint {}", p.display());
+        }
+        Ok(())
+    })
 }

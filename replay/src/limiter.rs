@@ -59,7 +59,7 @@ impl RateLimiterConfig {
             ));
         }
         let need = (self.samples_per_insert + sample_batch as f64) / 2.0;
-        if !(self.error_buffer >= need) {
+        if self.error_buffer.is_nan() || self.error_buffer < need {
             return bad(format!(
                 "error_buffer {} can deadlock: with batches of {sample_batch} and {} samples per insert \
                  the band (2 x error_buffer) must be at least {} samples wide, so error_buffer >= {need}",

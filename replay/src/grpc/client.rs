@@ -28,6 +28,8 @@ pub struct ClientConfig {
     pub max_backoff: Duration,
     pub connect_timeout: Duration,
     pub max_message_bytes: usize,
+    /// Bearer token the server requires, if any.
+    pub token: Option<String>,
 }
 
 impl Default for ClientConfig {
@@ -39,6 +41,7 @@ impl Default for ClientConfig {
             max_backoff: Duration::from_secs(5),
             connect_timeout: Duration::from_secs(5),
             max_message_bytes: 64 << 20,
+            token: None,
         }
     }
 }
@@ -66,6 +69,17 @@ pub struct BlockingClient {
     addr: String,
     cfg: ClientConfig,
     client: Option<ReplayClient<Channel>>,
+}
+
+/// Wraps a message with the bearer token, if configured.
+fn authed<T>(token: &Option<String>, msg: T) -> tonic::Request<T> {
+    let mut req = tonic::Request::new(msg);
+    if let Some(t) = token {
+        if let Ok(v) = format!("Bearer {t}").parse() {
+            req.metadata_mut().insert("authorization", v);
+        }
+    }
+    req
 }
 
 /// The outcome of one step in [`BlockingClient::insert`].
@@ -159,6 +173,7 @@ impl BlockingClient {
                 step: Some(step_to_proto(s)),
             })
             .collect();
+        let token = self.cfg.token.clone();
         self.call(|rt, mut client| {
             rt.block_on(async {
                 let (tx, rx) = mpsc::channel(window);
@@ -174,7 +189,7 @@ impl BlockingClient {
                 };
                 let recv = async {
                     let mut acks = client
-                        .insert(ReceiverStream::new(rx))
+                        .insert(authed(&token, ReceiverStream::new(rx)))
                         .await
                         .map_err(rpc)?
                         .into_inner();
@@ -215,6 +230,7 @@ impl BlockingClient {
 
     /// One batch of `n` transitions (waiting at most `timeout` for the rate limiter).
     pub fn sample(&mut self, n: u32, timeout: Duration) -> Result<Vec<Sampled>> {
+        let token = self.cfg.token.clone();
         self.call(|rt, mut client| {
             rt.block_on(async {
                 let req = pb::SampleRequest {
@@ -222,7 +238,11 @@ impl BlockingClient {
                     batches: 1,
                     timeout_ms: timeout.as_millis().clamp(1, u32::MAX as u128) as u32,
                 };
-                let mut stream = client.sample(req).await.map_err(rpc)?.into_inner();
+                let mut stream = client
+                    .sample(authed(&token, req))
+                    .await
+                    .map_err(rpc)?
+                    .into_inner();
                 let batch = stream.message().await.map_err(rpc)?.ok_or_else(|| {
                     ReplayError::invalid("sample stream", "closed without a batch")
                 })?;
@@ -246,9 +266,10 @@ impl BlockingClient {
                 })
                 .collect(),
         };
+        let token = self.cfg.token.clone();
         self.call(|rt, mut client| {
             let r = rt
-                .block_on(client.update_priorities(req.clone()))
+                .block_on(client.update_priorities(authed(&token, req.clone())))
                 .map_err(rpc)?
                 .into_inner();
             Ok((r.updated, r.evicted))
@@ -257,9 +278,10 @@ impl BlockingClient {
 
     /// Server statistics.
     pub fn info(&mut self) -> Result<pb::InfoResponse> {
+        let token = self.cfg.token.clone();
         self.call(|rt, mut client| {
             Ok(rt
-                .block_on(client.info(pb::InfoRequest {}))
+                .block_on(client.info(authed(&token, pb::InfoRequest {})))
                 .map_err(rpc)?
                 .into_inner())
         })
@@ -267,9 +289,10 @@ impl BlockingClient {
 
     /// Asks the server for a checkpoint; returns its path.
     pub fn checkpoint(&mut self) -> Result<String> {
+        let token = self.cfg.token.clone();
         self.call(|rt, mut client| {
             Ok(rt
-                .block_on(client.checkpoint(pb::CheckpointRequest {}))
+                .block_on(client.checkpoint(authed(&token, pb::CheckpointRequest {})))
                 .map_err(rpc)?
                 .into_inner()
                 .path)

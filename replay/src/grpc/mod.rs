@@ -3,6 +3,7 @@
 
 pub mod client;
 pub mod convert;
+pub mod runner;
 pub mod server;
 
 use tonic::Status;

@@ -33,6 +33,8 @@ pub struct ServiceConfig {
     pub max_message_bytes: usize,
     /// Largest batch a client may ask for.
     pub max_batch: u32,
+    /// When set, every Replay call must carry `authorization: Bearer <token>`.
+    pub token: Option<String>,
 }
 
 impl Default for ServiceConfig {
@@ -44,6 +46,7 @@ impl Default for ServiceConfig {
             keep_checkpoints: 3,
             max_message_bytes: 64 << 20,
             max_batch: 4096,
+            token: None,
         }
     }
 }
@@ -240,6 +243,8 @@ impl Replay for ReplayService {
     }
 }
 
+// tonic's interceptor signature returns `Result<_, Status>`.
+#[allow(clippy::result_large_err)]
 /// Serves `service` on `listener` (with the gRPC health service reporting
 /// SERVING and server reflection) until `shutdown` completes.
 pub async fn serve(
@@ -254,13 +259,37 @@ pub async fn serve(
         .build_v1()
         .expect("descriptor set is valid");
     let max = service.cfg.max_message_bytes;
+    let token = service.cfg.token.clone().map(|t| format!("Bearer {t}"));
     let replay = ReplayServer::new(service)
         .max_decoding_message_size(max)
         .max_encoding_message_size(max);
+    let replay =
+        tonic::service::interceptor::InterceptedService::new(replay, move |req: Request<()>| {
+            check_token(token.as_deref(), &req)?;
+            Ok(req)
+        });
     tonic::transport::Server::builder()
         .add_service(health_service)
         .add_service(reflection)
         .add_service(replay)
         .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown)
         .await
+}
+
+/// Refuses a request without the expected bearer token (constant-time compare).
+#[allow(clippy::result_large_err)]
+fn check_token(want: Option<&str>, req: &Request<()>) -> Result<(), Status> {
+    let Some(want) = want else { return Ok(()) };
+    let got = req
+        .metadata()
+        .get("authorization")
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("");
+    let (a, b) = (got.as_bytes(), want.as_bytes());
+    let same = a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0;
+    if same {
+        Ok(())
+    } else {
+        Err(Status::unauthenticated("missing or wrong bearer token"))
+    }
 }

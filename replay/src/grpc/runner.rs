@@ -1,0 +1,279 @@
+//! The replay server process: configuration, restore at start, periodic and
+//! final checkpoints, Prometheus metrics over HTTP, graceful shutdown.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::net::TcpListener;
+
+use super::server::{serve, ReplayService, ServiceConfig};
+use crate::checkpoint;
+use crate::error::{ReplayError, Result};
+use crate::table::{Table, TableConfig, TableInfo};
+
+/// The replay server's configuration file (TOML); every field has a default.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ServeConfig {
+    /// gRPC address; loopback unless deliberately opened.
+    pub listen: String,
+    /// Prometheus metrics address (`/metrics`); empty to disable.
+    pub metrics_listen: String,
+    /// Checkpoint directory; empty to disable checkpoints.
+    pub checkpoint_dir: String,
+    /// Seconds between periodic checkpoints (0: only on demand and at shutdown).
+    pub checkpoint_every_s: u64,
+    pub keep_checkpoints: usize,
+    pub insert_timeout_s: f64,
+    pub sample_timeout_s: f64,
+    /// File holding the bearer token clients must present; empty for none.
+    pub token_file: String,
+    /// Seconds to let open streams finish after SIGTERM before stopping.
+    pub shutdown_grace_s: f64,
+    pub table: TableConfig,
+}
+
+impl Default for ServeConfig {
+    fn default() -> Self {
+        Self {
+            listen: "127.0.0.1:50051".into(),
+            metrics_listen: "127.0.0.1:9101".into(),
+            checkpoint_dir: String::new(),
+            checkpoint_every_s: 600,
+            keep_checkpoints: 3,
+            insert_timeout_s: 30.0,
+            sample_timeout_s: 30.0,
+            token_file: String::new(),
+            shutdown_grace_s: 5.0,
+            table: TableConfig::default(),
+        }
+    }
+}
+
+impl ServeConfig {
+    /// Validates everything once, at start.
+    pub fn validate(&self) -> Result<()> {
+        self.table.validate()?;
+        for (name, v) in [
+            ("insert_timeout_s", self.insert_timeout_s),
+            ("sample_timeout_s", self.sample_timeout_s),
+        ] {
+            if !(v > 0.0 && v.is_finite()) {
+                return Err(ReplayError::Config(format!("{name} {v} must be positive")));
+            }
+        }
+        Ok(())
+    }
+
+    fn token(&self) -> Result<Option<String>> {
+        if self.token_file.is_empty() {
+            return Ok(None);
+        }
+        let t = std::fs::read_to_string(&self.token_file).map_err(|e| ReplayError::Io {
+            path: self.token_file.clone().into(),
+            source: e,
+        })?;
+        let t = t.trim().to_string();
+        if t.is_empty() {
+            return Err(ReplayError::Config(format!(
+                "token file {} is empty",
+                self.token_file
+            )));
+        }
+        Ok(Some(t))
+    }
+}
+
+/// Prometheus text exposition of the table statistics.
+pub fn render_metrics(i: &TableInfo) -> String {
+    let mut s = String::new();
+    let mut m = |name: &str, kind: &str, help: &str, v: f64| {
+        s.push_str(&format!(
+            "# HELP {name} {help}\n# TYPE {name} {kind}\n{name} {v}\n"
+        ));
+    };
+    m(
+        "safepicking_replay_size_items",
+        "gauge",
+        "Transitions stored.",
+        i.size as f64,
+    );
+    m(
+        "safepicking_replay_capacity_items",
+        "gauge",
+        "Capacity in transitions.",
+        i.capacity as f64,
+    );
+    m(
+        "safepicking_replay_episodes",
+        "gauge",
+        "Episodes with stored transitions.",
+        i.episodes as f64,
+    );
+    m(
+        "safepicking_replay_inserts_total",
+        "counter",
+        "Transitions inserted.",
+        i.inserts as f64,
+    );
+    m(
+        "safepicking_replay_samples_total",
+        "counter",
+        "Transitions sampled.",
+        i.samples as f64,
+    );
+    m(
+        "safepicking_replay_evictions_total",
+        "counter",
+        "Transitions evicted.",
+        i.evictions as f64,
+    );
+    m(
+        "safepicking_replay_rejected_total",
+        "counter",
+        "Malformed or refused requests.",
+        i.rejected as f64,
+    );
+    m(
+        "safepicking_replay_samples_per_insert_ratio",
+        "gauge",
+        "Achieved samples per insert.",
+        i.ratio,
+    );
+    m(
+        "safepicking_replay_insert_wait_seconds_total",
+        "counter",
+        "Time inserters waited for the rate limiter.",
+        i.insert_wait_s,
+    );
+    m(
+        "safepicking_replay_sample_wait_seconds_total",
+        "counter",
+        "Time samplers waited for the rate limiter.",
+        i.sample_wait_s,
+    );
+    m(
+        "safepicking_replay_stored_bytes",
+        "gauge",
+        "Bytes of stored observation data.",
+        i.bytes as f64,
+    );
+    s
+}
+
+async fn serve_metrics(listener: TcpListener, table: Arc<Table>) {
+    loop {
+        let Ok((mut sock, _)) = listener.accept().await else {
+            continue;
+        };
+        let table = table.clone();
+        tokio::spawn(async move {
+            let mut buf = vec![0u8; 4096];
+            let n = tokio::time::timeout(Duration::from_secs(5), sock.read(&mut buf))
+                .await
+                .ok()
+                .and_then(|r| r.ok())
+                .unwrap_or(0);
+            let req = String::from_utf8_lossy(&buf[..n]);
+            let (status, body) = if req.starts_with("GET /metrics") {
+                ("200 OK", render_metrics(&table.info()))
+            } else {
+                ("404 Not Found", "try /metrics\n".to_string())
+            };
+            let resp = format!(
+                "HTTP/1.1 {status}\r\nContent-Type: text/plain; version=0.0.4\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
+                body.len()
+            );
+            let _ = sock.write_all(resp.as_bytes()).await;
+        });
+    }
+}
+
+/// Runs the server: restores the newest checkpoint (if any), serves gRPC on
+/// `grpc` and metrics on `metrics`, checkpoints periodically, and on
+/// `shutdown` stops accepting work, closes the table and writes a final
+/// checkpoint. Returns the path of the final checkpoint, if one was written.
+pub async fn run(
+    cfg: ServeConfig,
+    grpc: TcpListener,
+    metrics: Option<TcpListener>,
+    shutdown: impl std::future::Future<Output = ()> + Send,
+) -> Result<Option<PathBuf>> {
+    cfg.validate()?;
+    let dir = (!cfg.checkpoint_dir.is_empty()).then(|| PathBuf::from(&cfg.checkpoint_dir));
+    let table = match &dir {
+        Some(d) => match checkpoint::restore_latest(d, cfg.table)? {
+            Some((path, t)) => {
+                tracing::info!(path = %path.display(), size = t.info().size, "restored replay checkpoint");
+                t
+            }
+            None => Table::new(cfg.table)?,
+        },
+        None => Table::new(cfg.table)?,
+    };
+    let table = Arc::new(table);
+    if let Some(l) = metrics {
+        tokio::spawn(serve_metrics(l, table.clone()));
+    }
+    if let (Some(d), true) = (dir.clone(), cfg.checkpoint_every_s > 0) {
+        let (table, keep, every) = (table.clone(), cfg.keep_checkpoints, cfg.checkpoint_every_s);
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(Duration::from_secs(every));
+            tick.tick().await;
+            loop {
+                tick.tick().await;
+                let (t, d) = (table.clone(), d.clone());
+                match tokio::task::spawn_blocking(move || checkpoint::save(&t, &d, keep)).await {
+                    Ok(Ok(p)) => tracing::info!(path = %p.display(), "periodic replay checkpoint"),
+                    Ok(Err(e)) => tracing::error!(error = %e, "periodic replay checkpoint failed"),
+                    Err(e) => tracing::error!(error = %e, "checkpoint task failed"),
+                }
+            }
+        });
+    }
+    let service = ReplayService::new(
+        table.clone(),
+        ServiceConfig {
+            insert_timeout: Duration::from_secs_f64(cfg.insert_timeout_s),
+            sample_timeout: Duration::from_secs_f64(cfg.sample_timeout_s),
+            checkpoint_dir: dir.clone(),
+            keep_checkpoints: cfg.keep_checkpoints,
+            token: cfg.token()?,
+            ..ServiceConfig::default()
+        },
+    );
+    let closer = table.clone();
+    let (stopping_tx, stopping_rx) = tokio::sync::oneshot::channel::<()>();
+    let shutdown = async move {
+        shutdown.await;
+        // Wake blocked inserts and samples so that streams end promptly.
+        closer.close();
+        let _ = stopping_tx.send(());
+    };
+    let server = serve(service, grpc, shutdown);
+    tokio::pin!(server);
+    let grace = Duration::from_secs_f64(cfg.shutdown_grace_s.max(0.0));
+    tokio::select! {
+        r = &mut server => r.map_err(|e| ReplayError::Config(format!("gRPC server: {e}")))?,
+        _ = async {
+            let _ = stopping_rx.await;
+            tokio::time::sleep(grace).await;
+        } => {
+            // Clients that keep idle connections open would hold a graceful
+            // shutdown forever; after the grace period the server stops anyway.
+            tracing::warn!("connections still open after {grace:?}; stopping anyway");
+        }
+    }
+    match dir {
+        Some(d) => {
+            let keep = cfg.keep_checkpoints;
+            let p = tokio::task::spawn_blocking(move || checkpoint::save(&table, &d, keep))
+                .await
+                .map_err(|e| ReplayError::Config(e.to_string()))??;
+            Ok(Some(p))
+        }
+        None => Ok(None),
+    }
+}

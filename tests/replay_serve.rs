@@ -1,0 +1,183 @@
+//! `safepicking replay serve` as a process: token, metrics, SIGTERM
+//! checkpoint, restore on restart, bad configuration.
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::time::Duration;
+
+use replay::grpc::client::{BlockingClient, ClientConfig};
+use replay::table::InsertStep;
+use replay::ReplayError;
+use sim::Observation;
+
+fn obs() -> Observation {
+    let n = 128 * 128;
+    let mut hm = vec![0.02f32; 2 * n];
+    hm[n..].iter_mut().for_each(|v| *v = 0.0);
+    let mut objects = vec![0.0; 8 * 15];
+    objects[0] = 1.0;
+    objects[1] = 1.0;
+    let mut mask = vec![false; 8];
+    mask[0] = true;
+    Observation {
+        heightmap: Arc::from(hm),
+        objects,
+        object_mask: mask,
+        ee_history: vec![0.0; 35],
+        num_classes: 7,
+        grasp_xy: [0.5, 0.0],
+    }
+}
+
+fn steps(episode: u64) -> Vec<InsertStep> {
+    (0..3)
+        .map(|t| InsertStep {
+            episode,
+            step: t,
+            observation: (t == 0).then(obs),
+            action: 1,
+            reward: -0.1,
+            terminal: t == 2,
+            next_observation: (t < 2).then(obs),
+            policy_version: 1,
+        })
+        .collect()
+}
+
+struct Proc {
+    child: Child,
+    grpc: String,
+    metrics: String,
+    out: BufReader<std::process::ChildStdout>,
+}
+
+fn spawn(config: &std::path::Path) -> Proc {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_safepicking"))
+        .args(["replay", "serve", "--config", config.to_str().unwrap()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut out = BufReader::new(child.stdout.take().unwrap());
+    let (mut grpc, mut metrics) = (String::new(), String::new());
+    while grpc.is_empty() || metrics.is_empty() {
+        let mut line = String::new();
+        assert!(out.read_line(&mut line).unwrap() > 0, "server exited early");
+        if let Some(a) = line.trim().strip_prefix("replay listening on ") {
+            grpc = format!("http://{a}");
+        }
+        if let Some(m) = line.trim().strip_prefix("metrics on http://") {
+            metrics = m.trim_end_matches("/metrics").to_string();
+        }
+    }
+    Proc {
+        child,
+        grpc,
+        metrics,
+        out,
+    }
+}
+
+fn scrape(addr: &str) -> String {
+    let mut s = std::net::TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    s.write_all(b"GET /metrics HTTP/1.1\r\nHost: x\r\n\r\n")
+        .unwrap();
+    let mut body = String::new();
+    s.read_to_string(&mut body).unwrap();
+    body
+}
+
+fn sigterm_and_wait(mut p: Proc) -> String {
+    unsafe {
+        libc::kill(p.child.id() as i32, libc::SIGTERM);
+    }
+    let status = p.child.wait().unwrap();
+    assert!(status.success(), "exit {status:?}");
+    let mut rest = String::new();
+    p.out.read_to_string(&mut rest).unwrap();
+    rest
+}
+
+#[test]
+fn serve_with_token_metrics_and_checkpoint_on_sigterm() {
+    let dir = tempfile::tempdir().unwrap();
+    let token = dir.path().join("token");
+    std::fs::write(&token, "s3cret\n").unwrap();
+    let ckpt = dir.path().join("ckpt");
+    let config = dir.path().join("replay.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "listen = \"127.0.0.1:0\"\nmetrics_listen = \"127.0.0.1:0\"\ncheckpoint_dir = \"{}\"\ntoken_file = \"{}\"\n\
+             [table]\ncapacity = 100\nsample_batch = 8\n[table.limiter]\nsamples_per_insert = 2.0\nmin_size_to_sample = 2\nerror_buffer = 16.0\n",
+            ckpt.display(),
+            token.display()
+        ),
+    )
+    .unwrap();
+    let p = spawn(&config);
+    // Without the token: refused.
+    let mut anon = BlockingClient::connect(&p.grpc, ClientConfig::default()).unwrap();
+    match anon.info() {
+        Err(ReplayError::Rpc {
+            code: tonic::Code::Unauthenticated,
+            ..
+        }) => {}
+        other => panic!("{other:?}"),
+    }
+    let cfg = ClientConfig {
+        token: Some("s3cret".into()),
+        ..ClientConfig::default()
+    };
+    let mut c = BlockingClient::connect(&p.grpc, cfg.clone()).unwrap();
+    assert!(c.insert(&steps(1)).unwrap().iter().all(|r| r.is_ok()));
+    assert_eq!(c.sample(4, Duration::from_secs(5)).unwrap().len(), 4);
+    drop(anon);
+    let m = scrape(&p.metrics);
+    assert!(m.contains("safepicking_replay_inserts_total 3"), "{m}");
+    assert!(m.contains("safepicking_replay_samples_total 4"), "{m}");
+    drop(c);
+    let rest = sigterm_and_wait(p);
+    assert!(rest.contains("final checkpoint"), "{rest}");
+
+    // A restart restores the data and the counters.
+    let p = spawn(&config);
+    let mut c = BlockingClient::connect(&p.grpc, cfg).unwrap();
+    let info = c.info().unwrap();
+    assert_eq!((info.size, info.inserts, info.samples), (3, 3, 4));
+    // A client that keeps its connection open cannot hold the shutdown up for long.
+    let t = std::time::Instant::now();
+    sigterm_and_wait(p);
+    assert!(t.elapsed() < Duration::from_secs(15));
+    drop(c);
+}
+
+#[test]
+fn a_bad_configuration_is_refused_at_start() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("bad.toml");
+    std::fs::write(
+        &config,
+        "listen = \"127.0.0.1:0\"\n[table]\ncapasity = 10\n",
+    )
+    .unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_safepicking"))
+        .args(["replay", "serve", "--config", config.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("capasity") && err.contains("bad.toml"),
+        "{err}"
+    );
+    std::fs::write(&config, "[table.limiter]\nerror_buffer = 1.0\n").unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_safepicking"))
+        .args(["replay", "serve", "--config", config.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("deadlock"), "{err}");
+}
