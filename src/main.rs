@@ -2,7 +2,7 @@
 //! options and calls the libraries; no simulation or learning logic lives here.
 
 use std::path::{Path, PathBuf};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
@@ -79,6 +79,31 @@ enum BenchCommand {
     Sim(BenchSimArgs),
     /// DQN update speed and action-choice latency of a Q-network.
     Learner(BenchLearnerArgs),
+    /// Replay service throughput over gRPC on loopback.
+    Replay(BenchReplayArgs),
+    /// (internal) One writer process of `bench replay`.
+    #[command(hide = true)]
+    ReplayWriter {
+        #[arg(long)]
+        addr: String,
+        #[arg(long)]
+        id: u64,
+        #[arg(long)]
+        episodes: u64,
+    },
+}
+
+#[derive(Args)]
+struct BenchReplayArgs {
+    /// Episodes (of 5 transitions) each of the 2 writer processes inserts.
+    #[arg(long, default_value_t = 1000)]
+    episodes: u64,
+    /// Seconds of sampling.
+    #[arg(long, default_value_t = 5.0)]
+    sample_seconds: f64,
+    /// Write the results as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -204,6 +229,12 @@ fn run(cli: Cli) -> Result<()> {
         Command::Bench(BenchCommand::Sim(a)) => bench_sim(a),
         Command::Bench(BenchCommand::Learner(a)) => bench_learner(a),
         Command::Replay(ReplayCommand::Serve(a)) => replay_serve(a),
+        Command::Bench(BenchCommand::Replay(a)) => bench_replay(a),
+        Command::Bench(BenchCommand::ReplayWriter { addr, id, episodes }) => {
+            let n = replay::bench::writer(&addr, id, episodes)?;
+            println!("{n}");
+            Ok(())
+        }
     }
 }
 
@@ -480,4 +511,61 @@ fn replay_serve(a: ReplayServeArgs) -> Result<()> {
         }
         Ok(())
     })
+}
+
+fn bench_replay(a: BenchReplayArgs) -> Result<()> {
+    let server = replay::bench::start_server(replay::bench::throughput_table())?;
+    eprintln!(
+        "benchmarking the replay service on {} with 2 writer processes x {} episodes",
+        server.addr, a.episodes
+    );
+    let exe = std::env::current_exe()?;
+    let t = Instant::now();
+    let writers: Vec<_> = (0..2)
+        .map(|id| {
+            std::process::Command::new(&exe)
+                .args(["bench", "replay-writer", "--addr", &server.addr, "--id", &id.to_string()])
+                .args(["--episodes", &a.episodes.to_string()])
+                .stdout(std::process::Stdio::piped())
+                .spawn()
+        })
+        .collect::<std::io::Result<_>>()?;
+    let mut inserted = 0u64;
+    for w in writers {
+        let out = w.wait_with_output()?;
+        if !out.status.success() {
+            bail!("a writer process failed: {:?}", out.status);
+        }
+        inserted += String::from_utf8_lossy(&out.stdout).trim().parse::<u64>().unwrap_or(0);
+    }
+    let insert_s = t.elapsed().as_secs_f64();
+    let info = server.table.info();
+    let grpc_inserts_per_s = inserted as f64 / insert_s;
+    let bytes_per_transition = info.bytes as f64 / info.size.max(1) as f64;
+    let samples_per_s = replay::bench::sampler(&server.addr, 128, Duration::from_secs_f64(a.sample_seconds))?;
+    let wire = 2.0 * (128.0 * 128.0 * 5.0 + 4.0 * (120.0 + 35.0));
+    println!("| measure | value | anchor (Reverb 0.14, this machine) |");
+    println!("|---|---|---|");
+    println!(
+        "| inserts/s, gRPC, 2 writer processes | {grpc_inserts_per_s:.0} ({:.0} MB/s of 2-observation transitions) | 3 970 (655 MB/s) |",
+        grpc_inserts_per_s * wire / 1e6
+    );
+    println!(
+        "| samples/s, batches of 128 | {samples_per_s:.0} ({:.0} MB/s) | 2 210 (365 MB/s) |",
+        samples_per_s * wire / 1e6
+    );
+    println!("| bytes stored per transition | {bytes_per_transition:.0} | goal <= 90 000 |");
+    println!("| inserts/s, iceoryx2 | not implemented yet | - |");
+    if let Some(path) = a.json {
+        let v = serde_json::json!({
+            "grpc_inserts_per_s": grpc_inserts_per_s,
+            "shm_inserts_per_s": serde_json::Value::Null,
+            "samples_per_s": samples_per_s,
+            "bytes_per_transition": bytes_per_transition,
+            "transitions_inserted": inserted,
+        });
+        std::fs::write(&path, serde_json::to_string_pretty(&v)?).with_context(|| format!("writing {}", path.display()))?;
+        println!("\nwrote {}", path.display());
+    }
+    Ok(())
 }

@@ -18,6 +18,7 @@
 //! # Ok::<(), replay::ReplayError>(())
 //! ```
 
+pub mod bench;
 pub mod checkpoint;
 pub mod codec;
 pub mod error;
