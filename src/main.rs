@@ -524,7 +524,14 @@ fn bench_replay(a: BenchReplayArgs) -> Result<()> {
     let writers: Vec<_> = (0..2)
         .map(|id| {
             std::process::Command::new(&exe)
-                .args(["bench", "replay-writer", "--addr", &server.addr, "--id", &id.to_string()])
+                .args([
+                    "bench",
+                    "replay-writer",
+                    "--addr",
+                    &server.addr,
+                    "--id",
+                    &id.to_string(),
+                ])
                 .args(["--episodes", &a.episodes.to_string()])
                 .stdout(std::process::Stdio::piped())
                 .spawn()
@@ -536,13 +543,17 @@ fn bench_replay(a: BenchReplayArgs) -> Result<()> {
         if !out.status.success() {
             bail!("a writer process failed: {:?}", out.status);
         }
-        inserted += String::from_utf8_lossy(&out.stdout).trim().parse::<u64>().unwrap_or(0);
+        inserted += String::from_utf8_lossy(&out.stdout)
+            .trim()
+            .parse::<u64>()
+            .unwrap_or(0);
     }
     let insert_s = t.elapsed().as_secs_f64();
     let info = server.table.info();
     let grpc_inserts_per_s = inserted as f64 / insert_s;
     let bytes_per_transition = info.bytes as f64 / info.size.max(1) as f64;
-    let samples_per_s = replay::bench::sampler(&server.addr, 128, Duration::from_secs_f64(a.sample_seconds))?;
+    let samples_per_s =
+        replay::bench::sampler(&server.addr, 128, Duration::from_secs_f64(a.sample_seconds))?;
     let wire = 2.0 * (128.0 * 128.0 * 5.0 + 4.0 * (120.0 + 35.0));
     println!("| measure | value | anchor (Reverb 0.14, this machine) |");
     println!("|---|---|---|");
@@ -564,7 +575,8 @@ fn bench_replay(a: BenchReplayArgs) -> Result<()> {
             "bytes_per_transition": bytes_per_transition,
             "transitions_inserted": inserted,
         });
-        std::fs::write(&path, serde_json::to_string_pretty(&v)?).with_context(|| format!("writing {}", path.display()))?;
+        std::fs::write(&path, serde_json::to_string_pretty(&v)?)
+            .with_context(|| format!("writing {}", path.display()))?;
         println!("\nwrote {}", path.display());
     }
     Ok(())

@@ -18,7 +18,9 @@ use crate::Result;
 /// for storage; real episodes share one heightmap).
 pub fn observation(k: u64) -> Observation {
     let n = 128 * 128;
-    let mut hm: Vec<f32> = (0..n).map(|i| ((i as u64 * 2654435761 + k * 40503) % 1000) as f32 * 1e-4).collect();
+    let mut hm: Vec<f32> = (0..n)
+        .map(|i| ((i as u64 * 2654435761 + k * 40503) % 1000) as f32 * 1e-4)
+        .collect();
     hm.extend((0..n).map(|i| f32::from((i as u64 + k) % 7 == 0)));
     let mut objects = vec![0.0f32; 8 * 15];
     let mut mask = vec![false; 8];
@@ -61,13 +63,19 @@ pub struct BenchServer {
 
 /// Starts a server with `cfg`.
 pub fn start_server(cfg: TableConfig) -> Result<BenchServer> {
-    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build().map_err(|e| crate::ReplayError::Io {
-        path: "tokio runtime".into(),
-        source: e,
-    })?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| crate::ReplayError::Io {
+            path: "tokio runtime".into(),
+            source: e,
+        })?;
     let listener = rt
         .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
-        .map_err(|e| crate::ReplayError::Io { path: "127.0.0.1:0".into(), source: e })?;
+        .map_err(|e| crate::ReplayError::Io {
+            path: "127.0.0.1:0".into(),
+            source: e,
+        })?;
     let addr = format!("http://{}", listener.local_addr().expect("bound"));
     let table = Arc::new(Table::new(cfg)?);
     let service = ReplayService::new(table.clone(), ServiceConfig::default());
@@ -78,7 +86,12 @@ pub fn start_server(cfg: TableConfig) -> Result<BenchServer> {
         })
         .await;
     });
-    Ok(BenchServer { addr, table, _rt: rt, _stop: tx })
+    Ok(BenchServer {
+        addr,
+        table,
+        _rt: rt,
+        _stop: tx,
+    })
 }
 
 /// The writer loop: `episodes` episodes of 5 steps under ids from `id * 1e9`,
