@@ -95,9 +95,13 @@ pub fn start_server(cfg: TableConfig) -> Result<BenchServer> {
 }
 
 /// The writer loop: `episodes` episodes of 5 steps under ids from `id * 1e9`,
-/// sent 25 steps per insert stream. Returns the steps inserted.
+/// sent 100 steps per insert stream with 64 in flight. Returns the steps inserted.
 pub fn writer(addr: &str, id: u64, episodes: u64) -> Result<u64> {
-    let mut c = BlockingClient::connect(addr, ClientConfig::default())?;
+    let cfg = ClientConfig {
+        window: 64,
+        ..ClientConfig::default()
+    };
+    let mut c = BlockingClient::connect(addr, cfg)?;
     let mut total = 0;
     let mut buf = Vec::new();
     for e in 0..episodes {
@@ -115,7 +119,7 @@ pub fn writer(addr: &str, id: u64, episodes: u64) -> Result<u64> {
                 policy_version: 0,
             });
         }
-        if buf.len() >= 25 || e + 1 == episodes {
+        if buf.len() >= 100 || e + 1 == episodes {
             let out = c.insert(&buf)?;
             total += out.iter().filter(|r| r.is_ok()).count() as u64;
             buf.clear();

@@ -35,7 +35,7 @@ pub struct ClientConfig {
 impl Default for ClientConfig {
     fn default() -> Self {
         Self {
-            window: 16,
+            window: 64,
             max_retries: 8,
             backoff: Duration::from_millis(100),
             max_backoff: Duration::from_secs(5),
@@ -109,7 +109,9 @@ impl BlockingClient {
         if self.client.is_none() {
             let endpoint = Endpoint::from_shared(self.addr.clone())
                 .map_err(|e| ReplayError::Config(format!("bad address {}: {e}", self.addr)))?
-                .connect_timeout(self.cfg.connect_timeout);
+                .connect_timeout(self.cfg.connect_timeout)
+                .initial_stream_window_size(8 << 20)
+                .initial_connection_window_size(32 << 20);
             let mut wait = self.cfg.backoff;
             let mut last = String::new();
             for attempt in 0..=self.cfg.max_retries {

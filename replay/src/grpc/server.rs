@@ -268,7 +268,11 @@ pub async fn serve(
             check_token(token.as_deref(), &req)?;
             Ok(req)
         });
+    // HTTP/2's default 64 KiB stream window is smaller than one observation
+    // (about 82 KB); larger windows avoid a flow-control round trip per message.
     tonic::transport::Server::builder()
+        .initial_stream_window_size(Some(8 << 20))
+        .initial_connection_window_size(Some(32 << 20))
         .add_service(health_service)
         .add_service(reflection)
         .add_service(replay)
