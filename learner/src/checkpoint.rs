@@ -31,10 +31,6 @@ struct State {
     dqn: DqnConfig,
 }
 
-fn write(path: &Path, bytes: &[u8]) -> Result<()> {
-    std::fs::write(path, bytes).map_err(|e| LearnerError::io(path, e))
-}
-
 fn read(path: &Path) -> Result<Vec<u8>> {
     std::fs::read(path).map_err(|e| LearnerError::io(path, e))
 }
@@ -53,31 +49,12 @@ pub fn save(dir: &Path, dqn: &Dqn, keep: usize) -> Result<PathBuf> {
             iteration: dqn.iteration,
         });
     }
-    std::fs::create_dir_all(dir).map_err(|e| LearnerError::io(dir, e))?;
-    let name = format!("ckpt-{:010}", dqn.iteration);
-    let tmp = dir.join(format!(".tmp-{name}-{}", std::process::id()));
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(|e| LearnerError::io(&tmp, e))?;
-    }
-    std::fs::create_dir(&tmp).map_err(|e| LearnerError::io(&tmp, e))?;
     let state = State {
         format_version: FORMAT_VERSION,
         iteration: dqn.iteration,
         net: *dqn.online.config(),
         dqn: dqn.cfg,
     };
-    write(
-        &tmp.join("state.json"),
-        &serde_json::to_vec_pretty(&state).expect("json"),
-    )?;
-    write(
-        &tmp.join("online.blob"),
-        &blob::encode(&dqn.online, dqn.iteration),
-    )?;
-    write(
-        &tmp.join("target.blob"),
-        &blob::encode(&dqn.target, dqn.iteration),
-    )?;
     let mut adam = Vec::new();
     adam.extend_from_slice(&ADAM_MAGIC);
     adam.extend_from_slice(&dqn.adam.step.to_le_bytes());
@@ -89,41 +66,22 @@ pub fn save(dir: &Path, dqn: &Dqn, keep: usize) -> Result<PathBuf> {
     }
     let crc = crc32fast::hash(&adam);
     adam.extend_from_slice(&crc.to_le_bytes());
-    write(&tmp.join("adam.bin"), &adam)?;
-    write(&tmp.join("DONE"), dqn.iteration.to_string().as_bytes())?;
-    let fin = dir.join(&name);
-    if fin.exists() {
-        std::fs::remove_dir_all(&fin).map_err(|e| LearnerError::io(&fin, e))?;
-    }
-    std::fs::rename(&tmp, &fin).map_err(|e| LearnerError::io(&fin, e))?;
-    let all = list(dir)?;
-    for (_, old) in all.iter().rev().skip(keep.max(1)) {
-        std::fs::remove_dir_all(old).map_err(|e| LearnerError::io(old, e))?;
-    }
-    Ok(fin)
+    let files: [(&str, &[u8]); 4] = [
+        (
+            "state.json",
+            &serde_json::to_vec_pretty(&state).expect("json"),
+        ),
+        ("online.blob", &blob::encode(&dqn.online, dqn.iteration)),
+        ("target.blob", &blob::encode(&dqn.target, dqn.iteration)),
+        ("adam.bin", &adam),
+    ];
+    ckptdir::write(dir, dqn.iteration, 10, &files, keep)
+        .map_err(|e| LearnerError::io(e.path, e.source))
 }
 
 /// Complete checkpoints in `dir`, oldest first, with their iterations.
 pub fn list(dir: &Path) -> Result<Vec<(u64, PathBuf)>> {
-    let mut out = Vec::new();
-    let rd = match std::fs::read_dir(dir) {
-        Ok(rd) => rd,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(out),
-        Err(e) => return Err(LearnerError::io(dir, e)),
-    };
-    for entry in rd.flatten() {
-        let name = entry.file_name().to_string_lossy().into_owned();
-        if let Some(it) = name
-            .strip_prefix("ckpt-")
-            .and_then(|s| s.parse::<u64>().ok())
-        {
-            if entry.path().join("DONE").is_file() {
-                out.push((it, entry.path()));
-            }
-        }
-    }
-    out.sort();
-    Ok(out)
+    ckptdir::list(dir).map_err(|e| LearnerError::io(e.path, e.source))
 }
 
 /// The newest complete checkpoint in `dir`, if any.
@@ -134,7 +92,7 @@ pub fn latest(dir: &Path) -> Result<Option<PathBuf>> {
 /// Loads a checkpoint directory onto `device`: networks, optimizer state and
 /// iteration exactly as saved.
 pub fn load(path: &Path, device: Device) -> Result<Dqn> {
-    if !path.join("DONE").is_file() {
+    if !ckptdir::is_complete(path) {
         return Err(LearnerError::ckpt(path, "incomplete (no DONE marker)"));
     }
     let state: State = serde_json::from_slice(&read(&path.join("state.json"))?)

@@ -22,53 +22,14 @@ fn io(path: &Path, e: std::io::Error) -> ReplayError {
 pub fn save(table: &Table, dir: &Path, keep: usize) -> Result<PathBuf> {
     let snapshot = table.snapshot();
     let info = table.info();
-    std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
-    let name = format!("ckpt-{:012}", info.inserts);
-    let tmp = dir.join(format!(".tmp-{name}-{}", std::process::id()));
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(|e| io(&tmp, e))?;
-    }
-    std::fs::create_dir(&tmp).map_err(|e| io(&tmp, e))?;
-    let write = |f: &str, b: &[u8]| std::fs::write(tmp.join(f), b).map_err(|e| io(&tmp.join(f), e));
-    write("table.bin", &snapshot)?;
-    write(
-        "meta.json",
-        &serde_json::to_vec_pretty(&info).expect("json"),
-    )?;
-    write("DONE", info.inserts.to_string().as_bytes())?;
-    let fin = dir.join(&name);
-    if fin.exists() {
-        std::fs::remove_dir_all(&fin).map_err(|e| io(&fin, e))?;
-    }
-    std::fs::rename(&tmp, &fin).map_err(|e| io(&fin, e))?;
-    let all = list(dir)?;
-    for (_, old) in all.iter().rev().skip(keep.max(1)) {
-        std::fs::remove_dir_all(old).map_err(|e| io(old, e))?;
-    }
-    Ok(fin)
+    let meta = serde_json::to_vec_pretty(&info).expect("json");
+    let files: [(&str, &[u8]); 2] = [("table.bin", &snapshot), ("meta.json", &meta)];
+    ckptdir::write(dir, info.inserts, 12, &files, keep).map_err(|e| io(&e.path, e.source))
 }
 
 /// Complete checkpoints in `dir`, oldest first.
 pub fn list(dir: &Path) -> Result<Vec<(u64, PathBuf)>> {
-    let mut out = Vec::new();
-    let rd = match std::fs::read_dir(dir) {
-        Ok(rd) => rd,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(out),
-        Err(e) => return Err(io(dir, e)),
-    };
-    for entry in rd.flatten() {
-        let name = entry.file_name().to_string_lossy().into_owned();
-        if let Some(n) = name
-            .strip_prefix("ckpt-")
-            .and_then(|s| s.parse::<u64>().ok())
-        {
-            if entry.path().join("DONE").is_file() {
-                out.push((n, entry.path()));
-            }
-        }
-    }
-    out.sort();
-    Ok(out)
+    ckptdir::list(dir).map_err(|e| io(&e.path, e.source))
 }
 
 /// Loads one checkpoint directory into a table with configuration `cfg`.
@@ -77,7 +38,7 @@ pub fn load(path: &Path, cfg: TableConfig) -> Result<Table> {
         path: path.to_path_buf(),
         msg: m,
     };
-    if !path.join("DONE").is_file() {
+    if !ckptdir::is_complete(path) {
         return Err(ck("incomplete (no DONE marker)".into()));
     }
     let bytes =
