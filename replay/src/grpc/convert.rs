@@ -33,8 +33,8 @@ pub fn observation_to_proto(o: &Observation) -> pb::Observation {
     }
 }
 
-/// A wire observation as the core type; shapes are checked (values are
-/// checked again by the table).
+/// A wire observation as the core type. Only the byte lengths are checked
+/// here; values (finite, mask 0 or 1) are checked by the table, once.
 pub fn observation_from_proto(o: &pb::Observation, field: &'static str) -> Result<Observation> {
     let bad = |m: String| Err(ReplayError::invalid(field, m));
     if o.heights.len() != 4 * N {
@@ -49,9 +49,6 @@ pub fn observation_from_proto(o: &pb::Observation, field: &'static str) -> Resul
             "target_mask has {} bytes, expected {N}",
             o.target_mask.len()
         ));
-    }
-    if o.target_mask.iter().any(|b| *b > 1) {
-        return bad("target_mask values must be 0 or 1".into());
     }
     if o.object_mask.len() != 8 {
         return bad(format!(
