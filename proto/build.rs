@@ -3,6 +3,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     std::env::set_var("PROTOC", protoc_bin_vendored::protoc_bin_path()?);
     let out = std::path::PathBuf::from(std::env::var("OUT_DIR")?);
     tonic_build::configure()
+        // Byte fields as `bytes::Bytes`: received heightmaps are slices of
+        // the receive buffer, not copies.
+        .bytes(["."])
         .file_descriptor_set_path(out.join("descriptor.bin"))
         .compile_protos(&["replay.proto"], &["."])?;
     println!("cargo:rerun-if-changed=replay.proto");

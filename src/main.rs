@@ -84,8 +84,12 @@ enum BenchCommand {
     /// (internal) One writer process of `bench replay`.
     #[command(hide = true)]
     ReplayWriter {
-        #[arg(long)]
-        addr: String,
+        /// gRPC address of the service.
+        #[arg(long, required_unless_present = "shm_service")]
+        addr: Option<String>,
+        /// iceoryx2 service name: write over shared memory instead.
+        #[arg(long, conflicts_with = "addr")]
+        shm_service: Option<String>,
         #[arg(long)]
         id: u64,
         #[arg(long)]
@@ -210,16 +214,59 @@ struct BenchSimArgs {
 }
 
 fn main() {
+    let cli = Cli::parse();
+    if matches!(
+        cli.command,
+        Command::Replay(ReplayCommand::Serve(_))
+            | Command::Bench(BenchCommand::Replay(_) | BenchCommand::ReplayWriter { .. })
+    ) {
+        reexec_with_huge_pages();
+    }
     tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                // iceoryx2 warns that it runs on its built-in defaults.
+                .unwrap_or_else(|_| "info,iceoryx2_bb_loggers=error".into()),
         )
         .with_writer(std::io::stderr)
         .init();
-    if let Err(e) = run(Cli::parse()) {
+    if let Err(e) = run(cli) {
         eprintln!("error: {e:#}");
         std::process::exit(1);
     }
+}
+
+/// glibc reads its tunables only when a program starts, so processes that
+/// move gigabytes of observations re-execute themselves once with
+/// `glibc.malloc.hugetlb=1`: malloc then asks for transparent huge pages,
+/// and the kernel's clearing of fresh 4 KiB pages, which was most of the
+/// replay service's time, shrinks (BENCHMARKS.md, replay section).
+/// `SAFEPICKING_HUGEPAGES=0` turns this off; other tunables are kept.
+fn reexec_with_huge_pages() {
+    use std::os::unix::process::CommandExt;
+    const TUNABLE: &str = "glibc.malloc.hugetlb=1";
+    let current = std::env::var("GLIBC_TUNABLES").unwrap_or_default();
+    if current.contains("glibc.malloc.hugetlb")
+        || std::env::var("SAFEPICKING_HUGEPAGES").is_ok_and(|v| v == "0")
+    {
+        return;
+    }
+    let Ok(exe) = std::env::current_exe() else {
+        return;
+    };
+    let tunables = if current.is_empty() {
+        TUNABLE.to_string()
+    } else {
+        format!("{current}:{TUNABLE}")
+    };
+    let mut args = std::env::args_os();
+    let mut cmd = std::process::Command::new(exe);
+    if let Some(arg0) = args.next() {
+        cmd.arg0(arg0);
+    }
+    // `exec` returns only if it failed; then go on without huge pages.
+    let err = cmd.args(args).env("GLIBC_TUNABLES", tunables).exec();
+    eprintln!("note: could not re-execute with huge pages ({err}); continuing without");
 }
 
 fn run(cli: Cli) -> Result<()> {
@@ -230,9 +277,24 @@ fn run(cli: Cli) -> Result<()> {
         Command::Bench(BenchCommand::Learner(a)) => bench_learner(a),
         Command::Replay(ReplayCommand::Serve(a)) => replay_serve(a),
         Command::Bench(BenchCommand::Replay(a)) => bench_replay(a),
-        Command::Bench(BenchCommand::ReplayWriter { addr, id, episodes }) => {
-            let n = replay::bench::writer(&addr, id, episodes)?;
-            println!("{n}");
+        Command::Bench(BenchCommand::ReplayWriter {
+            addr,
+            shm_service,
+            id,
+            episodes,
+        }) => {
+            let r = match (addr, shm_service) {
+                (_, Some(service)) => {
+                    let cfg = replay::shm::ShmConfig {
+                        service,
+                        ..Default::default()
+                    };
+                    replay::bench::shm_writer(&cfg, id, episodes)?
+                }
+                (Some(addr), None) => replay::bench::writer(&addr, id, episodes)?,
+                (None, None) => bail!("--addr or --shm-service is required"),
+            };
+            println!("{} {} {}", r.inserted, r.start_s, r.end_s);
             Ok(())
         }
     }
@@ -513,47 +575,96 @@ fn replay_serve(a: ReplayServeArgs) -> Result<()> {
     })
 }
 
+/// Runs the 2 writer processes of `bench replay` with `target` arguments;
+/// returns steps stored, the earliest start and the latest end (Unix seconds).
+fn run_writers(target: &[&str], episodes: u64) -> Result<(u64, f64, f64)> {
+    let exe = std::env::current_exe()?;
+    let writers: Vec<_> = (0..2)
+        .map(|id| {
+            std::process::Command::new(&exe)
+                .args(["bench", "replay-writer", "--id", &id.to_string()])
+                .args(target)
+                .args(["--episodes", &episodes.to_string()])
+                .stdout(std::process::Stdio::piped())
+                .spawn()
+        })
+        .collect::<std::io::Result<_>>()?;
+    let (mut inserted, mut first, mut last) = (0u64, f64::MAX, 0.0f64);
+    for w in writers {
+        let out = w.wait_with_output()?;
+        if !out.status.success() {
+            bail!("a writer process failed: {:?}", out.status);
+        }
+        let text = String::from_utf8_lossy(&out.stdout);
+        let v: Vec<f64> = text
+            .split_whitespace()
+            .map(|x| x.parse::<f64>())
+            .collect::<Result<_, _>>()
+            .with_context(|| format!("writer report {text:?}"))?;
+        let [n, start, end] = v[..] else {
+            bail!("writer report {text:?}: expected 3 numbers");
+        };
+        inserted += n as u64;
+        first = first.min(start);
+        last = last.max(end);
+    }
+    Ok((inserted, first, last))
+}
+
+/// Inserts/s over iceoryx2: 2 writer processes publish into a table in this
+/// process; timed from the first publish until the table has stored every step.
+fn bench_replay_shm(episodes: u64) -> Result<f64> {
+    use std::sync::atomic::Ordering::Relaxed;
+    let cfg = replay::shm::ShmConfig {
+        service: format!("safepicking/bench-replay-{}", std::process::id()),
+        ..Default::default()
+    };
+    let table = std::sync::Arc::new(replay::table::Table::new(replay::bench::throughput_table())?);
+    let ingest = replay::shm::ShmIngest::start(table.clone(), cfg.clone())?;
+    let stats = ingest.stats();
+    let (sent, first, _) = run_writers(&["--shm-service", &cfg.service], episodes)?;
+    let wait = Instant::now();
+    while stats.stored.load(Relaxed) + stats.rejected.load(Relaxed) < sent {
+        if wait.elapsed() > Duration::from_secs(60) {
+            bail!(
+                "shm: only {} of {sent} steps stored after 60 s",
+                stats.stored.load(Relaxed)
+            );
+        }
+        std::thread::sleep(Duration::from_micros(200));
+    }
+    let end = replay::bench::unix_now();
+    let stored = stats.stored.load(Relaxed);
+    if stored != sent {
+        bail!("shm: {stored} of {sent} steps stored (the rest were refused)");
+    }
+    ingest.stop();
+    let secs = (end - first).max(1e-9);
+    eprintln!("iceoryx2: {stored} steps stored in {secs:.2} s");
+    Ok(stored as f64 / secs)
+}
+
 fn bench_replay(a: BenchReplayArgs) -> Result<()> {
     let server = replay::bench::start_server(replay::bench::throughput_table())?;
     eprintln!(
         "benchmarking the replay service on {} with 2 writer processes x {} episodes",
         server.addr, a.episodes
     );
-    let exe = std::env::current_exe()?;
     let t = Instant::now();
-    let writers: Vec<_> = (0..2)
-        .map(|id| {
-            std::process::Command::new(&exe)
-                .args([
-                    "bench",
-                    "replay-writer",
-                    "--addr",
-                    &server.addr,
-                    "--id",
-                    &id.to_string(),
-                ])
-                .args(["--episodes", &a.episodes.to_string()])
-                .stdout(std::process::Stdio::piped())
-                .spawn()
-        })
-        .collect::<std::io::Result<_>>()?;
-    let mut inserted = 0u64;
-    for w in writers {
-        let out = w.wait_with_output()?;
-        if !out.status.success() {
-            bail!("a writer process failed: {:?}", out.status);
-        }
-        inserted += String::from_utf8_lossy(&out.stdout)
-            .trim()
-            .parse::<u64>()
-            .unwrap_or(0);
-    }
-    let insert_s = t.elapsed().as_secs_f64();
+    let (inserted, first, last) = run_writers(&["--addr", &server.addr], a.episodes)?;
+    // From the first writer's first insert to the last writer's last ack
+    // (process start-up excluded).
+    let insert_s = (last - first).max(1e-9);
+    eprintln!(
+        "gRPC: {inserted} steps in {insert_s:.2} s ({:.2} s with process start-up)",
+        t.elapsed().as_secs_f64()
+    );
     let info = server.table.info();
     let grpc_inserts_per_s = inserted as f64 / insert_s;
     let bytes_per_transition = info.bytes as f64 / info.size.max(1) as f64;
     let samples_per_s =
         replay::bench::sampler(&server.addr, 128, Duration::from_secs_f64(a.sample_seconds))?;
+    let shm_inserts_per_s = bench_replay_shm(a.episodes)?;
     let wire = 2.0 * (128.0 * 128.0 * 5.0 + 4.0 * (120.0 + 35.0));
     println!("| measure | value | anchor (Reverb 0.14, this machine) |");
     println!("|---|---|---|");
@@ -566,11 +677,14 @@ fn bench_replay(a: BenchReplayArgs) -> Result<()> {
         samples_per_s * wire / 1e6
     );
     println!("| bytes stored per transition | {bytes_per_transition:.0} | goal <= 90 000 |");
-    println!("| inserts/s, iceoryx2 | not implemented yet | - |");
+    println!(
+        "| inserts/s, iceoryx2, 2 writer processes | {shm_inserts_per_s:.0} ({:.0} MB/s) | 3 970 (655 MB/s) |",
+        shm_inserts_per_s * wire / 1e6
+    );
     if let Some(path) = a.json {
         let v = serde_json::json!({
             "grpc_inserts_per_s": grpc_inserts_per_s,
-            "shm_inserts_per_s": serde_json::Value::Null,
+            "shm_inserts_per_s": shm_inserts_per_s,
             "samples_per_s": samples_per_s,
             "bytes_per_transition": bytes_per_transition,
             "transitions_inserted": inserted,

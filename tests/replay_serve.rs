@@ -8,10 +8,11 @@ use std::time::Duration;
 
 use replay::grpc::client::{BlockingClient, ClientConfig};
 use replay::table::InsertStep;
+use replay::PackedObservation;
 use replay::ReplayError;
 use sim::Observation;
 
-fn obs() -> Observation {
+fn obs() -> PackedObservation {
     let n = 128 * 128;
     let mut hm = vec![0.02f32; 2 * n];
     hm[n..].iter_mut().for_each(|v| *v = 0.0);
@@ -20,14 +21,14 @@ fn obs() -> Observation {
     objects[1] = 1.0;
     let mut mask = vec![false; 8];
     mask[0] = true;
-    Observation {
+    PackedObservation::pack(&Observation {
         heightmap: Arc::from(hm),
         objects,
         object_mask: mask,
         ee_history: vec![0.0; 35],
         num_classes: 7,
         grasp_xy: [0.5, 0.0],
-    }
+    })
 }
 
 fn steps(episode: u64) -> Vec<InsertStep> {
@@ -137,7 +138,16 @@ fn serve_with_token_metrics_and_checkpoint_on_sigterm() {
     drop(anon);
     let m = scrape(&p.metrics);
     assert!(m.contains("safepicking_replay_inserts_total 3"), "{m}");
-    assert!(m.contains("safepicking_replay_samples_total 4"), "{m}");
+    // The client's open sample stream draws ahead (a few batches this small).
+    let samples: u64 = m
+        .lines()
+        .find_map(|l| l.strip_prefix("safepicking_replay_samples_total "))
+        .and_then(|v| v.trim().parse().ok())
+        .unwrap_or_else(|| panic!("{m}"));
+    assert!(
+        samples.is_multiple_of(4) && (4..=40).contains(&samples),
+        "{m}"
+    );
     drop(c);
     let rest = sigterm_and_wait(p);
     assert!(rest.contains("final checkpoint"), "{rest}");
@@ -146,7 +156,7 @@ fn serve_with_token_metrics_and_checkpoint_on_sigterm() {
     let p = spawn(&config);
     let mut c = BlockingClient::connect(&p.grpc, cfg).unwrap();
     let info = c.info().unwrap();
-    assert_eq!((info.size, info.inserts, info.samples), (3, 3, 4));
+    assert_eq!((info.size, info.inserts, info.samples), (3, 3, samples));
     // A client that keeps its connection open cannot hold the shutdown up for long.
     let t = std::time::Instant::now();
     sigterm_and_wait(p);

@@ -236,7 +236,7 @@ impl Dqn {
         match self.cfg.target {
             TargetUpdate::Soft { tau } => self.target.soft_update_from(&self.online, tau),
             TargetUpdate::Hard { every } => {
-                if self.iteration % every == 0 {
+                if self.iteration.is_multiple_of(every) {
                     self.target.copy_from(&self.online)?;
                 }
             }

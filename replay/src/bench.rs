@@ -6,6 +6,9 @@ use std::time::{Duration, Instant};
 
 use sim::Observation;
 
+use crate::packed::PackedObservation;
+use crate::shm::{ShmConfig, ShmWriter};
+
 use crate::grpc::client::{BlockingClient, ClientConfig};
 use crate::grpc::server::{serve, ReplayService, ServiceConfig};
 use crate::limiter::RateLimiterConfig;
@@ -21,7 +24,7 @@ pub fn observation(k: u64) -> Observation {
     let mut hm: Vec<f32> = (0..n)
         .map(|i| ((i as u64 * 2654435761 + k * 40503) % 1000) as f32 * 1e-4)
         .collect();
-    hm.extend((0..n).map(|i| f32::from((i as u64 + k) % 7 == 0)));
+    hm.extend((0..n).map(|i| f32::from((i as u64 + k).is_multiple_of(7))));
     let mut objects = vec![0.0f32; 8 * 15];
     let mut mask = vec![false; 8];
     for r in 0..8 {
@@ -94,38 +97,105 @@ pub fn start_server(cfg: TableConfig) -> Result<BenchServer> {
     })
 }
 
+/// Distinct packed observations the bench writers cycle through (made once,
+/// as an actor packs each observation once).
+pub fn observation_pool(n: u64) -> Vec<PackedObservation> {
+    (0..n)
+        .map(|k| PackedObservation::pack(&observation(k)))
+        .collect()
+}
+
+/// What one writer did: steps stored, and when its first insert started and
+/// its last ended (seconds since the Unix epoch; process start-up excluded).
+#[derive(Clone, Copy, Debug)]
+pub struct WriterReport {
+    pub inserted: u64,
+    pub start_s: f64,
+    pub end_s: f64,
+}
+
+/// Seconds since the Unix epoch (comparable across processes).
+pub fn unix_now() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs_f64())
+        .unwrap_or(0.0)
+}
+
 /// The writer loop: `episodes` episodes of 5 steps under ids from `id * 1e9`,
-/// sent 100 steps per insert stream with 64 in flight. Returns the steps inserted.
-pub fn writer(addr: &str, id: u64, episodes: u64) -> Result<u64> {
+/// sent 100 steps per insert stream with 64 in flight.
+pub fn writer(addr: &str, id: u64, episodes: u64) -> Result<WriterReport> {
+    let pool = observation_pool(61);
     let cfg = ClientConfig {
         window: 64,
         ..ClientConfig::default()
     };
     let mut c = BlockingClient::connect(addr, cfg)?;
+    let start_s = unix_now();
     let mut total = 0;
     let mut buf = Vec::new();
     for e in 0..episodes {
-        let ep = id * 1_000_000_000 + e;
-        for t in 0..5u32 {
-            let k = ep * 8 + t as u64;
-            buf.push(InsertStep {
-                episode: ep,
-                step: t,
-                observation: (t == 0).then(|| observation(k)),
-                action: t,
-                reward: -0.01,
-                terminal: t == 4,
-                next_observation: (t < 4).then(|| observation(k + 1)),
-                policy_version: 0,
-            });
-        }
+        buf.extend(episode_steps(&pool, id, e));
         if buf.len() >= 100 || e + 1 == episodes {
             let out = c.insert(&buf)?;
             total += out.iter().filter(|r| r.is_ok()).count() as u64;
             buf.clear();
         }
     }
-    Ok(total)
+    Ok(WriterReport {
+        inserted: total,
+        start_s,
+        end_s: unix_now(),
+    })
+}
+
+/// The episodes of writer `id` (5 steps each, ids from `id * 1e9`), cycling
+/// through `pool`; every step has a different heightmap.
+fn episode_steps(pool: &[PackedObservation], id: u64, e: u64) -> Vec<InsertStep> {
+    let obs = |k: u64| pool[(k % pool.len() as u64) as usize].clone();
+    let ep = id * 1_000_000_000 + e;
+    (0..5u32)
+        .map(|t| {
+            let k = ep * 8 + t as u64;
+            InsertStep {
+                episode: ep,
+                step: t,
+                observation: (t == 0).then(|| obs(k)),
+                action: t,
+                reward: -0.01,
+                terminal: t == 4,
+                next_observation: (t < 4).then(|| obs(k + 1)),
+                policy_version: 0,
+            }
+        })
+        .collect()
+}
+
+/// The shared-memory writer loop: `episodes` episodes of 5 steps published
+/// to the service of `cfg`. The clock starts once a subscriber is there.
+pub fn shm_writer(cfg: &ShmConfig, id: u64, episodes: u64) -> Result<WriterReport> {
+    let pool = observation_pool(61);
+    let mut w = ShmWriter::connect(cfg)?;
+    let wait = Instant::now();
+    while !w.has_subscriber() {
+        if wait.elapsed() > Duration::from_secs_f64(cfg.send_timeout_s) {
+            return Err(crate::ReplayError::ShmUndelivered(wait.elapsed()));
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let start_s = unix_now();
+    let mut total = 0;
+    for e in 0..episodes {
+        for s in episode_steps(&pool, id, e) {
+            w.insert(&s)?;
+            total += 1;
+        }
+    }
+    Ok(WriterReport {
+        inserted: total,
+        start_s,
+        end_s: unix_now(),
+    })
 }
 
 /// Samples batches of `batch` for `duration`; returns transitions per second.

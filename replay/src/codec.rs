@@ -12,34 +12,80 @@
 //! f32  35 end-effector values
 //! ```
 
-use std::sync::Arc;
-
-use sim::observation::{EE_HISTORY, HEIGHTMAP_SIZE, MAX_OBJECTS, POSE_DIM};
-use sim::Observation;
+use bytes::Bytes;
+use sim::observation::{EE_HISTORY, MAX_OBJECTS, POSE_DIM};
 
 use crate::error::{ReplayError, Result};
+use crate::packed::{PackedObservation, PIXELS as N};
 
-const N: usize = HEIGHTMAP_SIZE * HEIGHTMAP_SIZE;
+/// Where encoders write: a growing vector, or a fixed buffer (shared memory).
+pub trait Sink {
+    fn put(&mut self, b: &[u8]);
+}
 
-fn put_f32s(out: &mut Vec<u8>, v: &[f32]) {
+impl Sink for Vec<u8> {
+    fn put(&mut self, b: &[u8]) {
+        self.extend_from_slice(b);
+    }
+}
+
+/// Writes into uninitialised memory from the front; [`UninitCursor::written`]
+/// says how far. Writing past the end panics.
+pub struct UninitCursor<'a> {
+    buf: &'a mut [std::mem::MaybeUninit<u8>],
+    pos: usize,
+}
+
+impl<'a> UninitCursor<'a> {
+    pub fn new(buf: &'a mut [std::mem::MaybeUninit<u8>]) -> Self {
+        Self { buf, pos: 0 }
+    }
+
+    /// Bytes written so far (all initialised).
+    pub fn written(&self) -> usize {
+        self.pos
+    }
+}
+
+impl Sink for UninitCursor<'_> {
+    fn put(&mut self, b: &[u8]) {
+        let dst = &mut self.buf[self.pos..self.pos + b.len()];
+        // SAFETY: `dst` (bounds-checked above) and `b` are distinct slices of
+        // equal length, and `MaybeUninit<u8>` has the layout of `u8`.
+        unsafe { std::ptr::copy_nonoverlapping(b.as_ptr(), dst.as_mut_ptr().cast::<u8>(), b.len()) }
+        self.pos += b.len();
+    }
+}
+
+fn put_f32s(out: &mut impl Sink, v: &[f32]) {
     for x in v {
-        out.extend_from_slice(&x.to_le_bytes());
+        out.put(&x.to_le_bytes());
     }
 }
 
 /// Appends `o`; with `shared`, the heightmap is left out (the decoder reuses
 /// the previous observation's).
-pub fn encode_into(out: &mut Vec<u8>, o: &Observation, shared: bool) {
-    out.push(o.num_classes as u8);
+pub fn encode_into(out: &mut impl Sink, o: &PackedObservation, shared: bool) {
+    out.put(&[o.num_classes]);
     put_f32s(out, &o.grasp_xy);
-    out.push(u8::from(shared));
+    out.put(&[u8::from(shared)]);
     if !shared {
-        put_f32s(out, &o.heightmap[..N]);
-        out.extend(o.heightmap[N..2 * N].iter().map(|v| u8::from(*v > 0.5)));
+        out.put(&o.heights);
+        out.put(&o.target_mask);
     }
     put_f32s(out, &o.objects);
-    out.extend(o.object_mask.iter().map(|m| u8::from(*m)));
+    out.put(&o.object_mask);
     put_f32s(out, &o.ee_history);
+}
+
+/// Bytes [`encode_into`] appends for `o`.
+pub fn encoded_len(o: &PackedObservation, shared: bool) -> usize {
+    let hm = if shared {
+        0
+    } else {
+        o.heights.len() + o.target_mask.len()
+    };
+    1 + 8 + 1 + hm + 4 * o.objects.len() + o.object_mask.len() + 4 * o.ee_history.len()
 }
 
 /// A cursor over bytes with bounds-checked reads.
@@ -94,35 +140,153 @@ impl<'a> Reader<'a> {
     }
 }
 
-/// Reads one observation; `previous` supplies a shared heightmap.
-pub fn decode(r: &mut Reader, previous: Option<&Observation>) -> Result<Observation> {
-    let c = r.u8()? as usize;
+/// Reads one observation; `previous` supplies a shared heightmap. Values
+/// are not checked here (tables check what they store).
+pub fn decode(r: &mut Reader, previous: Option<&PackedObservation>) -> Result<PackedObservation> {
+    let c = r.u8()?;
     let grasp = r.f32s(2)?;
     let shared = r.u8()? == 1;
-    let heightmap: Arc<[f32]> = if shared {
-        previous
-            .ok_or_else(|| {
-                ReplayError::invalid(
-                    "encoded data",
-                    "shared heightmap without a previous observation",
-                )
-            })?
-            .heightmap
-            .clone()
+    let (heights, target_mask) = if shared {
+        let p = previous.ok_or_else(|| {
+            ReplayError::invalid(
+                "encoded data",
+                "shared heightmap without a previous observation",
+            )
+        })?;
+        (p.heights.clone(), p.target_mask.clone())
     } else {
-        let mut hm = r.f32s(N)?;
-        hm.extend(r.take(N)?.iter().map(|b| f32::from(*b)));
-        Arc::from(hm)
+        (
+            Bytes::copy_from_slice(r.take(4 * N)?),
+            Bytes::copy_from_slice(r.take(N)?),
+        )
     };
-    let objects = r.f32s(MAX_OBJECTS * (1 + c + POSE_DIM))?;
-    let object_mask = r.take(MAX_OBJECTS)?.iter().map(|b| *b == 1).collect();
+    let objects = r.f32s(MAX_OBJECTS * (1 + c as usize + POSE_DIM))?;
+    let object_mask = r.take(MAX_OBJECTS)?.to_vec();
     let ee_history = r.f32s(EE_HISTORY * POSE_DIM)?;
-    Ok(Observation {
-        heightmap,
+    Ok(PackedObservation {
+        num_classes: c,
+        grasp_xy: [grasp[0], grasp[1]],
+        heights,
+        target_mask,
         objects,
         object_mask,
         ee_history,
-        num_classes: c,
-        grasp_xy: [grasp[0], grasp[1]],
     })
+}
+
+/// First bytes of an encoded step (format version 1).
+pub const STEP_MAGIC: [u8; 4] = *b"SPS1";
+
+/// Appends one step: magic, episode u64, step u32, action u32, reward f32,
+/// terminal u8, policy version u64, flags u8 (bit 0: observation present,
+/// bit 1: next observation present), then the present observations.
+pub fn encode_step(out: &mut impl Sink, s: &crate::table::InsertStep) {
+    out.put(&STEP_MAGIC);
+    out.put(&s.episode.to_le_bytes());
+    out.put(&s.step.to_le_bytes());
+    out.put(&s.action.to_le_bytes());
+    out.put(&s.reward.to_le_bytes());
+    out.put(&[u8::from(s.terminal)]);
+    out.put(&s.policy_version.to_le_bytes());
+    out.put(&[u8::from(s.observation.is_some()) | (u8::from(s.next_observation.is_some()) << 1)]);
+    for o in [&s.observation, &s.next_observation].into_iter().flatten() {
+        encode_into(out, o, false);
+    }
+}
+
+/// Bytes [`encode_step`] appends for `s`.
+pub fn encoded_step_len(s: &crate::table::InsertStep) -> usize {
+    4 + 8
+        + 4
+        + 4
+        + 4
+        + 1
+        + 8
+        + 1
+        + [&s.observation, &s.next_observation]
+            .into_iter()
+            .flatten()
+            .map(|o| encoded_len(o, false))
+            .sum::<usize>()
+}
+
+/// Reads a step written by [`encode_step`]; the whole of `bytes` must be one step.
+pub fn decode_step(bytes: &[u8]) -> Result<crate::table::InsertStep> {
+    let mut r = Reader::new(bytes);
+    if r.take(4)? != STEP_MAGIC {
+        return Err(ReplayError::invalid(
+            "encoded step",
+            "bad magic (not a SafePicking step, or another format version)",
+        ));
+    }
+    let episode = r.u64()?;
+    let step = r.u32()?;
+    let action = r.u32()?;
+    let reward = r.f32()?;
+    let terminal = r.u8()? == 1;
+    let policy_version = r.u64()?;
+    let flags = r.u8()?;
+    let observation = (flags & 1 != 0).then(|| decode(&mut r, None)).transpose()?;
+    let next_observation = (flags & 2 != 0).then(|| decode(&mut r, None)).transpose()?;
+    if r.pos != bytes.len() {
+        return Err(ReplayError::invalid(
+            "encoded step",
+            format!("{} trailing bytes", bytes.len() - r.pos),
+        ));
+    }
+    Ok(crate::table::InsertStep {
+        episode,
+        step,
+        observation,
+        action,
+        reward,
+        terminal,
+        next_observation,
+        policy_version,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::table::InsertStep;
+
+    #[test]
+    fn step_round_trip_and_truncation() {
+        let o = PackedObservation::pack(&crate::bench::observation(2));
+        let s = InsertStep {
+            episode: 9,
+            step: 0,
+            observation: Some(o.clone()),
+            action: 17,
+            reward: -0.25,
+            terminal: false,
+            next_observation: Some(o),
+            policy_version: 4,
+        };
+        let mut b = Vec::new();
+        encode_step(&mut b, &s);
+        assert_eq!(b.len(), encoded_step_len(&s));
+        let d = decode_step(&b).unwrap();
+        assert_eq!(d.observation, s.observation);
+        assert_eq!(d.next_observation, s.next_observation);
+        assert_eq!(
+            (
+                d.episode,
+                d.step,
+                d.action,
+                d.reward,
+                d.terminal,
+                d.policy_version
+            ),
+            (9, 0, 17, -0.25, false, 4)
+        );
+        assert!(decode_step(&b[..b.len() - 1]).is_err());
+        b.push(0);
+        assert!(decode_step(&b)
+            .unwrap_err()
+            .to_string()
+            .contains("trailing"));
+        assert!(decode_step(b"nope").is_err());
+    }
 }

@@ -44,6 +44,13 @@ pub enum ReplayError {
     /// A remote call failed (client side): the gRPC status code and message.
     #[error("replay service {code:?}: {message}")]
     Rpc { code: tonic::Code, message: String },
+    /// Shared-memory transport (iceoryx2) failure: what was being done and why.
+    #[error("shared-memory transport: {0}")]
+    Shm(String),
+    /// No subscriber drained the shared-memory queue in time (the replay
+    /// service is gone or overloaded); the step was not delivered.
+    #[error("shared-memory transport: no subscriber took the step within {0:?}")]
+    ShmUndelivered(Duration),
     /// I/O with the path it happened on.
     #[error("I/O error on {path}: {source}")]
     Io {

@@ -24,7 +24,10 @@ pub mod codec;
 pub mod error;
 pub mod grpc;
 pub mod limiter;
+pub mod packed;
 pub mod selectors;
+pub mod shm;
 pub mod table;
 
 pub use error::{ReplayError, Result, Side};
+pub use packed::PackedObservation;

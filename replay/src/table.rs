@@ -9,11 +9,10 @@ use std::time::{Duration, Instant};
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use sim::observation::{EE_HISTORY, HEIGHTMAP_SIZE, MAX_OBJECTS, POSE_DIM};
-use sim::Observation;
 
 use crate::error::{ReplayError, Result, Side};
 use crate::limiter::{RateLimiter, RateLimiterConfig};
+use crate::packed::PackedObservation;
 use crate::selectors::{Selector, SelectorConfig};
 
 /// Table settings; the defaults are DESIGN.md's.
@@ -88,12 +87,12 @@ pub struct InsertStep {
     /// Step index within the episode, from 0, without gaps.
     pub step: u32,
     /// The first observation (step 0 only).
-    pub observation: Option<Observation>,
+    pub observation: Option<PackedObservation>,
     pub action: u32,
     pub reward: f32,
     pub terminal: bool,
     /// The observation after the step (absent when terminal).
-    pub next_observation: Option<Observation>,
+    pub next_observation: Option<PackedObservation>,
     /// Parameter version the actor acted with.
     pub policy_version: u64,
 }
@@ -105,11 +104,11 @@ pub struct Sampled {
     pub probability: f64,
     /// Importance weight, normalised by the batch maximum.
     pub weight: f32,
-    pub observation: Arc<Observation>,
+    pub observation: Arc<PackedObservation>,
     pub action: u32,
     pub reward: f32,
     /// `None` when the transition is terminal.
-    pub next_observation: Option<Arc<Observation>>,
+    pub next_observation: Option<Arc<PackedObservation>>,
     pub policy_version: u64,
 }
 
@@ -143,7 +142,7 @@ struct Item {
 #[derive(Debug)]
 struct Episode {
     /// Observation `t` of the episode (the last one is the latest next observation).
-    observations: Vec<Arc<Observation>>,
+    observations: Vec<Arc<PackedObservation>>,
     live_items: usize,
     terminal: bool,
 }
@@ -164,69 +163,10 @@ pub(crate) struct State {
 
 /// The replay table.
 pub struct Table {
+    /// A copy of the configuration, for checks outside the lock.
+    cfg: TableConfig,
     state: Mutex<State>,
     changed: Condvar,
-}
-
-fn obs_bytes(o: &Observation, shared_with_previous: bool) -> u64 {
-    // Heights as f32 and the mask as one byte a pixel, as on the wire.
-    let hm = if shared_with_previous {
-        0
-    } else {
-        (HEIGHTMAP_SIZE * HEIGHTMAP_SIZE * 5) as u64
-    };
-    hm + 4 * (o.objects.len() + o.ee_history.len() + 2) as u64 + o.object_mask.len() as u64
-}
-
-/// Checks an observation's shapes and values for a table with `num_classes`.
-pub fn check_observation(o: &Observation, num_classes: usize) -> Result<()> {
-    let bad = |m: String| Err(ReplayError::invalid("observation", m));
-    let hw = 2 * HEIGHTMAP_SIZE * HEIGHTMAP_SIZE;
-    if o.heightmap.len() != hw {
-        return bad(format!(
-            "heightmap has {} values, expected {hw}",
-            o.heightmap.len()
-        ));
-    }
-    if o.num_classes != num_classes {
-        return bad(format!(
-            "{} classes, the table holds {num_classes}",
-            o.num_classes
-        ));
-    }
-    let row = 1 + num_classes + POSE_DIM;
-    if o.objects.len() != MAX_OBJECTS * row || o.object_mask.len() != MAX_OBJECTS {
-        return bad(format!(
-            "objects has {} values and object_mask {}, expected {} and {MAX_OBJECTS}",
-            o.objects.len(),
-            o.object_mask.len(),
-            MAX_OBJECTS * row
-        ));
-    }
-    if o.ee_history.len() != EE_HISTORY * POSE_DIM {
-        return bad(format!(
-            "ee_history has {} values, expected {}",
-            o.ee_history.len(),
-            EE_HISTORY * POSE_DIM
-        ));
-    }
-    let finite = o
-        .heightmap
-        .iter()
-        .chain(&o.objects)
-        .chain(&o.ee_history)
-        .chain(&o.grasp_xy)
-        .all(|v| v.is_finite());
-    if !finite {
-        return bad("non-finite values".into());
-    }
-    let mask_ok = o.heightmap[HEIGHTMAP_SIZE * HEIGHTMAP_SIZE..]
-        .iter()
-        .all(|v| *v == 0.0 || *v == 1.0);
-    if !mask_ok {
-        return bad("target mask values other than 0 and 1".into());
-    }
-    Ok(())
 }
 
 impl Table {
@@ -234,6 +174,7 @@ impl Table {
     pub fn new(cfg: TableConfig) -> Result<Self> {
         cfg.validate()?;
         Ok(Self {
+            cfg,
             state: Mutex::new(State {
                 selector: cfg.selector.build(),
                 limiter: RateLimiter::new(cfg.limiter),
@@ -290,6 +231,10 @@ impl Table {
     /// the samplers are behind (up to `timeout`). Returns the new item's key.
     /// A rejected step changes nothing.
     pub fn insert(&self, s: InsertStep, timeout: Duration) -> Result<u64> {
+        if let Err(e) = check_step_values(&s, &self.cfg) {
+            self.count_rejected();
+            return Err(e);
+        }
         let mut st = self.lock();
         if let Err(e) = st.check(&s) {
             st.rejected += 1;
@@ -328,6 +273,47 @@ impl Table {
         drop(st);
         self.changed.notify_all();
         Ok(key)
+    }
+
+    /// Stores `s` if the rate limiter allows it now, without waiting;
+    /// otherwise hands `s` back so that an async caller can do the waiting
+    /// [`Table::insert`] on a blocking thread. Refusals are `Ok(Err(..))`.
+    pub fn try_insert(&self, s: InsertStep) -> std::result::Result<Result<u64>, Box<InsertStep>> {
+        if let Err(e) = check_step_values(&s, &self.cfg) {
+            self.count_rejected();
+            return Ok(Err(e));
+        }
+        let mut st = self.lock();
+        if let Err(e) = st.check(&s) {
+            st.rejected += 1;
+            return Ok(Err(e));
+        }
+        if !st.limiter.can_insert(1) {
+            return Err(Box::new(s));
+        }
+        let key = st.store(s);
+        drop(st);
+        self.changed.notify_all();
+        Ok(Ok(key))
+    }
+
+    /// Samples `n` transitions if the rate limiter allows it now; `None`
+    /// when [`Table::sample`] would have to wait.
+    pub fn try_sample(&self, n: usize) -> Option<Result<Vec<Sampled>>> {
+        if n == 0 {
+            return Some(Err(ReplayError::invalid("sample request", "batch size 0")));
+        }
+        let mut st = self.lock();
+        if st.closed {
+            return Some(Err(ReplayError::Closed));
+        }
+        if !st.limiter.can_sample(n as u64) || st.items.is_empty() {
+            return None;
+        }
+        let out = st.draw(n);
+        drop(st);
+        self.changed.notify_all();
+        Some(Ok(out))
     }
 
     /// Samples `n` transitions, blocking until the rate limiter allows it (up
@@ -463,9 +449,9 @@ impl Table {
             b.extend_from_slice(&id.to_le_bytes());
             b.push(u8::from(ep.terminal));
             b.extend_from_slice(&(ep.observations.len() as u32).to_le_bytes());
-            let mut prev: Option<&Arc<Observation>> = None;
+            let mut prev: Option<&Arc<PackedObservation>> = None;
             for o in &ep.observations {
-                let shared = prev.is_some_and(|p| Arc::ptr_eq(&p.heightmap, &o.heightmap));
+                let shared = prev.is_some_and(|p| p.shares_heightmap(o));
                 crate::codec::encode_into(&mut b, o, shared);
                 prev = Some(o);
             }
@@ -518,13 +504,14 @@ impl Table {
                 let id = r.u64()?;
                 let terminal = r.u8()? == 1;
                 let n_obs = r.u32()?;
-                let mut observations: Vec<Arc<Observation>> = Vec::with_capacity(n_obs as usize);
+                let mut observations: Vec<Arc<PackedObservation>> =
+                    Vec::with_capacity(n_obs as usize);
                 let mut bytes_ep = 0;
                 for _ in 0..n_obs {
                     let prev = observations.last().map(|a| a.as_ref());
                     let o = decode(&mut r, prev)?;
-                    let shared = prev.is_some_and(|p| Arc::ptr_eq(&p.heightmap, &o.heightmap));
-                    bytes_ep += obs_bytes(&o, shared);
+                    let shared = prev.is_some_and(|p| p.shares_heightmap(&o));
+                    bytes_ep += o.stored_bytes(shared);
                     observations.push(Arc::new(o));
                 }
                 st.bytes += bytes_ep;
@@ -582,46 +569,57 @@ pub struct UpdateOutcome {
     pub evicted: usize,
 }
 
+/// Checks a step on its own: finite reward, action in range, the
+/// observations it must carry, and their shapes and values.
+pub fn check_step_values(s: &InsertStep, cfg: &TableConfig) -> Result<()> {
+    let bad = |m: String| Err(ReplayError::invalid("step", m));
+    if !s.reward.is_finite() {
+        return bad(format!(
+            "episode {} step {}: reward {} is not finite",
+            s.episode, s.step, s.reward
+        ));
+    }
+    if s.action as usize >= cfg.num_actions {
+        return bad(format!(
+            "action {} out of range 0..{}",
+            s.action, cfg.num_actions
+        ));
+    }
+    match (s.terminal, &s.next_observation) {
+        (false, None) => return bad("a non-terminal step needs its next observation".into()),
+        (true, Some(_)) => return bad("a terminal step has no next observation".into()),
+        _ => {}
+    }
+    match (s.step, &s.observation) {
+        (0, None) => return bad("step 0 needs the first observation".into()),
+        (1.., Some(_)) => return bad("only step 0 carries the first observation".into()),
+        _ => {}
+    }
+    if let Some(o) = &s.observation {
+        o.check(cfg.num_classes, "observation")?;
+    }
+    if let Some(o) = &s.next_observation {
+        o.check(cfg.num_classes, "next_observation")?;
+    }
+    Ok(())
+}
+
 impl State {
+    /// Order checks against the stored episodes (values were checked by
+    /// [`check_step_values`] before the lock was taken).
     fn check(&self, s: &InsertStep) -> Result<()> {
         if self.closed {
             return Err(ReplayError::Closed);
         }
         let bad = |m: String| Err(ReplayError::invalid("step", m));
-        if !s.reward.is_finite() {
-            return bad(format!(
-                "episode {} step {}: reward {} is not finite",
-                s.episode, s.step, s.reward
-            ));
-        }
-        if s.action as usize >= self.cfg.num_actions {
-            return bad(format!(
-                "action {} out of range 0..{}",
-                s.action, self.cfg.num_actions
-            ));
-        }
-        match (s.terminal, &s.next_observation) {
-            (false, None) => return bad("a non-terminal step needs its next observation".into()),
-            (true, Some(_)) => return bad("a terminal step has no next observation".into()),
-            _ => {}
-        }
-        if let Some(o) = &s.next_observation {
-            check_observation(o, self.cfg.num_classes)?;
-        }
         match (s.step, self.episodes.get(&s.episode)) {
             (0, Some(_)) => bad(format!("episode {} already exists", s.episode)),
-            (0, None) => match &s.observation {
-                Some(o) => check_observation(o, self.cfg.num_classes),
-                None => bad("step 0 needs the first observation".into()),
-            },
+            (0, None) => Ok(()),
             (_, None) => bad(format!(
                 "episode {} is unknown (evicted, or the table restarted): start a new episode",
                 s.episode
             )),
             (k, Some(ep)) => {
-                if s.observation.is_some() {
-                    return bad("only step 0 carries the first observation".into());
-                }
                 if ep.terminal {
                     return bad(format!("episode {} already ended", s.episode));
                 }
@@ -645,17 +643,18 @@ impl State {
         });
         let mut added = 0u64;
         if let Some(o) = s.observation {
-            added += obs_bytes(&o, false);
+            added += o.stored_bytes(false);
             ep.observations.push(Arc::new(o));
         }
         if let Some(mut o) = s.next_observation {
             // The heightmap is captured once per episode: share identical ones.
             let prev = ep.observations.last().expect("step 0 stored first");
-            let shared = prev.heightmap[..] == o.heightmap[..];
+            let shared = prev.heights == o.heights && prev.target_mask == o.target_mask;
             if shared {
-                o.heightmap = prev.heightmap.clone();
+                o.heights = prev.heights.clone();
+                o.target_mask = prev.target_mask.clone();
             }
-            added += obs_bytes(&o, shared);
+            added += o.stored_bytes(shared);
             ep.observations.push(Arc::new(o));
         }
         ep.live_items += 1;
@@ -693,10 +692,10 @@ impl State {
             ep.live_items -= 1;
             if ep.live_items == 0 {
                 let mut freed = 0;
-                let mut prev: Option<&Arc<Observation>> = None;
+                let mut prev: Option<&Arc<PackedObservation>> = None;
                 for o in &ep.observations {
-                    let shared = prev.is_some_and(|p| Arc::ptr_eq(&p.heightmap, &o.heightmap));
-                    freed += obs_bytes(o, shared);
+                    let shared = prev.is_some_and(|p| p.shares_heightmap(o));
+                    freed += o.stored_bytes(shared);
                     prev = Some(o);
                 }
                 self.bytes = self.bytes.saturating_sub(freed);

@@ -8,10 +8,11 @@ use replay::grpc::client::{BlockingClient, ClientConfig};
 use replay::grpc::server::{serve, ReplayService, ServiceConfig};
 use replay::limiter::RateLimiterConfig;
 use replay::table::{InsertStep, Table, TableConfig};
+use replay::PackedObservation;
 use replay::ReplayError;
 use sim::Observation;
 
-fn obs(tag: f32) -> Observation {
+fn obs(tag: f32) -> PackedObservation {
     let n = 128 * 128;
     let mut hm = vec![0.05f32; 2 * n];
     hm[n..].iter_mut().for_each(|v| *v = 0.0);
@@ -22,14 +23,14 @@ fn obs(tag: f32) -> Observation {
     objects[8] = tag;
     let mut mask = vec![false; 8];
     mask[0] = true;
-    Observation {
+    PackedObservation::pack(&Observation {
         heightmap: Arc::from(hm),
         objects,
         object_mask: mask,
         ee_history: vec![0.01; 35],
         num_classes: 7,
         grasp_xy: [0.5, -0.1],
-    }
+    })
 }
 
 fn episode(id: u64, len: u32) -> Vec<InsertStep> {
@@ -130,7 +131,13 @@ fn insert_sample_update_info_and_checkpoint_over_grpc() {
         .unwrap();
     assert_eq!((updated as usize, evicted), (16, 0));
     let info = c.info().unwrap();
-    assert_eq!((info.size, info.inserts, info.samples), (7, 7, 16));
+    assert_eq!((info.size, info.inserts), (7, 7));
+    // The open sample stream draws a few batches ahead of the caller.
+    assert!(
+        info.samples.is_multiple_of(16) && (16..=160).contains(&info.samples),
+        "{}",
+        info.samples
+    );
     let path = c.checkpoint().unwrap();
     assert!(std::path::Path::new(&path).join("DONE").is_file(), "{path}");
 }

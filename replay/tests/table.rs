@@ -8,11 +8,12 @@ use rand_chacha::ChaCha8Rng;
 use replay::limiter::RateLimiterConfig;
 use replay::selectors::{Prioritized, Selector, SelectorConfig, Uniform};
 use replay::table::{InsertStep, Table, TableConfig};
+use replay::PackedObservation;
 use replay::{ReplayError, Side};
 use sim::Observation;
 
 /// An observation whose heightmap is `h` everywhere and whose first object row holds `tag`.
-fn obs(h: f32, tag: f32) -> Observation {
+fn obs(h: f32, tag: f32) -> PackedObservation {
     let n = 128 * 128;
     let mut hm = vec![h; 2 * n];
     hm[n..].iter_mut().for_each(|v| *v = 0.0);
@@ -22,14 +23,14 @@ fn obs(h: f32, tag: f32) -> Observation {
     objects[8] = tag;
     let mut mask = vec![false; 8];
     mask[0] = true;
-    Observation {
+    PackedObservation::pack(&Observation {
         heightmap: Arc::from(hm),
         objects,
         object_mask: mask,
         ee_history: vec![0.0; 35],
         num_classes: 7,
         grasp_xy: [0.5, 0.0],
-    }
+    })
 }
 
 /// Steps of one episode of `len` steps (the last terminal); object tag = step.

@@ -69,6 +69,8 @@ pub struct BlockingClient {
     addr: String,
     cfg: ClientConfig,
     client: Option<ReplayClient<Channel>>,
+    /// The open sample stream: (batch size, timeout, stream).
+    sampling: Option<(u32, Duration, tonic::Streaming<pb::SampleBatch>)>,
 }
 
 /// Wraps a message with the bearer token, if configured.
@@ -100,6 +102,7 @@ impl BlockingClient {
             addr: addr.to_string(),
             cfg,
             client: None,
+            sampling: None,
         };
         c.ensure()?;
         Ok(c)
@@ -230,31 +233,65 @@ impl BlockingClient {
         })
     }
 
-    /// One batch of `n` transitions (waiting at most `timeout` for the rate limiter).
+    /// One batch of `n` transitions (each waiting at most `timeout` for the
+    /// rate limiter). Batches come from one open Sample stream, on which the
+    /// server draws ahead of the caller (two batches queued in the server,
+    /// plus what HTTP/2 flow control lets through: 8 MiB, less than one
+    /// batch of 128), so the caller rarely waits on the network. Batches
+    /// count toward the rate limiter when drawn.
+    /// A failed stream is reopened once, after reconnecting if need be.
     pub fn sample(&mut self, n: u32, timeout: Duration) -> Result<Vec<Sampled>> {
-        let token = self.cfg.token.clone();
-        self.call(|rt, mut client| {
-            rt.block_on(async {
+        let mut attempt = 0;
+        loop {
+            attempt += 1;
+            let open = self
+                .sampling
+                .as_ref()
+                .is_some_and(|(k, t, _)| *k == n && *t == timeout);
+            if !open {
+                self.sampling = None;
                 let req = pb::SampleRequest {
                     batch_size: n,
-                    batches: 1,
+                    batches: 0,
                     timeout_ms: timeout.as_millis().clamp(1, u32::MAX as u128) as u32,
                 };
-                let mut stream = client
-                    .sample(authed(&token, req))
-                    .await
-                    .map_err(rpc)?
-                    .into_inner();
-                let batch = stream.message().await.map_err(rpc)?.ok_or_else(|| {
-                    ReplayError::invalid("sample stream", "closed without a batch")
-                })?;
-                batch
-                    .transitions
-                    .iter()
-                    .map(transition_from_proto)
-                    .collect()
-            })
-        })
+                let req = authed(&self.cfg.token, req);
+                let mut client = self.ensure()?.clone();
+                match self.rt.block_on(client.sample(req)) {
+                    Ok(r) => self.sampling = Some((n, timeout, r.into_inner())),
+                    Err(s) => {
+                        let e = rpc(s);
+                        if retryable(&e) && attempt == 1 {
+                            self.client = None;
+                            continue;
+                        }
+                        return Err(e);
+                    }
+                }
+            }
+            let (_, _, stream) = self.sampling.as_mut().expect("opened above");
+            let got = self.rt.block_on(stream.message());
+            let e = match got {
+                Ok(Some(batch)) => {
+                    return batch
+                        .transitions
+                        .into_iter()
+                        .map(transition_from_proto)
+                        .collect()
+                }
+                Ok(None) => ReplayError::Rpc {
+                    code: tonic::Code::Unavailable,
+                    message: "sample stream closed by the server".into(),
+                },
+                Err(s) => rpc(s),
+            };
+            self.sampling = None;
+            if retryable(&e) && attempt == 1 {
+                self.client = None;
+                continue;
+            }
+            return Err(e);
+        }
     }
 
     /// New priorities; returns (updated, evicted).

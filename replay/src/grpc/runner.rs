@@ -11,6 +11,7 @@ use tokio::net::TcpListener;
 use super::server::{serve, ReplayService, ServiceConfig};
 use crate::checkpoint;
 use crate::error::{ReplayError, Result};
+use crate::shm::{ShmConfig, ShmIngest, ShmStats};
 use crate::table::{Table, TableConfig, TableInfo};
 
 /// The replay server's configuration file (TOML); every field has a default.
@@ -33,6 +34,9 @@ pub struct ServeConfig {
     /// Seconds to let open streams finish after SIGTERM before stopping.
     pub shutdown_grace_s: f64,
     pub table: TableConfig,
+    /// Same-host ingest over iceoryx2 shared memory; absent: off. Its
+    /// `num_classes` is taken from the table.
+    pub shm: Option<ShmConfig>,
 }
 
 impl Default for ServeConfig {
@@ -48,6 +52,7 @@ impl Default for ServeConfig {
             token_file: String::new(),
             shutdown_grace_s: 5.0,
             table: TableConfig::default(),
+            shm: None,
         }
     }
 }
@@ -56,6 +61,9 @@ impl ServeConfig {
     /// Validates everything once, at start.
     pub fn validate(&self) -> Result<()> {
         self.table.validate()?;
+        if let Some(s) = &self.shm {
+            s.validate()?;
+        }
         for (name, v) in [
             ("insert_timeout_s", self.insert_timeout_s),
             ("sample_timeout_s", self.sample_timeout_s),
@@ -86,8 +94,9 @@ impl ServeConfig {
     }
 }
 
-/// Prometheus text exposition of the table statistics.
-pub fn render_metrics(i: &TableInfo) -> String {
+/// Prometheus text exposition of the table statistics (and of the
+/// shared-memory ingest, when it runs).
+pub fn render_metrics(i: &TableInfo, shm: Option<&ShmStats>) -> String {
     let mut s = String::new();
     let mut m = |name: &str, kind: &str, help: &str, v: f64| {
         s.push_str(&format!(
@@ -160,15 +169,48 @@ pub fn render_metrics(i: &TableInfo) -> String {
         "Bytes of stored observation data.",
         i.bytes as f64,
     );
+    if let Some(x) = shm {
+        use std::sync::atomic::Ordering::Relaxed;
+        m(
+            "safepicking_replay_shm_received_total",
+            "counter",
+            "Steps taken from shared memory.",
+            x.received.load(Relaxed) as f64,
+        );
+        m(
+            "safepicking_replay_shm_stored_total",
+            "counter",
+            "Steps from shared memory that the table stored.",
+            x.stored.load(Relaxed) as f64,
+        );
+        m(
+            "safepicking_replay_shm_rejected_total",
+            "counter",
+            "Steps from shared memory that were refused.",
+            x.rejected.load(Relaxed) as f64,
+        );
+        m(
+            "safepicking_replay_shm_dead_nodes_removed_total",
+            "counter",
+            "Dead iceoryx2 nodes whose resources were removed.",
+            x.dead_nodes_removed.load(Relaxed) as f64,
+        );
+        m(
+            "safepicking_replay_shm_writers",
+            "gauge",
+            "Shared-memory writers connected.",
+            x.publishers.load(Relaxed) as f64,
+        );
+    }
     s
 }
 
-async fn serve_metrics(listener: TcpListener, table: Arc<Table>) {
+async fn serve_metrics(listener: TcpListener, table: Arc<Table>, shm: Option<Arc<ShmStats>>) {
     loop {
         let Ok((mut sock, _)) = listener.accept().await else {
             continue;
         };
-        let table = table.clone();
+        let (table, shm) = (table.clone(), shm.clone());
         tokio::spawn(async move {
             let mut buf = vec![0u8; 4096];
             let n = tokio::time::timeout(Duration::from_secs(5), sock.read(&mut buf))
@@ -178,7 +220,7 @@ async fn serve_metrics(listener: TcpListener, table: Arc<Table>) {
                 .unwrap_or(0);
             let req = String::from_utf8_lossy(&buf[..n]);
             let (status, body) = if req.starts_with("GET /metrics") {
-                ("200 OK", render_metrics(&table.info()))
+                ("200 OK", render_metrics(&table.info(), shm.as_deref()))
             } else {
                 ("404 Not Found", "try /metrics\n".to_string())
             };
@@ -214,8 +256,26 @@ pub async fn run(
         None => Table::new(cfg.table)?,
     };
     let table = Arc::new(table);
+    let ingest = match &cfg.shm {
+        Some(s) => {
+            let s = ShmConfig {
+                num_classes: cfg.table.num_classes,
+                ..s.clone()
+            };
+            let name = s.service.clone();
+            let t = table.clone();
+            let ingest = tokio::task::spawn_blocking(move || ShmIngest::start(t, s))
+                .await
+                .map_err(|e| ReplayError::Shm(e.to_string()))??;
+            tracing::info!(service = %name, "shared-memory ingest subscribed");
+            println!("shm ingest on iceoryx2 service {name}");
+            Some(ingest)
+        }
+        None => None,
+    };
     if let Some(l) = metrics {
-        tokio::spawn(serve_metrics(l, table.clone()));
+        let stats = ingest.as_ref().map(|i| i.stats());
+        tokio::spawn(serve_metrics(l, table.clone(), stats));
     }
     if let (Some(d), true) = (dir.clone(), cfg.checkpoint_every_s > 0) {
         let (table, keep, every) = (table.clone(), cfg.keep_checkpoints, cfg.checkpoint_every_s);
@@ -265,6 +325,11 @@ pub async fn run(
             // shutdown forever; after the grace period the server stops anyway.
             tracing::warn!("connections still open after {grace:?}; stopping anyway");
         }
+    }
+    if let Some(i) = ingest {
+        tokio::task::spawn_blocking(move || i.stop())
+            .await
+            .map_err(|e| ReplayError::Shm(e.to_string()))?;
     }
     match dir {
         Some(d) => {

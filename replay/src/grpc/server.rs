@@ -90,38 +90,35 @@ impl Replay for ReplayService {
                 let seq = msg.seq;
                 let parsed = msg
                     .step
-                    .as_ref()
                     .ok_or_else(|| crate::ReplayError::invalid("insert request", "missing step"))
                     .and_then(step_from_proto);
-                let ack = match parsed {
+                let stored = match parsed {
                     Err(e) => {
                         table.count_rejected();
-                        pb::InsertAck {
-                            seq,
-                            key: 0,
-                            error: e.to_string(),
-                        }
+                        Err(e.to_string())
                     }
-                    Ok(step) => {
-                        let t = table.clone();
-                        match tokio::task::spawn_blocking(move || t.insert(step, timeout)).await {
-                            Ok(Ok(key)) => pb::InsertAck {
-                                seq,
-                                key,
-                                error: String::new(),
-                            },
-                            Ok(Err(e)) => pb::InsertAck {
-                                seq,
-                                key: 0,
-                                error: e.to_string(),
-                            },
-                            Err(e) => pb::InsertAck {
-                                seq,
-                                key: 0,
-                                error: format!("internal: {e}"),
-                            },
+                    // Stored at once when the rate limiter allows it (the
+                    // common case); otherwise wait on a blocking thread.
+                    Ok(step) => match table.try_insert(step) {
+                        Ok(r) => r.map_err(|e| e.to_string()),
+                        Err(step) => {
+                            let t = table.clone();
+                            match tokio::task::spawn_blocking(move || t.insert(*step, timeout))
+                                .await
+                            {
+                                Ok(r) => r.map_err(|e| e.to_string()),
+                                Err(e) => Err(format!("internal: {e}")),
+                            }
                         }
-                    }
+                    },
+                };
+                let ack = match stored {
+                    Ok(key) => pb::InsertAck {
+                        seq,
+                        key,
+                        error: String::new(),
+                    },
+                    Err(error) => pb::InsertAck { seq, key: 0, error },
                 };
                 if tx.send(Ok(ack)).await.is_err() {
                     break;
@@ -152,9 +149,15 @@ impl Replay for ReplayService {
         tokio::spawn(async move {
             let mut sent = 0u32;
             while r.batches == 0 || sent < r.batches {
-                let t = table.clone();
                 let n = r.batch_size as usize;
-                let out = match tokio::task::spawn_blocking(move || t.sample(n, timeout)).await {
+                let drawn = match table.try_sample(n) {
+                    Some(r) => Ok(r),
+                    None => {
+                        let t = table.clone();
+                        tokio::task::spawn_blocking(move || t.sample(n, timeout)).await
+                    }
+                };
+                let out = match drawn {
                     Ok(Ok(batch)) => Ok(pb::SampleBatch {
                         transitions: batch.iter().map(transition_to_proto).collect(),
                     }),
@@ -276,8 +279,18 @@ pub async fn serve(
         .add_service(health_service)
         .add_service(reflection)
         .add_service(replay)
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown)
+        .serve_with_incoming_shutdown(incoming(listener), shutdown)
         .await
+}
+
+/// Accepted connections with Nagle's algorithm off: acks are small writes
+/// that must not wait for the peer's delayed TCP acknowledgement.
+fn incoming(listener: TcpListener) -> impl Stream<Item = std::io::Result<tokio::net::TcpStream>> {
+    TcpListenerStream::new(listener).map(|conn| {
+        let conn = conn?;
+        conn.set_nodelay(true)?;
+        Ok(conn)
+    })
 }
 
 /// Refuses a request without the expected bearer token (constant-time compare).

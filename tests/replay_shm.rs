@@ -1,0 +1,205 @@
+//! The iceoryx2 same-host path across processes: a writer process killed
+//! with SIGKILL mid-stream, and a replay service process killed under a
+//! writer, then restarted.
+
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::Ordering::Relaxed;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use replay::grpc::client::{BlockingClient, ClientConfig};
+use replay::shm::{ShmConfig, ShmIngest, ShmWriter};
+use replay::table::{InsertStep, Table, TableConfig};
+use replay::{PackedObservation, ReplayError};
+
+/// A service name no other test (or run) uses.
+fn service(tag: &str) -> String {
+    format!("safepicking/test-{tag}-{}", std::process::id())
+}
+
+fn obs(tag: f32) -> PackedObservation {
+    let mut o = PackedObservation::pack(&replay::bench::observation(3));
+    o.objects[8] = tag;
+    o
+}
+
+fn episode(id: u64, len: u32) -> Vec<InsertStep> {
+    (0..len)
+        .map(|t| InsertStep {
+            episode: id,
+            step: t,
+            observation: (t == 0).then(|| obs(0.0)),
+            action: t,
+            reward: -0.1,
+            terminal: t + 1 == len,
+            next_observation: (t + 1 < len).then(|| obs((t + 1) as f32)),
+            policy_version: 3,
+        })
+        .collect()
+}
+
+fn wait_until(what: &str, limit: Duration, mut f: impl FnMut() -> bool) {
+    let t = Instant::now();
+    while !f() {
+        assert!(t.elapsed() < limit, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+fn no_limit_table() -> TableConfig {
+    replay::bench::throughput_table()
+}
+
+#[test]
+fn a_writer_killed_mid_stream_leaves_whole_transitions_and_is_cleaned_up() {
+    let cfg = ShmConfig {
+        service: service("kill-writer"),
+        cleanup_interval_s: 0.1,
+        ..ShmConfig::default()
+    };
+    let table = Arc::new(Table::new(no_limit_table()).unwrap());
+    let ingest = ShmIngest::start(table.clone(), cfg.clone()).unwrap();
+    let stats = ingest.stats();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_safepicking"))
+        .args([
+            "bench",
+            "replay-writer",
+            "--id",
+            "1",
+            "--episodes",
+            "1000000",
+        ])
+        .args(["--shm-service", &cfg.service])
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    wait_until("the writer's first steps", Duration::from_secs(60), || {
+        stats.stored.load(Relaxed) >= 203
+    });
+    wait_until("the writer to be seen", Duration::from_secs(10), || {
+        stats.publishers.load(Relaxed) == 1
+    });
+    child.kill().unwrap(); // SIGKILL, mid-stream
+    child.wait().unwrap();
+    // The ingest goes on, and the dead writer's node is removed (by the
+    // ingest, or by any other process that creates a node meanwhile).
+    wait_until("dead-node cleanup", Duration::from_secs(10), || {
+        stats.publishers.load(Relaxed) == 0
+    });
+    let before = stats.stored.load(Relaxed);
+    assert_eq!(stats.rejected.load(Relaxed), 0);
+    assert_eq!(table.info().size as u64, before);
+    // Every stored transition is whole: a non-terminal one has its next observation.
+    for s in table.sample(256, Duration::from_secs(1)).unwrap() {
+        assert_eq!(s.observation.heights.len(), 4 * 128 * 128);
+        assert!(s.next_observation.is_some() || s.action == 4);
+    }
+    // A new writer on the same service is served.
+    let mut w = ShmWriter::connect(&cfg).unwrap();
+    for s in episode(7, 4) {
+        w.insert(&s).unwrap();
+    }
+    wait_until("the new writer's steps", Duration::from_secs(10), || {
+        stats.stored.load(Relaxed) == before + 4
+    });
+    ingest.stop();
+}
+
+struct Server {
+    child: Child,
+    grpc: String,
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn serve(config: &std::path::Path) -> Server {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_safepicking"))
+        .args(["replay", "serve", "--config", config.to_str().unwrap()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut out = BufReader::new(child.stdout.take().unwrap());
+    let (mut grpc, mut shm) = (String::new(), false);
+    while grpc.is_empty() || !shm {
+        let mut line = String::new();
+        assert!(out.read_line(&mut line).unwrap() > 0, "server exited early");
+        if let Some(a) = line.trim().strip_prefix("replay listening on ") {
+            grpc = format!("http://{a}");
+        }
+        shm |= line.starts_with("shm ingest on iceoryx2 service");
+    }
+    std::thread::spawn(move || {
+        // Keep draining stdout so the server never blocks on it.
+        let mut sink = String::new();
+        while out.read_line(&mut sink).map(|n| n > 0).unwrap_or(false) {
+            sink.clear();
+        }
+    });
+    Server { child, grpc }
+}
+
+#[test]
+fn a_killed_service_never_blocks_its_writer_and_a_restarted_one_is_found() {
+    let dir = tempfile::tempdir().unwrap();
+    let name = service("kill-service");
+    let config = dir.path().join("replay.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "listen = \"127.0.0.1:0\"\nmetrics_listen = \"\"\n[table.limiter]\nmin_size_to_sample = 1\n\
+             samples_per_insert = 1.0\nerror_buffer = 1e12\n[shm]\nservice = \"{name}\"\ncleanup_interval_s = 0.1\n"
+        ),
+    )
+    .unwrap();
+    let cfg = ShmConfig {
+        service: name,
+        send_timeout_s: 1.0,
+        ..ShmConfig::default()
+    };
+    let mut w = ShmWriter::connect(&cfg).unwrap();
+    let server = serve(&config);
+    for s in episode(1, 3) {
+        w.insert(&s).unwrap();
+    }
+    let mut c = BlockingClient::connect(&server.grpc, ClientConfig::default()).unwrap();
+    wait_until("the first episode", Duration::from_secs(10), || {
+        c.info().unwrap().size == 3
+    });
+    drop(server); // SIGKILL: the subscriber dies with its queue
+                  // The writer fills the dead queue, then fails within its timeout each
+                  // time; it never hangs.
+    let t = Instant::now();
+    let mut failed = false;
+    for (e, steps) in (10..200).map(|e| (e, episode(e, 3))) {
+        let one = Instant::now();
+        match w.insert(&steps[0]) {
+            Ok(()) => {}
+            Err(ReplayError::ShmUndelivered(_)) => {
+                assert!(one.elapsed() < Duration::from_secs(5), "episode {e}");
+                failed = true;
+                break;
+            }
+            Err(other) => panic!("{other}"),
+        }
+    }
+    assert!(failed, "the writer never noticed the dead service");
+    assert!(t.elapsed() < Duration::from_secs(15));
+    // A restarted service is found; steps before it are not replayed into it.
+    let server = serve(&config);
+    for s in episode(100, 4) {
+        w.insert(&s).unwrap();
+    }
+    let mut c = BlockingClient::connect(&server.grpc, ClientConfig::default()).unwrap();
+    wait_until(
+        "the episode after the restart",
+        Duration::from_secs(10),
+        || c.info().unwrap().size == 4,
+    );
+}
