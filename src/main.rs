@@ -556,7 +556,17 @@ fn replay_serve(a: ReplayServeArgs) -> Result<()> {
                     .with_context(|| format!("binding {}", cfg.metrics_listen))?,
             )
         };
-        println!("replay listening on {}", grpc.local_addr()?);
+        let local = grpc.local_addr()?;
+        println!("replay listening on {local}");
+        if !local.ip().is_loopback() && cfg.token_file.is_empty() {
+            eprintln!(
+                "warning: {local} is reachable from the network and no token_file is set: \
+                 anyone who can connect can insert into or drain the buffer"
+            );
+        }
+        if !local.ip().is_loopback() && cfg.tls_cert_file.is_empty() {
+            eprintln!("warning: {local} is reachable from the network without TLS (tls_cert_file)");
+        }
         if let Some(m) = &metrics {
             println!("metrics on http://{}/metrics", m.local_addr()?);
         }
@@ -575,11 +585,12 @@ fn replay_serve(a: ReplayServeArgs) -> Result<()> {
     })
 }
 
-/// Runs the 2 writer processes of `bench replay` with `target` arguments;
-/// returns steps stored, the earliest start and the latest end (Unix seconds).
-fn run_writers(target: &[&str], episodes: u64) -> Result<(u64, f64, f64)> {
+/// Runs the 2 writer processes of `bench replay` (ids from `first_id`) with
+/// `target` arguments; returns steps sent, the first writer's first insert
+/// and the last writer's last one (Unix seconds; process start-up excluded).
+fn run_writers(target: &[&str], first_id: u64, episodes: u64) -> Result<(u64, f64, f64)> {
     let exe = std::env::current_exe()?;
-    let writers: Vec<_> = (0..2)
+    let writers: Vec<_> = (first_id..first_id + 2)
         .map(|id| {
             std::process::Command::new(&exe)
                 .args(["bench", "replay-writer", "--id", &id.to_string()])
@@ -611,9 +622,25 @@ fn run_writers(target: &[&str], episodes: u64) -> Result<(u64, f64, f64)> {
     Ok((inserted, first, last))
 }
 
+/// Inserts/s into an empty table and into a full one (every insert evicts,
+/// as in a long run), through the writers `round` starts.
+fn fresh_and_full(
+    what: &str,
+    table: &replay::table::Table,
+    mut round: impl FnMut(u64) -> Result<(u64, f64)>,
+) -> Result<(f64, f64)> {
+    let (n, secs) = round(0)?;
+    eprintln!("{what}: {n} steps into an empty table in {secs:.2} s");
+    let pre = replay::bench::prefill(table)?;
+    eprintln!("{what}: filled the table to capacity ({pre} more steps)");
+    let (m, secs2) = round(2)?;
+    eprintln!("{what}: {m} steps into the full table in {secs2:.2} s");
+    Ok((n as f64 / secs, m as f64 / secs2))
+}
+
 /// Inserts/s over iceoryx2: 2 writer processes publish into a table in this
 /// process; timed from the first publish until the table has stored every step.
-fn bench_replay_shm(episodes: u64) -> Result<f64> {
+fn bench_replay_shm(episodes: u64) -> Result<(f64, f64)> {
     use std::sync::atomic::Ordering::Relaxed;
     let cfg = replay::shm::ShmConfig {
         service: format!("safepicking/bench-replay-{}", std::process::id()),
@@ -622,26 +649,24 @@ fn bench_replay_shm(episodes: u64) -> Result<f64> {
     let table = std::sync::Arc::new(replay::table::Table::new(replay::bench::throughput_table())?);
     let ingest = replay::shm::ShmIngest::start(table.clone(), cfg.clone())?;
     let stats = ingest.stats();
-    let (sent, first, _) = run_writers(&["--shm-service", &cfg.service], episodes)?;
-    let wait = Instant::now();
-    while stats.stored.load(Relaxed) + stats.rejected.load(Relaxed) < sent {
-        if wait.elapsed() > Duration::from_secs(60) {
-            bail!(
-                "shm: only {} of {sent} steps stored after 60 s",
-                stats.stored.load(Relaxed)
-            );
+    let rates = fresh_and_full("iceoryx2", &table, |first_id| {
+        let before = stats.stored.load(Relaxed);
+        let (sent, first, _) = run_writers(&["--shm-service", &cfg.service], first_id, episodes)?;
+        let wait = Instant::now();
+        while stats.stored.load(Relaxed) + stats.rejected.load(Relaxed) < before + sent {
+            if wait.elapsed() > Duration::from_secs(60) {
+                bail!("shm: steps still missing after 60 s");
+            }
+            std::thread::sleep(Duration::from_micros(200));
         }
-        std::thread::sleep(Duration::from_micros(200));
-    }
-    let end = replay::bench::unix_now();
-    let stored = stats.stored.load(Relaxed);
-    if stored != sent {
-        bail!("shm: {stored} of {sent} steps stored (the rest were refused)");
-    }
+        if stats.rejected.load(Relaxed) > 0 {
+            bail!("shm: {} steps were refused", stats.rejected.load(Relaxed));
+        }
+        // Until the last step is stored, not just published.
+        Ok((sent, (replay::bench::unix_now() - first).max(1e-9)))
+    })?;
     ingest.stop();
-    let secs = (end - first).max(1e-9);
-    eprintln!("iceoryx2: {stored} steps stored in {secs:.2} s");
-    Ok(stored as f64 / secs)
+    Ok(rates)
 }
 
 fn bench_replay(a: BenchReplayArgs) -> Result<()> {
@@ -650,44 +675,52 @@ fn bench_replay(a: BenchReplayArgs) -> Result<()> {
         "benchmarking the replay service on {} with 2 writer processes x {} episodes",
         server.addr, a.episodes
     );
-    let t = Instant::now();
-    let (inserted, first, last) = run_writers(&["--addr", &server.addr], a.episodes)?;
-    // From the first writer's first insert to the last writer's last ack
-    // (process start-up excluded).
-    let insert_s = (last - first).max(1e-9);
-    eprintln!(
-        "gRPC: {inserted} steps in {insert_s:.2} s ({:.2} s with process start-up)",
-        t.elapsed().as_secs_f64()
-    );
+    let (grpc_fresh, grpc_full) = fresh_and_full("gRPC", &server.table, |first_id| {
+        let (n, first, last) = run_writers(&["--addr", &server.addr], first_id, a.episodes)?;
+        Ok((n, (last - first).max(1e-9)))
+    })?;
     let info = server.table.info();
-    let grpc_inserts_per_s = inserted as f64 / insert_s;
     let bytes_per_transition = info.bytes as f64 / info.size.max(1) as f64;
     let samples_per_s =
         replay::bench::sampler(&server.addr, 128, Duration::from_secs_f64(a.sample_seconds))?;
-    let shm_inserts_per_s = bench_replay_shm(a.episodes)?;
+    drop(server);
+    let (shm_fresh, shm_full) = bench_replay_shm(a.episodes)?;
     let wire = 2.0 * (128.0 * 128.0 * 5.0 + 4.0 * (120.0 + 35.0));
+    let mb = |r: f64| r * wire / 1e6;
     println!("| measure | value | anchor (Reverb 0.14, this machine) |");
     println!("|---|---|---|");
-    println!(
-        "| inserts/s, gRPC, 2 writer processes | {grpc_inserts_per_s:.0} ({:.0} MB/s of 2-observation transitions) | 3 970 (655 MB/s) |",
-        grpc_inserts_per_s * wire / 1e6
-    );
+    for (what, fresh, full, anchor) in [
+        ("gRPC", grpc_fresh, grpc_full, "3 970 (655 MB/s)"),
+        (
+            "iceoryx2",
+            shm_fresh,
+            shm_full,
+            "3 970 (655 MB/s) over gRPC",
+        ),
+    ] {
+        println!(
+            "| inserts/s, {what}, 2 writer processes, full table (evicting) | {full:.0} ({:.0} MB/s) | {anchor} |",
+            mb(full)
+        );
+        println!(
+            "| inserts/s, {what}, 2 writer processes, empty table | {fresh:.0} ({:.0} MB/s) | {anchor} |",
+            mb(fresh)
+        );
+    }
     println!(
         "| samples/s, batches of 128 | {samples_per_s:.0} ({:.0} MB/s) | 2 210 (365 MB/s) |",
-        samples_per_s * wire / 1e6
+        mb(samples_per_s)
     );
     println!("| bytes stored per transition | {bytes_per_transition:.0} | goal <= 90 000 |");
-    println!(
-        "| inserts/s, iceoryx2, 2 writer processes | {shm_inserts_per_s:.0} ({:.0} MB/s) | 3 970 (655 MB/s) |",
-        shm_inserts_per_s * wire / 1e6
-    );
     if let Some(path) = a.json {
         let v = serde_json::json!({
-            "grpc_inserts_per_s": grpc_inserts_per_s,
-            "shm_inserts_per_s": shm_inserts_per_s,
+            "grpc_inserts_per_s": grpc_full,
+            "grpc_inserts_per_s_empty_table": grpc_fresh,
+            "shm_inserts_per_s": shm_full,
+            "shm_inserts_per_s_empty_table": shm_fresh,
             "samples_per_s": samples_per_s,
             "bytes_per_transition": bytes_per_transition,
-            "transitions_inserted": inserted,
+            "episodes_per_writer": a.episodes,
         });
         std::fs::write(&path, serde_json::to_string_pretty(&v)?)
             .with_context(|| format!("writing {}", path.display()))?;

@@ -191,3 +191,17 @@ fn a_bad_configuration_is_refused_at_start() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("deadlock"), "{err}");
 }
+
+#[test]
+fn the_documented_config_holds_the_defaults() {
+    use replay::grpc::runner::ServeConfig;
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/config/replay.toml");
+    let cfg: ServeConfig = toml::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    assert_eq!(
+        cfg,
+        ServeConfig {
+            shm: Some(replay::shm::ShmConfig::default()),
+            ..ServeConfig::default()
+        }
+    );
+}

@@ -198,6 +198,31 @@ pub fn shm_writer(cfg: &ShmConfig, id: u64, episodes: u64) -> Result<WriterRepor
     })
 }
 
+/// Fills `table` to capacity with episodes of writer id 9, each observation
+/// in memory of its own (as if received), so that the inserts measured next
+/// evict old items and reuse their memory, as in a long training run.
+/// Returns the steps inserted.
+pub fn prefill(table: &Table) -> Result<u64> {
+    let pool = observation_pool(61);
+    let capacity = table.info().capacity;
+    let (mut e, mut n) = (0, 0);
+    while table.info().size < capacity {
+        for mut s in episode_steps(&pool, 9, e) {
+            for o in [&mut s.observation, &mut s.next_observation]
+                .into_iter()
+                .flatten()
+            {
+                o.heights = bytes::Bytes::copy_from_slice(&o.heights);
+                o.target_mask = bytes::Bytes::copy_from_slice(&o.target_mask);
+            }
+            table.insert(s, Duration::from_secs(10))?;
+            n += 1;
+        }
+        e += 1;
+    }
+    Ok(n)
+}
+
 /// Samples batches of `batch` for `duration`; returns transitions per second.
 pub fn sampler(addr: &str, batch: u32, duration: Duration) -> Result<f64> {
     let mut c = BlockingClient::connect(addr, ClientConfig::default())?;

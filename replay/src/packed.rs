@@ -50,6 +50,27 @@ pub fn extend_f32s(out: &mut Vec<f32>, b: &[u8]) {
     );
 }
 
+/// Whether every float32 of little-endian `b` is finite. A float is not
+/// finite exactly when its exponent bits are all ones; blocks of 16 values
+/// without early exit let the compiler vectorise the test.
+fn heights_finite(b: &[u8]) -> bool {
+    const EXP: u32 = 0x7f80_0000;
+    let mut blocks = b.chunks_exact(64);
+    let whole = blocks.by_ref().all(|blk| {
+        let mut bad = 0u32;
+        for c in blk.chunks_exact(4) {
+            let bits = u32::from_le_bytes([c[0], c[1], c[2], c[3]]);
+            bad |= u32::from(bits & EXP == EXP);
+        }
+        bad == 0
+    });
+    whole
+        && blocks
+            .remainder()
+            .chunks_exact(4)
+            .all(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]) & EXP != EXP)
+}
+
 impl PackedObservation {
     /// The stored form of a simulator observation (the mask is thresholded at 0.5).
     pub fn pack(o: &Observation) -> Self {
@@ -154,12 +175,7 @@ impl PackedObservation {
                 EE_HISTORY * POSE_DIM
             ));
         }
-        // A float is non-finite exactly when its exponent bits are all ones.
-        let heights_finite = self.heights.chunks_exact(4).all(|c| {
-            let bits = u32::from_le_bytes(c.try_into().expect("4 bytes"));
-            bits & 0x7f80_0000 != 0x7f80_0000
-        });
-        let finite = heights_finite
+        let finite = heights_finite(&self.heights)
             && self
                 .objects
                 .iter()
@@ -169,7 +185,8 @@ impl PackedObservation {
         if !finite {
             return bad("non-finite values".into());
         }
-        if !self.target_mask.iter().all(|b| *b <= 1) {
+        // OR of every byte with its low bit cleared: 0 when all are 0 or 1.
+        if self.target_mask.iter().fold(0u8, |acc, b| acc | (b & !1)) != 0 {
             return bad("target mask values other than 0 and 1".into());
         }
         if !self.object_mask.iter().all(|b| *b <= 1) {

@@ -4,8 +4,8 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use proto::replay as pb;
-use replay::grpc::client::{BlockingClient, ClientConfig};
-use replay::grpc::server::{serve, ReplayService, ServiceConfig};
+use replay::grpc::client::{BlockingClient, ClientConfig, ClientTls};
+use replay::grpc::server::{serve, ReplayService, ServiceConfig, TlsIdentity};
 use replay::limiter::RateLimiterConfig;
 use replay::table::{InsertStep, Table, TableConfig};
 use replay::PackedObservation;
@@ -63,6 +63,7 @@ impl Drop for Server {
 }
 
 fn start(table: TableConfig, svc: ServiceConfig) -> Server {
+    let scheme = if svc.tls.is_some() { "https" } else { "http" };
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -71,7 +72,7 @@ fn start(table: TableConfig, svc: ServiceConfig) -> Server {
     let listener = rt
         .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
         .unwrap();
-    let addr = format!("http://{}", listener.local_addr().unwrap());
+    let addr = format!("{scheme}://{}", listener.local_addr().unwrap());
     let (tx, rx) = tokio::sync::oneshot::channel();
     let service = ReplayService::new(Arc::new(Table::new(table).unwrap()), svc);
     rt.spawn(async move {
@@ -232,4 +233,58 @@ fn a_client_without_a_server_fails_after_its_retries() {
         Ok(_) => panic!("connected to nothing"),
     }
     assert!(t.elapsed() >= Duration::from_millis(30));
+}
+
+#[test]
+fn tls_serves_clients_that_trust_the_certificate_and_no_one_else() {
+    let ck = rcgen::generate_simple_self_signed(vec!["localhost".to_string()]).unwrap();
+    let cert_pem = ck.cert.pem().into_bytes();
+    let server = start(
+        small_table(),
+        ServiceConfig {
+            tls: Some(TlsIdentity {
+                cert_pem: cert_pem.clone(),
+                key_pem: ck.key_pair.serialize_pem().into_bytes(),
+            }),
+            ..ServiceConfig::default()
+        },
+    );
+    assert!(server.addr.starts_with("https://"));
+    let trusted = ClientConfig {
+        tls: Some(ClientTls {
+            ca_pem: cert_pem,
+            domain: Some("localhost".into()),
+        }),
+        max_retries: 0,
+        ..ClientConfig::default()
+    };
+    let mut c = BlockingClient::connect(&server.addr, trusted.clone()).unwrap();
+    let out = c.insert(&episode(1, 3)).unwrap();
+    assert!(out.iter().all(|r| r.is_ok()), "{out:?}");
+    assert_eq!(c.info().unwrap().size, 3);
+
+    // A client that trusts another authority is refused the handshake.
+    let other = rcgen::generate_simple_self_signed(vec!["localhost".to_string()]).unwrap();
+    let stranger = ClientConfig {
+        tls: Some(ClientTls {
+            ca_pem: other.cert.pem().into_bytes(),
+            domain: Some("localhost".into()),
+        }),
+        ..trusted.clone()
+    };
+    let refused = BlockingClient::connect(&server.addr, stranger).and_then(|mut c| c.info());
+    assert!(refused.is_err(), "{refused:?}");
+    // Plaintext to a TLS port fails too, and https without a CA is a config error.
+    let plain = server.addr.replace("https://", "http://");
+    let no_tls = ClientConfig {
+        max_retries: 0,
+        ..ClientConfig::default()
+    };
+    assert!(BlockingClient::connect(&plain, no_tls.clone())
+        .and_then(|mut c| c.info())
+        .is_err());
+    assert!(matches!(
+        BlockingClient::connect(&server.addr, no_tls),
+        Err(ReplayError::Config(_))
+    ));
 }

@@ -30,6 +30,17 @@ pub struct ClientConfig {
     pub max_message_bytes: usize,
     /// Bearer token the server requires, if any.
     pub token: Option<String>,
+    /// TLS settings for `https://` addresses.
+    pub tls: Option<ClientTls>,
+}
+
+/// How a client checks a TLS server.
+#[derive(Clone, Debug, Default)]
+pub struct ClientTls {
+    /// PEM certificate(s) of the authority that signed the server's certificate.
+    pub ca_pem: Vec<u8>,
+    /// The name the certificate must carry (default: the address's host).
+    pub domain: Option<String>,
 }
 
 impl Default for ClientConfig {
@@ -42,6 +53,7 @@ impl Default for ClientConfig {
             connect_timeout: Duration::from_secs(5),
             max_message_bytes: 64 << 20,
             token: None,
+            tls: None,
         }
     }
 }
@@ -110,11 +122,36 @@ impl BlockingClient {
 
     fn ensure(&mut self) -> Result<&mut ReplayClient<Channel>> {
         if self.client.is_none() {
-            let endpoint = Endpoint::from_shared(self.addr.clone())
+            let mut endpoint = Endpoint::from_shared(self.addr.clone())
                 .map_err(|e| ReplayError::Config(format!("bad address {}: {e}", self.addr)))?
                 .connect_timeout(self.cfg.connect_timeout)
                 .initial_stream_window_size(8 << 20)
                 .initial_connection_window_size(32 << 20);
+            match (&self.cfg.tls, self.addr.starts_with("https://")) {
+                (Some(t), true) => {
+                    let mut c = tonic::transport::ClientTlsConfig::new()
+                        .ca_certificate(tonic::transport::Certificate::from_pem(t.ca_pem.clone()));
+                    if let Some(d) = &t.domain {
+                        c = c.domain_name(d.clone());
+                    }
+                    endpoint = endpoint
+                        .tls_config(c)
+                        .map_err(|e| ReplayError::Config(format!("TLS settings: {e}")))?;
+                }
+                (None, true) => {
+                    return Err(ReplayError::Config(format!(
+                        "{} is https:// but no TLS settings (certificate authority) were given",
+                        self.addr
+                    )))
+                }
+                (Some(_), false) => {
+                    return Err(ReplayError::Config(format!(
+                        "TLS settings were given but {} is not an https:// address",
+                        self.addr
+                    )))
+                }
+                (None, false) => {}
+            }
             let mut wait = self.cfg.backoff;
             let mut last = String::new();
             for attempt in 0..=self.cfg.max_retries {

@@ -8,7 +8,7 @@ use std::time::Duration;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpListener;
 
-use super::server::{serve, ReplayService, ServiceConfig};
+use super::server::{serve, ReplayService, ServiceConfig, TlsIdentity};
 use crate::checkpoint;
 use crate::error::{ReplayError, Result};
 use crate::shm::{ShmConfig, ShmIngest, ShmStats};
@@ -31,6 +31,9 @@ pub struct ServeConfig {
     pub sample_timeout_s: f64,
     /// File holding the bearer token clients must present; empty for none.
     pub token_file: String,
+    /// PEM certificate chain and private key for TLS; both empty: plaintext.
+    pub tls_cert_file: String,
+    pub tls_key_file: String,
     /// Seconds to let open streams finish after SIGTERM before stopping.
     pub shutdown_grace_s: f64,
     pub table: TableConfig,
@@ -50,6 +53,8 @@ impl Default for ServeConfig {
             insert_timeout_s: 30.0,
             sample_timeout_s: 30.0,
             token_file: String::new(),
+            tls_cert_file: String::new(),
+            tls_key_file: String::new(),
             shutdown_grace_s: 5.0,
             table: TableConfig::default(),
             shm: None,
@@ -72,7 +77,28 @@ impl ServeConfig {
                 return Err(ReplayError::Config(format!("{name} {v} must be positive")));
             }
         }
+        if self.tls_cert_file.is_empty() != self.tls_key_file.is_empty() {
+            return Err(ReplayError::Config(
+                "tls_cert_file and tls_key_file go together: give both or neither".into(),
+            ));
+        }
         Ok(())
+    }
+
+    fn tls(&self) -> Result<Option<TlsIdentity>> {
+        if self.tls_cert_file.is_empty() {
+            return Ok(None);
+        }
+        let read = |p: &str| {
+            std::fs::read(p).map_err(|e| ReplayError::Io {
+                path: p.into(),
+                source: e,
+            })
+        };
+        Ok(Some(TlsIdentity {
+            cert_pem: read(&self.tls_cert_file)?,
+            key_pem: read(&self.tls_key_file)?,
+        }))
     }
 
     fn token(&self) -> Result<Option<String>> {
@@ -301,6 +327,7 @@ pub async fn run(
             checkpoint_dir: dir.clone(),
             keep_checkpoints: cfg.keep_checkpoints,
             token: cfg.token()?,
+            tls: cfg.tls()?,
             ..ServiceConfig::default()
         },
     );

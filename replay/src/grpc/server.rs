@@ -35,6 +35,26 @@ pub struct ServiceConfig {
     pub max_batch: u32,
     /// When set, every Replay call must carry `authorization: Bearer <token>`.
     pub token: Option<String>,
+    /// When set, the server speaks TLS (rustls) with this identity.
+    pub tls: Option<TlsIdentity>,
+}
+
+/// A server certificate chain and its private key, both PEM.
+#[derive(Clone)]
+pub struct TlsIdentity {
+    pub cert_pem: Vec<u8>,
+    pub key_pem: Vec<u8>,
+}
+
+impl std::fmt::Debug for TlsIdentity {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        // Never print the key.
+        write!(
+            f,
+            "TlsIdentity({} bytes of certificate)",
+            self.cert_pem.len()
+        )
+    }
 }
 
 impl Default for ServiceConfig {
@@ -47,6 +67,7 @@ impl Default for ServiceConfig {
             max_message_bytes: 64 << 20,
             max_batch: 4096,
             token: None,
+            tls: None,
         }
     }
 }
@@ -263,6 +284,7 @@ pub async fn serve(
         .expect("descriptor set is valid");
     let max = service.cfg.max_message_bytes;
     let token = service.cfg.token.clone().map(|t| format!("Bearer {t}"));
+    let tls = service.cfg.tls.clone();
     let replay = ReplayServer::new(service)
         .max_decoding_message_size(max)
         .max_encoding_message_size(max);
@@ -273,9 +295,16 @@ pub async fn serve(
         });
     // HTTP/2's default 64 KiB stream window is smaller than one observation
     // (about 82 KB); larger windows avoid a flow-control round trip per message.
-    tonic::transport::Server::builder()
+    let mut builder = tonic::transport::Server::builder()
         .initial_stream_window_size(Some(8 << 20))
-        .initial_connection_window_size(Some(32 << 20))
+        .initial_connection_window_size(Some(32 << 20));
+    if let Some(t) = tls {
+        builder = builder.tls_config(
+            tonic::transport::ServerTlsConfig::new()
+                .identity(tonic::transport::Identity::from_pem(t.cert_pem, t.key_pem)),
+        )?;
+    }
+    builder
         .add_service(health_service)
         .add_service(reflection)
         .add_service(replay)
