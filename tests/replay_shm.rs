@@ -103,6 +103,15 @@ fn a_writer_killed_mid_stream_leaves_whole_transitions_and_is_cleaned_up() {
     wait_until("the new writer's steps", Duration::from_secs(10), || {
         stats.stored.load(Relaxed) == before + 4
     });
+    // A step the table refuses is counted, not stored.
+    let mut bad = episode(8, 2).remove(0);
+    bad.reward = f32::NAN;
+    w.insert(&bad).unwrap();
+    wait_until("the refusal", Duration::from_secs(10), || {
+        stats.rejected.load(Relaxed) == 1
+    });
+    assert_eq!(stats.stored.load(Relaxed), before + 4);
+    assert_eq!(table.info().rejected, 1);
     ingest.stop();
 }
 

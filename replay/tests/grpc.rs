@@ -288,3 +288,30 @@ fn tls_serves_clients_that_trust_the_certificate_and_no_one_else() {
         Err(ReplayError::Config(_))
     ));
 }
+
+#[test]
+fn an_oversized_message_is_refused_with_a_clear_status_and_counted() {
+    let server = start(
+        small_table(),
+        ServiceConfig {
+            max_message_bytes: 50_000,
+            ..ServiceConfig::default()
+        },
+    );
+    let mut c = BlockingClient::connect(&server.addr, ClientConfig::default()).unwrap();
+    match c.insert(&episode(1, 2)) {
+        Err(ReplayError::Rpc { code, message }) => {
+            assert!(
+                matches!(
+                    code,
+                    tonic::Code::OutOfRange | tonic::Code::ResourceExhausted
+                ),
+                "{code:?}: {message}"
+            );
+            assert!(message.contains("too large"), "{message}");
+        }
+        other => panic!("{other:?}"),
+    }
+    assert_eq!(c.info().unwrap().rejected, 1);
+    assert_eq!(c.info().unwrap().size, 0);
+}

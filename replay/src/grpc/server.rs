@@ -107,7 +107,16 @@ impl Replay for ReplayService {
         let timeout = self.cfg.insert_timeout;
         tokio::spawn(async move {
             while let Some(msg) = inbound.next().await {
-                let Ok(msg) = msg else { break };
+                let msg = match msg {
+                    Ok(m) => m,
+                    Err(status) => {
+                        // An undecodable or oversized message: say why, and
+                        // end the stream (its framing cannot be trusted).
+                        table.count_rejected();
+                        let _ = tx.send(Err(status)).await;
+                        break;
+                    }
+                };
                 let seq = msg.seq;
                 let parsed = msg
                     .step
