@@ -7,7 +7,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         // the receive buffer, not copies.
         .bytes(["."])
         .file_descriptor_set_path(out.join("descriptor.bin"))
-        .compile_protos(&["replay.proto"], &["."])?;
+        .compile_protos(&["replay.proto", "policy.proto"], &["."])?;
     println!("cargo:rerun-if-changed=replay.proto");
+    println!("cargo:rerun-if-changed=policy.proto");
     Ok(())
 }

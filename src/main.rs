@@ -40,6 +40,40 @@ enum Command {
     /// The replay-buffer service.
     #[command(subcommand)]
     Replay(ReplayCommand),
+    /// Serve a trained policy over gRPC (Act, Plan, Info) for robot code.
+    Serve(PolicyServeArgs),
+}
+
+#[derive(Args)]
+struct PolicyServeArgs {
+    /// A learner checkpoint directory, or a directory of `ckpt-*` (the newest complete one).
+    #[arg(long, required_unless_present = "follow", conflicts_with = "follow")]
+    checkpoint: Option<PathBuf>,
+    /// Follow a learner's parameter source instead (`http://host:port`).
+    #[arg(long)]
+    follow: Option<String>,
+    /// gRPC address (loopback unless deliberately opened).
+    #[arg(long, default_value = "127.0.0.1:50061")]
+    listen: String,
+    /// Prometheus metrics address ("" to turn off).
+    #[arg(long, default_value = "127.0.0.1:9102")]
+    metrics_listen: String,
+    /// File holding the bearer token callers must present.
+    #[arg(long)]
+    token_file: Option<PathBuf>,
+    /// PEM certificate chain and key for TLS (both or neither).
+    #[arg(long, requires = "tls_key_file")]
+    tls_cert_file: Option<PathBuf>,
+    #[arg(long, requires = "tls_cert_file")]
+    tls_key_file: Option<PathBuf>,
+    /// `cpu`, `cuda`, `cuda:N` or `auto`.
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Most concurrent Act queries answered by one forward pass.
+    #[arg(long, default_value_t = 32)]
+    max_batch: usize,
+    #[command(flatten)]
+    objects: ObjectsArg,
 }
 
 #[derive(Subcommand)]
@@ -81,6 +115,8 @@ enum BenchCommand {
     Learner(BenchLearnerArgs),
     /// Replay service throughput over gRPC on loopback.
     Replay(BenchReplayArgs),
+    /// Act requests/s and latency of the policy server with 1 and 8 clients.
+    Serve(BenchServeArgs),
     /// (internal) One writer process of `bench replay`.
     #[command(hide = true)]
     ReplayWriter {
@@ -95,6 +131,19 @@ enum BenchCommand {
         #[arg(long)]
         episodes: u64,
     },
+}
+
+#[derive(Args)]
+struct BenchServeArgs {
+    /// Network variant (randomly initialised; speed does not depend on training).
+    #[arg(long, default_value = "fusion")]
+    model: String,
+    /// Seconds per concurrency level.
+    #[arg(long, default_value_t = 5.0)]
+    seconds: f64,
+    /// Write the results as JSON.
+    #[arg(long)]
+    json: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -276,6 +325,8 @@ fn run(cli: Cli) -> Result<()> {
         Command::Bench(BenchCommand::Sim(a)) => bench_sim(a),
         Command::Bench(BenchCommand::Learner(a)) => bench_learner(a),
         Command::Replay(ReplayCommand::Serve(a)) => replay_serve(a),
+        Command::Serve(a) => policy_serve(a),
+        Command::Bench(BenchCommand::Serve(a)) => bench_serve(a),
         Command::Bench(BenchCommand::Replay(a)) => bench_replay(a),
         Command::Bench(BenchCommand::ReplayWriter {
             addr,
@@ -721,6 +772,107 @@ fn bench_replay(a: BenchReplayArgs) -> Result<()> {
             "samples_per_s": samples_per_s,
             "bytes_per_transition": bytes_per_transition,
             "episodes_per_writer": a.episodes,
+        });
+        std::fs::write(&path, serde_json::to_string_pretty(&v)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+        println!("\nwrote {}", path.display());
+    }
+    Ok(())
+}
+
+fn read_token(path: &Option<PathBuf>) -> Result<Option<String>> {
+    let Some(p) = path else { return Ok(None) };
+    let t = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+    let t = t.trim().to_string();
+    if t.is_empty() {
+        bail!("token file {} is empty", p.display());
+    }
+    Ok(Some(t))
+}
+
+fn policy_serve(a: PolicyServeArgs) -> Result<()> {
+    let tls = match (&a.tls_cert_file, &a.tls_key_file) {
+        (Some(c), Some(k)) => Some(replay::grpc::server::TlsIdentity {
+            cert_pem: std::fs::read(c).with_context(|| format!("reading {}", c.display()))?,
+            key_pem: std::fs::read(k).with_context(|| format!("reading {}", k.display()))?,
+        }),
+        _ => None,
+    };
+    let source = match (a.checkpoint, a.follow) {
+        (Some(p), _) => policy::run::Source::Checkpoint(p),
+        (None, Some(addr)) => policy::run::Source::Follow(addr),
+        (None, None) => bail!("--checkpoint or --follow is required"),
+    };
+    let opts = policy::run::ServeOptions {
+        source,
+        device: qnet::device::parse(&a.device)?,
+        max_batch: a.max_batch.max(1),
+        service: policy::server::PolicyConfig {
+            token: read_token(&a.token_file)?,
+            tls,
+            max_message_bytes: 16 << 20,
+            objects: a.objects.load()?,
+            env: sim::EnvConfig::default(),
+        },
+    };
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    rt.block_on(async move {
+        let grpc = tokio::net::TcpListener::bind(&a.listen)
+            .await
+            .with_context(|| format!("binding {}", a.listen))?;
+        let metrics = if a.metrics_listen.is_empty() {
+            None
+        } else {
+            Some(
+                tokio::net::TcpListener::bind(&a.metrics_listen)
+                    .await
+                    .with_context(|| format!("binding {}", a.metrics_listen))?,
+            )
+        };
+        let local = grpc.local_addr()?;
+        if !local.ip().is_loopback() && opts.service.token.is_none() {
+            eprintln!("warning: {local} is reachable from the network and no --token-file is set");
+        }
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+        let shutdown = async move {
+            tokio::select! {
+                _ = term.recv() => {}
+                _ = tokio::signal::ctrl_c() => {}
+            }
+            eprintln!("shutting down");
+        };
+        // Load first (a bad checkpoint fails here), then announce the ports.
+        let worker = policy::run::start_worker(&opts).await?;
+        println!("policy listening on {local}");
+        if let Some(m) = &metrics {
+            println!("metrics on http://{}/metrics", m.local_addr()?);
+        }
+        policy::run::run(worker, opts.service, grpc, metrics, shutdown).await?;
+        Ok(())
+    })
+}
+
+fn bench_serve(a: BenchServeArgs) -> Result<()> {
+    let kind: qnet::ModelKind = a.model.parse()?;
+    let r = policy::bench::run(kind, Duration::from_secs_f64(a.seconds))?;
+    println!("| clients | Act requests/s | p50 (s) | p99 (s) | mean batch |");
+    println!("|---|---|---|---|---|");
+    for c in &r {
+        println!(
+            "| {} | {:.1} | {:.4} | {:.4} | {:.2} |",
+            c.clients, c.act_rps, c.p50_s, c.p99_s, c.mean_batch
+        );
+    }
+    if let Some(path) = a.json {
+        let top = r.last().expect("two levels");
+        let v = serde_json::json!({
+            "model": kind.name(),
+            "act_rps": top.act_rps,
+            "p50_s": top.p50_s,
+            "p99_s": top.p99_s,
+            "by_clients": r,
         });
         std::fs::write(&path, serde_json::to_string_pretty(&v)?)
             .with_context(|| format!("writing {}", path.display()))?;

@@ -331,3 +331,32 @@ fn shared_ycb_mesh_set_piles() {
         .unwrap_err();
     assert!(e.to_string().contains("NoSuchThing"), "{e}");
 }
+
+#[test]
+fn a_scene_given_by_poses_starts_like_its_pile_seed() {
+    let set = ycb7();
+    let source = PileSource::Generate(set.clone(), sim::pile::PileConfig::default());
+    let mut env = PickingEnv::new(source, EnvConfig::default()).unwrap();
+    // The first evaluation pile with a reachable grasp.
+    let (seed, by_seed) = (9000..9020)
+        .find_map(|s| env.reset(s).ok().map(|o| (s, o)))
+        .unwrap();
+    let pile = sim::pile::generate_pile(&set, seed, &sim::pile::PileConfig::default()).unwrap();
+    let target = env.episode_info().unwrap().target;
+    let tool = env.tool_pose().unwrap();
+    // The same objects and target, no grasp point: the same first observation.
+    let by_scene = env.reset_scene(&pile.objects, target, None).unwrap();
+    assert_eq!(by_scene, by_seed);
+    // A grasp point near where the seed's grasp was gives the same start.
+    let g = [
+        tool.translation.x as f32,
+        tool.translation.y as f32,
+        tool.translation.z as f32,
+    ];
+    let near = env.reset_scene(&pile.objects, target, Some(g)).unwrap();
+    assert_eq!(near.grasp_xy, by_seed.grasp_xy);
+    // A target that is not one of the objects is refused.
+    assert!(env
+        .reset_scene(&pile.objects, pile.objects.len(), None)
+        .is_err());
+}

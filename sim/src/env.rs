@@ -20,7 +20,7 @@ use crate::observation::{
     ObjectState, Observation, EE_HISTORY, HEIGHTMAP_RESOLUTION, HEIGHTMAP_SIZE,
 };
 use crate::panda::{to_f32, ArmBodies, IkParams, Joints, Panda, HOME};
-use crate::pile::{generate_pile, spawn_object, Pile, PileCache, PileConfig, Spawn};
+use crate::pile::{generate_pile, spawn_object, Pile, PileCache, PileConfig, PileObject, Spawn};
 use crate::world::{PhysicsWorld, DT};
 
 /// Grasp points are preferred where the target's visible surface extends at
@@ -283,6 +283,26 @@ pub struct PickingEnv {
 }
 
 impl PickingEnv {
+    /// Starts an episode on a given scene instead of a pile seed (robot
+    /// code planning from perceived poses): `objects` at rest, `target` one of
+    /// them, and, with `grasp`, the tool grasps the target's visible surface
+    /// point nearest to that point (m, world frame); otherwise as for a seed.
+    /// Returns the first observation.
+    pub fn reset_scene(
+        &mut self,
+        objects: &[PileObject],
+        target: usize,
+        grasp: Option<[f32; 3]>,
+    ) -> Result<Observation> {
+        self.episode = None;
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        rng.set_stream(1);
+        let ep = self.start_on(0, objects, target, grasp, rng)?;
+        let obs = ep.obs.clone();
+        self.episode = Some(ep);
+        Ok(obs)
+    }
+
     /// A new environment; fails on an invalid configuration.
     pub fn new(source: PileSource, cfg: EnvConfig) -> Result<Self> {
         cfg.validate()?;
@@ -378,14 +398,6 @@ impl PickingEnv {
 
     fn start_episode(&self, seed: u64) -> Result<Episode> {
         let pile = self.source.get(seed)?;
-        let set = self.source.object_set();
-        if pile.objects.iter().any(|o| o.class as usize >= set.len()) {
-            return Err(SimError::Config(format!(
-                "pile {seed} uses class indices beyond the {} classes of object set {}",
-                set.len(),
-                set.name()
-            )));
-        }
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         rng.set_stream(1);
         let [lo, hi] = self.cfg.target_visibility;
@@ -394,13 +406,40 @@ impl PickingEnv {
             return Err(SimError::NoTarget { seed, lo, hi });
         }
         let target = candidates[rng.gen_range(0..candidates.len())];
+        self.start_on(seed, &pile.objects, target, None, rng)
+    }
+
+    /// Starts an episode on `objects` (at rest) with `target`; with `grasp`,
+    /// the tool grasps the target's visible surface point nearest to it.
+    fn start_on(
+        &self,
+        seed: u64,
+        pile_objects: &[PileObject],
+        target: usize,
+        grasp: Option<[f32; 3]>,
+        mut rng: ChaCha8Rng,
+    ) -> Result<Episode> {
+        let set = self.source.object_set();
+        if pile_objects.iter().any(|o| o.class as usize >= set.len()) {
+            return Err(SimError::Config(format!(
+                "pile {seed} uses class indices beyond the {} classes of object set {}",
+                set.len(),
+                set.name()
+            )));
+        }
+        if target >= pile_objects.len() {
+            return Err(SimError::Config(format!(
+                "target {target} is not one of the {} objects",
+                pile_objects.len()
+            )));
+        }
         let noise = self.cfg.noise.map(|n| n.sample(&mut rng));
 
         let mut world = PhysicsWorld::new();
         world.add_ground(0.5);
-        let mut objects = Vec::with_capacity(pile.objects.len());
-        let mut colliders = Vec::with_capacity(pile.objects.len());
-        for o in &pile.objects {
+        let mut objects = Vec::with_capacity(pile_objects.len());
+        let mut colliders = Vec::with_capacity(pile_objects.len());
+        for o in pile_objects {
             let (body, co) = spawn_object(
                 &mut world,
                 set,
@@ -434,11 +473,16 @@ impl PickingEnv {
         } else {
             clear
         };
-        let nearest = *pool
+        // A requested grasp point picks the surface point nearest to it.
+        let (anchor, from): (Vector<f32>, Vec<usize>) = match grasp {
+            Some(g) => (Vector::new(g[0], g[1], g[2]), (0..surface.len()).collect()),
+            None => (centroid, pool.clone()),
+        };
+        let nearest = *from
             .iter()
             .min_by(|a, b| {
-                let da = (surface[**a].point.coords - centroid).norm_squared();
-                let db = (surface[**b].point.coords - centroid).norm_squared();
+                let da = (surface[**a].point.coords - anchor).norm_squared();
+                let db = (surface[**b].point.coords - anchor).norm_squared();
                 da.total_cmp(&db)
             })
             .expect("non-empty");
@@ -468,8 +512,8 @@ impl PickingEnv {
             heightmap: Arc::from(Vec::new()),
             grasp_xy: [0.0; 2],
             history: VecDeque::with_capacity(EE_HISTORY),
-            path: vec![0.0; pile.objects.len()],
-            max_speed: vec![0.0; pile.objects.len()],
+            path: vec![0.0; pile_objects.len()],
+            max_speed: vec![0.0; pile_objects.len()],
             prev: Vec::new(),
             t: 0,
             invalid: 0,

@@ -333,7 +333,7 @@ fn incoming(listener: TcpListener) -> impl Stream<Item = std::io::Result<tokio::
 
 /// Refuses a request without the expected bearer token (constant-time compare).
 #[allow(clippy::result_large_err)]
-fn check_token(want: Option<&str>, req: &Request<()>) -> Result<(), Status> {
+pub fn check_token(want: Option<&str>, req: &Request<()>) -> Result<(), Status> {
     let Some(want) = want else { return Ok(()) };
     let got = req
         .metadata()

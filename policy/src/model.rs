@@ -1,0 +1,267 @@
+//! The network a policy server answers with, and the inference worker that
+//! batches concurrent queries into one forward pass and swaps parameter
+//! versions between batches.
+
+use std::path::Path;
+use std::sync::mpsc;
+use std::sync::{Arc, RwLock};
+
+use qnet::{blob, ModelKind, NetConfig, QNet};
+use sim::actions::ActionSetKind;
+use sim::Observation;
+use tch::Device;
+
+use crate::error::{PolicyError, Result};
+
+/// What the server currently answers with (readable by request handlers).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct ModelInfo {
+    /// `None` until the first parameters arrive (follow mode).
+    pub net: Option<NetConfig>,
+    pub num_actions: usize,
+    pub version: u64,
+    /// Checkpoint directory or learner address.
+    pub source: String,
+}
+
+/// The network of a learner checkpoint directory (`ckpt-*` with `DONE`), or
+/// of the newest complete checkpoint when `path` is a checkpoint root.
+/// Returns the network and its version (the checkpoint's iteration).
+pub fn load_checkpoint(path: &Path, device: Device) -> Result<(QNet, u64)> {
+    let dir = if ckptdir_is_checkpoint(path) {
+        path.to_path_buf()
+    } else {
+        learner::checkpoint::latest(path)
+            .map_err(|e| PolicyError::Load(format!("{}: {e}", path.display())))?
+            .ok_or_else(|| {
+                PolicyError::Load(format!(
+                    "{}: no complete checkpoint (a ckpt-* directory with DONE) here",
+                    path.display()
+                ))
+            })?
+    };
+    let dqn = learner::checkpoint::load(&dir, device)
+        .map_err(|e| PolicyError::Load(format!("{}: {e}", dir.display())))?;
+    Ok((dqn.online, dqn.iteration))
+}
+
+fn ckptdir_is_checkpoint(path: &Path) -> bool {
+    path.join("state.json").is_file()
+}
+
+/// A network built from a parameter blob (its header says which network).
+pub fn net_from_blob(bytes: &[u8], device: Device) -> Result<(QNet, u64)> {
+    let info = blob::info(bytes).map_err(|e| PolicyError::Load(e.to_string()))?;
+    let kind: ModelKind = info
+        .model
+        .parse()
+        .map_err(|e: qnet::QnetError| PolicyError::Load(e.to_string()))?;
+    let action_set: ActionSetKind = info
+        .action_set
+        .parse()
+        .map_err(|e: sim::SimError| PolicyError::Load(e.to_string()))?;
+    let cfg = NetConfig {
+        kind,
+        action_set,
+        num_classes: info.num_classes,
+        dropout: 0.0,
+    };
+    let mut net = QNet::new(cfg, device);
+    let version = blob::load_into(&mut net, bytes).map_err(|e| PolicyError::Load(e.to_string()))?;
+    Ok((net, version))
+}
+
+/// One query for the worker: an observation (already checked) and where the
+/// Q-values (with the version that computed them) go.
+pub struct Job {
+    pub obs: Observation,
+    pub reply: tokio::sync::oneshot::Sender<Result<(Vec<f32>, u64)>>,
+}
+
+enum Msg {
+    Job(Job),
+    Params(Vec<u8>),
+}
+
+/// Sends work to the inference thread. Cheap to clone; thread-safe.
+#[derive(Clone)]
+pub struct Worker {
+    tx: mpsc::Sender<Msg>,
+    info: Arc<RwLock<ModelInfo>>,
+    stats: Arc<crate::metrics::Metrics>,
+}
+
+impl Worker {
+    /// Starts the inference thread with `net` (or none yet) at `version`.
+    /// At most `max_batch` queries go into one forward pass.
+    pub fn start(
+        net: Option<QNet>,
+        version: u64,
+        source: String,
+        max_batch: usize,
+        device: Device,
+        stats: Arc<crate::metrics::Metrics>,
+    ) -> Self {
+        let info = Arc::new(RwLock::new(ModelInfo {
+            net: net.as_ref().map(|n| *n.config()),
+            num_actions: net.as_ref().map_or(0, |n| n.num_actions()),
+            version,
+            source,
+        }));
+        stats.set_version(version);
+        let (tx, rx) = mpsc::channel();
+        {
+            let (info, stats) = (info.clone(), stats.clone());
+            std::thread::Builder::new()
+                .name("policy-inference".into())
+                .spawn(move || run(net, rx, info, stats, max_batch.max(1), device))
+                .expect("spawning the inference thread");
+        }
+        Self { tx, info, stats }
+    }
+
+    /// What the worker answers with now.
+    pub fn info(&self) -> ModelInfo {
+        self.info.read().unwrap_or_else(|p| p.into_inner()).clone()
+    }
+
+    /// Queues a query; the reply comes on the job's channel.
+    pub fn submit(&self, job: Job) -> Result<()> {
+        self.tx
+            .send(Msg::Job(job))
+            .map_err(|_| PolicyError::Stopped)
+    }
+
+    /// Queues new parameters (a `qnet::blob`): they take effect after the
+    /// queries queued before them are answered.
+    pub fn load(&self, blob: Vec<u8>) -> Result<()> {
+        self.tx
+            .send(Msg::Params(blob))
+            .map_err(|_| PolicyError::Stopped)
+    }
+
+    pub fn metrics(&self) -> &crate::metrics::Metrics {
+        &self.stats
+    }
+}
+
+fn run(
+    mut net: Option<QNet>,
+    rx: mpsc::Receiver<Msg>,
+    info: Arc<RwLock<ModelInfo>>,
+    stats: Arc<crate::metrics::Metrics>,
+    max_batch: usize,
+    device: Device,
+) {
+    let mut pending: Option<Msg> = None;
+    loop {
+        let first = match pending.take() {
+            Some(m) => m,
+            None => match rx.recv() {
+                Ok(m) => m,
+                Err(_) => return, // every sender is gone
+            },
+        };
+        match first {
+            Msg::Params(bytes) => swap(&mut net, &bytes, &info, &stats, device),
+            Msg::Job(job) => {
+                // Everything queued right now joins this forward pass.
+                let mut jobs = vec![job];
+                while jobs.len() < max_batch {
+                    match rx.try_recv() {
+                        Ok(Msg::Job(j)) => jobs.push(j),
+                        Ok(p @ Msg::Params(_)) => {
+                            pending = Some(p);
+                            break;
+                        }
+                        Err(_) => break,
+                    }
+                }
+                answer(net.as_ref(), jobs, &info, &stats);
+            }
+        }
+    }
+}
+
+fn swap(
+    net: &mut Option<QNet>,
+    bytes: &[u8],
+    info: &RwLock<ModelInfo>,
+    stats: &crate::metrics::Metrics,
+    device: Device,
+) {
+    // Same network: load in place; another network: build it from the blob.
+    let loaded = match net.as_mut() {
+        Some(n) if same_network(n, bytes) => blob::load_into(n, bytes)
+            .map(|v| (None, v))
+            .map_err(|e| PolicyError::Load(e.to_string())),
+        _ => net_from_blob(bytes, device).map(|(n, v)| (Some(n), v)),
+    };
+    match loaded {
+        Ok((new, version)) => {
+            if let Some(n) = new {
+                *net = Some(n);
+            }
+            let n = net.as_ref().expect("loaded");
+            let mut i = info.write().unwrap_or_else(|p| p.into_inner());
+            i.net = Some(*n.config());
+            i.num_actions = n.num_actions();
+            i.version = version;
+            stats.set_version(version);
+            tracing::info!(version, "policy parameters updated");
+        }
+        Err(e) => {
+            stats.count_bad_parameters();
+            tracing::error!(error = %e, "new parameters refused; keeping the current ones");
+        }
+    }
+}
+
+fn same_network(net: &QNet, bytes: &[u8]) -> bool {
+    let Ok(b) = blob::info(bytes) else {
+        return false;
+    };
+    let c = net.config();
+    b.model == c.kind.name()
+        && b.action_set == c.action_set.to_string()
+        && b.num_classes == c.num_classes
+}
+
+fn answer(
+    net: Option<&QNet>,
+    jobs: Vec<Job>,
+    info: &RwLock<ModelInfo>,
+    stats: &crate::metrics::Metrics,
+) {
+    let Some(net) = net else {
+        for j in jobs {
+            let _ = j.reply.send(Err(PolicyError::NoParameters));
+        }
+        return;
+    };
+    let version = info.read().unwrap_or_else(|p| p.into_inner()).version;
+    stats.observe_batch(jobs.len());
+    let obs: Vec<&Observation> = jobs.iter().map(|j| &j.obs).collect();
+    let result = qnet::ObsBatch::from_observations(&obs, net.config().num_classes, net.device())
+        .map_err(|e| PolicyError::Input(e.to_string()))
+        .and_then(|b| {
+            let q = net.q_values(&b).to_device(Device::Cpu).contiguous();
+            Vec::<f32>::try_from(q.view([-1])).map_err(|e| PolicyError::Torch(e.to_string()))
+        });
+    match result {
+        Ok(all) => {
+            let n = net.num_actions();
+            for (i, j) in jobs.into_iter().enumerate() {
+                let _ = j
+                    .reply
+                    .send(Ok((all[i * n..(i + 1) * n].to_vec(), version)));
+            }
+        }
+        Err(e) => {
+            let msg = e.to_string();
+            for j in jobs {
+                let _ = j.reply.send(Err(PolicyError::Torch(msg.clone())));
+            }
+        }
+    }
+}

@@ -1,0 +1,86 @@
+//! The policy server process: load or follow parameters, serve gRPC and
+//! metrics until shutdown.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use tokio::net::TcpListener;
+
+use crate::error::{PolicyError, Result};
+use crate::metrics::Metrics;
+use crate::model::{load_checkpoint, Worker};
+use crate::server::{serve, serve_metrics, PolicyConfig, PolicyService};
+
+/// Where the parameters come from.
+#[derive(Clone, Debug)]
+pub enum Source {
+    /// A learner checkpoint directory (or a root holding `ckpt-*`).
+    Checkpoint(PathBuf),
+    /// A learner's parameter source (`http://host:port`).
+    Follow(String),
+}
+
+/// Everything `run` needs besides listeners.
+#[derive(Clone)]
+pub struct ServeOptions {
+    pub source: Source,
+    pub device: tch::Device,
+    /// Most Act queries in one forward pass.
+    pub max_batch: usize,
+    pub service: PolicyConfig,
+}
+
+/// Starts the inference worker for `opts`: loads a checkpoint now (so a bad
+/// one fails here, with its reason), or starts following the learner.
+pub async fn start_worker(opts: &ServeOptions) -> Result<Worker> {
+    let stats = Arc::new(Metrics::default());
+    Ok(match &opts.source {
+        Source::Checkpoint(path) => {
+            let (p, d) = (path.clone(), opts.device);
+            let (net, version) = tokio::task::spawn_blocking(move || load_checkpoint(&p, d))
+                .await
+                .map_err(|e| PolicyError::Load(e.to_string()))??;
+            tracing::info!(path = %path.display(), version, model = %net.config().kind, "loaded checkpoint");
+            Worker::start(
+                Some(net),
+                version,
+                path.display().to_string(),
+                opts.max_batch,
+                opts.device,
+                stats,
+            )
+        }
+        Source::Follow(addr) => {
+            let w = Worker::start(None, 0, addr.clone(), opts.max_batch, opts.device, stats);
+            let (w2, addr) = (w.clone(), addr.clone());
+            tokio::spawn(async move {
+                tracing::info!(%addr, "following the learner's parameters");
+                let r = params::follow(&addr, params::FollowConfig::default(), |p| {
+                    w2.load(p.blob.to_vec()).is_ok()
+                })
+                .await;
+                if let Err(e) = r {
+                    tracing::error!(error = %e, "cannot follow the learner");
+                }
+            });
+            w
+        }
+    })
+}
+
+/// Serves `worker` over gRPC on `grpc` (and metrics on `metrics`) until `shutdown`.
+pub async fn run(
+    worker: Worker,
+    service: PolicyConfig,
+    grpc: TcpListener,
+    metrics: Option<TcpListener>,
+    shutdown: impl std::future::Future<Output = ()> + Send,
+) -> Result<()> {
+    if let Some(l) = metrics {
+        tokio::spawn(serve_metrics(l, worker.clone()));
+    }
+    let service = PolicyService::new(worker, service);
+    serve(service, grpc, shutdown)
+        .await
+        .map_err(|e| PolicyError::Load(format!("gRPC server: {e}")))
+}

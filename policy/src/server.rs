@@ -1,0 +1,429 @@
+//! The gRPC policy service: Act (batched inference), Plan (the greedy policy
+//! rolled in the simulator from given poses) and Info.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use proto::policy as pb;
+use proto::policy::policy_server::{Policy, PolicyServer};
+use replay::grpc::server::TlsIdentity;
+use sim::actions::{ActionSet, ActionSetKind};
+use sim::objects::ObjectSet;
+use sim::pile::{PileConfig, PileObject};
+use sim::{EnvConfig, Environment, PickingEnv, PileSource};
+use tokio::net::TcpListener;
+use tonic::{Request, Response, Status};
+
+use crate::error::{PolicyError, Result};
+use crate::model::{Job, Worker};
+
+/// Server settings.
+#[derive(Clone)]
+pub struct PolicyConfig {
+    /// When set, every call must carry `authorization: Bearer <token>`.
+    pub token: Option<String>,
+    pub tls: Option<TlsIdentity>,
+    /// Largest accepted request (bytes).
+    pub max_message_bytes: usize,
+    /// The simulator's objects and settings for Plan (its action set is
+    /// taken from the model).
+    pub objects: ObjectSet,
+    pub env: EnvConfig,
+}
+
+/// The service over one inference worker.
+#[derive(Clone)]
+pub struct PolicyService {
+    worker: Worker,
+    cfg: Arc<PolicyConfig>,
+    paper: Arc<ActionSet>,
+    reference: Arc<ActionSet>,
+}
+
+fn motion(set: &ActionSet, action: usize) -> Result<(pb::Motion, bool)> {
+    let a = set
+        .decode(action)
+        .map_err(|e| PolicyError::Plan(e.to_string()))?;
+    let [x, y, z] = a.translation();
+    let [rx, ry, rz] = a.rotation();
+    Ok((
+        pb::Motion {
+            x,
+            y,
+            z,
+            rx,
+            ry,
+            rz,
+        },
+        a.terminate,
+    ))
+}
+
+fn pose(p: &nalgebra::Isometry3<f64>) -> pb::Pose {
+    let q = p.rotation.coords;
+    pb::Pose {
+        x: p.translation.x,
+        y: p.translation.y,
+        z: p.translation.z,
+        qx: q.x,
+        qy: q.y,
+        qz: q.z,
+        qw: q.w,
+    }
+}
+
+/// The highest-valued action among `valid` (all when empty).
+pub fn best_action(q: &[f32], valid: &[u32]) -> usize {
+    let better = |a: usize, b: usize| q[a] > q[b] || (q[a] == q[b] && a < b);
+    let mut best: Option<usize> = None;
+    let mut consider = |a: usize| {
+        if best.is_none_or(|b| better(a, b)) {
+            best = Some(a);
+        }
+    };
+    if valid.is_empty() {
+        (0..q.len()).for_each(&mut consider);
+    } else {
+        valid.iter().for_each(|a| consider(*a as usize));
+    }
+    best.unwrap_or(0)
+}
+
+impl PolicyService {
+    pub fn new(worker: Worker, cfg: PolicyConfig) -> Self {
+        Self {
+            worker,
+            cfg: Arc::new(cfg),
+            paper: Arc::new(ActionSet::new(ActionSetKind::Paper)),
+            reference: Arc::new(ActionSet::new(ActionSetKind::Reference)),
+        }
+    }
+
+    fn actions(&self, kind: ActionSetKind) -> &ActionSet {
+        match kind {
+            ActionSetKind::Paper => &self.paper,
+            ActionSetKind::Reference => &self.reference,
+        }
+    }
+
+    /// Checks an observation for the current model and converts it.
+    fn observation(
+        &self,
+        o: Option<proto::replay::Observation>,
+        num_classes: usize,
+    ) -> Result<sim::Observation> {
+        let o = o.ok_or_else(|| PolicyError::invalid("observation", "missing"))?;
+        let invalid = |e: replay::ReplayError| match e {
+            replay::ReplayError::Invalid { what, msg } => PolicyError::Invalid { field: what, msg },
+            other => PolicyError::invalid("observation", other.to_string()),
+        };
+        let packed =
+            replay::grpc::convert::observation_from_proto(o, "observation").map_err(invalid)?;
+        packed.check(num_classes, "observation").map_err(invalid)?;
+        Ok(packed.unpack())
+    }
+
+    async fn q_values(&self, obs: sim::Observation) -> Result<(Vec<f32>, u64)> {
+        let (tx, rx) = tokio::sync::oneshot::channel();
+        self.worker.submit(Job { obs, reply: tx })?;
+        rx.await.map_err(|_| PolicyError::Stopped)?
+    }
+
+    async fn act_inner(&self, r: pb::ActRequest) -> Result<pb::ActResponse> {
+        let info = self.worker.info();
+        let net = info.net.ok_or(PolicyError::NoParameters)?;
+        let obs = self.observation(r.observation, net.num_classes)?;
+        if let Some(a) = r
+            .valid_actions
+            .iter()
+            .find(|a| **a as usize >= info.num_actions)
+        {
+            return Err(PolicyError::invalid(
+                "valid_actions",
+                format!(
+                    "action {a} is out of range: the model ({} actions, {} set) has 0..{}",
+                    info.num_actions, net.action_set, info.num_actions
+                ),
+            ));
+        }
+        let (q, version) = self.q_values(obs).await?;
+        let action = best_action(&q, &r.valid_actions);
+        let (m, terminate) = motion(self.actions(net.action_set), action)?;
+        Ok(pb::ActResponse {
+            action: action as u32,
+            motion: Some(m),
+            terminate,
+            q_values: if r.return_q_values { q } else { Vec::new() },
+            version,
+        })
+    }
+
+    fn scene(&self, r: &pb::PlanRequest) -> Result<(Vec<PileObject>, usize, [f32; 3])> {
+        let n = self.cfg.objects.len();
+        let mut objects = Vec::with_capacity(r.objects.len());
+        for (i, o) in r.objects.iter().enumerate() {
+            if o.class_index as usize >= n {
+                return Err(PolicyError::invalid(
+                    "objects",
+                    format!("object {i}: class_index {} >= {n} classes", o.class_index),
+                ));
+            }
+            let p = o
+                .pose
+                .as_ref()
+                .ok_or_else(|| PolicyError::invalid("objects", format!("object {i}: no pose")))?;
+            let v = [p.x, p.y, p.z, p.qx, p.qy, p.qz, p.qw];
+            let qn = (p.qx * p.qx + p.qy * p.qy + p.qz * p.qz + p.qw * p.qw).sqrt();
+            if v.iter().any(|x| !x.is_finite()) || qn < 1e-6 {
+                return Err(PolicyError::invalid(
+                    "objects",
+                    format!("object {i}: pose must be finite with a non-zero quaternion"),
+                ));
+            }
+            objects.push(PileObject {
+                class: o.class_index as u16,
+                position: [p.x as f32, p.y as f32, p.z as f32],
+                rotation: [p.qx as f32, p.qy as f32, p.qz as f32, p.qw as f32],
+                visibility: 1.0,
+            });
+        }
+        if objects.is_empty() {
+            return Err(PolicyError::invalid("objects", "no objects"));
+        }
+        if r.target as usize >= objects.len() {
+            return Err(PolicyError::invalid(
+                "target",
+                format!("{} is not one of the {} objects", r.target, objects.len()),
+            ));
+        }
+        let g = [r.grasp_x, r.grasp_y, r.grasp_z];
+        if g.iter().any(|x| !x.is_finite()) {
+            return Err(PolicyError::invalid("grasp", "must be finite"));
+        }
+        Ok((objects, r.target as usize, g.map(|x| x as f32)))
+    }
+
+    /// Rolls the greedy policy (best action with an IK solution) from the
+    /// scene of `r`. Blocking: runs the simulator and waits for inference.
+    fn plan_blocking(&self, r: pb::PlanRequest) -> Result<pb::PlanResponse> {
+        let info = self.worker.info();
+        let net = info.net.ok_or(PolicyError::NoParameters)?;
+        if net.num_classes != self.cfg.objects.len() {
+            return Err(PolicyError::Plan(format!(
+                "the model knows {} classes, the server's object set {} has {}",
+                net.num_classes,
+                self.cfg.objects.name(),
+                self.cfg.objects.len()
+            )));
+        }
+        let (objects, target, grasp) = self.scene(&r)?;
+        let cfg = EnvConfig {
+            action_set: net.action_set,
+            ..self.cfg.env.clone()
+        };
+        let steps = if r.max_steps == 0 {
+            cfg.episode_steps
+        } else {
+            r.max_steps as usize
+        };
+        let source = PileSource::Generate(self.cfg.objects.clone(), PileConfig::default());
+        let plan_err = |e: sim::SimError| PolicyError::Plan(e.to_string());
+        let mut env = PickingEnv::new(source, cfg).map_err(plan_err)?;
+        let mut obs = env
+            .reset_scene(&objects, target, Some(grasp))
+            .map_err(plan_err)?;
+        let start = env.tool_pose().map(|p| pose(&p));
+        let set = ActionSet::new(net.action_set);
+        let mut out = Vec::new();
+        let mut version = info.version;
+        for _ in 0..steps {
+            let (tx, rx) = tokio::sync::oneshot::channel();
+            self.worker.submit(Job { obs, reply: tx })?;
+            let (q, v) = rx.blocking_recv().map_err(|_| PolicyError::Stopped)??;
+            version = v;
+            let mut chosen = None;
+            for a in qnet::policy::greedy_order(&q) {
+                if env.action_valid(a).map_err(plan_err)? {
+                    chosen = Some(a);
+                    break;
+                }
+            }
+            let Some(a) = chosen else { break };
+            let s = env.step(a).map_err(plan_err)?;
+            let (m, _) = motion(&set, a)?;
+            out.push(pb::PlanStep {
+                action: a as u32,
+                motion: Some(m),
+                tool: env.tool_pose().map(|p| pose(&p)),
+            });
+            obs = s.observation;
+            if s.done {
+                break;
+            }
+        }
+        let translation = env.episode_info().map_or(0.0, |i| i.translation as f64);
+        Ok(pb::PlanResponse {
+            start,
+            steps: out,
+            translation,
+            version,
+        })
+    }
+
+    fn info_inner(&self) -> pb::InfoResponse {
+        let i = self.worker.info();
+        let (model, set, classes) = match i.net {
+            Some(n) => (n.kind.to_string(), n.action_set.to_string(), n.num_classes),
+            None => (String::new(), String::new(), 0),
+        };
+        pb::InfoResponse {
+            model,
+            action_set: set,
+            num_actions: i.num_actions as u32,
+            num_classes: classes as u32,
+            version: i.version,
+            source: i.source,
+            input_shapes: vec![
+                "heights: 128 x 128 float32 (m)".into(),
+                "target_mask: 128 x 128 uint8 (0/1)".into(),
+                format!(
+                    "objects: 8 x {} float32 (flag, one-hot, xyz, quaternion)",
+                    1 + classes + 7
+                ),
+                "object_mask: 8 uint8".into(),
+                "ee_history: 5 x 7 float32".into(),
+            ],
+            classes: self
+                .cfg
+                .objects
+                .classes()
+                .iter()
+                .map(|c| c.name.clone())
+                .collect(),
+        }
+    }
+
+    fn refused(&self, e: PolicyError) -> Status {
+        if matches!(e, PolicyError::Invalid { .. }) {
+            self.worker.metrics().count_rejected();
+        }
+        e.to_status()
+    }
+}
+
+#[tonic::async_trait]
+impl Policy for PolicyService {
+    async fn act(&self, req: Request<pb::ActRequest>) -> Result<Response<pb::ActResponse>, Status> {
+        let t = Instant::now();
+        self.worker.metrics().count_request("act");
+        let r = self
+            .act_inner(req.into_inner())
+            .await
+            .map_err(|e| self.refused(e))?;
+        self.worker.metrics().observe_latency(t.elapsed());
+        Ok(Response::new(r))
+    }
+
+    async fn plan(
+        &self,
+        req: Request<pb::PlanRequest>,
+    ) -> Result<Response<pb::PlanResponse>, Status> {
+        self.worker.metrics().count_request("plan");
+        let me = self.clone();
+        let r = req.into_inner();
+        let out = tokio::task::spawn_blocking(move || me.plan_blocking(r))
+            .await
+            .map_err(|e| Status::internal(e.to_string()))?;
+        out.map(Response::new).map_err(|e| self.refused(e))
+    }
+
+    async fn info(
+        &self,
+        _req: Request<pb::InfoRequest>,
+    ) -> Result<Response<pb::InfoResponse>, Status> {
+        self.worker.metrics().count_request("info");
+        Ok(Response::new(self.info_inner()))
+    }
+}
+
+/// Serves `service` on `listener` (with the health service and reflection)
+/// until `shutdown` completes.
+pub async fn serve(
+    service: PolicyService,
+    listener: TcpListener,
+    shutdown: impl std::future::Future<Output = ()> + Send,
+) -> Result<(), tonic::transport::Error> {
+    let (mut health, health_service) = tonic_health::server::health_reporter();
+    health.set_serving::<PolicyServer<PolicyService>>().await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .expect("descriptor set is valid");
+    let max = service.cfg.max_message_bytes;
+    let token = service.cfg.token.clone().map(|t| format!("Bearer {t}"));
+    let tls = service.cfg.tls.clone();
+    let policy = PolicyServer::new(service)
+        .max_decoding_message_size(max)
+        .max_encoding_message_size(max);
+    #[allow(clippy::result_large_err)]
+    let policy =
+        tonic::service::interceptor::InterceptedService::new(policy, move |req: Request<()>| {
+            replay::grpc::server::check_token(token.as_deref(), &req)?;
+            Ok(req)
+        });
+    let mut builder = tonic::transport::Server::builder().tcp_nodelay(true);
+    if let Some(t) = tls {
+        builder = builder.tls_config(
+            tonic::transport::ServerTlsConfig::new()
+                .identity(tonic::transport::Identity::from_pem(t.cert_pem, t.key_pem)),
+        )?;
+    }
+    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+    builder
+        .add_service(health_service)
+        .add_service(reflection)
+        .add_service(policy)
+        .serve_with_incoming_shutdown(nodelay(incoming), shutdown)
+        .await
+}
+
+fn nodelay(
+    s: tokio_stream::wrappers::TcpListenerStream,
+) -> impl tokio_stream::Stream<Item = std::io::Result<tokio::net::TcpStream>> {
+    use tokio_stream::StreamExt;
+    s.map(|c| {
+        let c = c?;
+        c.set_nodelay(true)?;
+        Ok(c)
+    })
+}
+
+/// Serves Prometheus metrics of `worker` at `/metrics` on `listener` (runs forever).
+pub async fn serve_metrics(listener: TcpListener, worker: Worker) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    loop {
+        let Ok((mut sock, _)) = listener.accept().await else {
+            continue;
+        };
+        let w = worker.clone();
+        tokio::spawn(async move {
+            let mut buf = vec![0u8; 4096];
+            let n = tokio::time::timeout(Duration::from_secs(5), sock.read(&mut buf))
+                .await
+                .ok()
+                .and_then(|r| r.ok())
+                .unwrap_or(0);
+            let req = String::from_utf8_lossy(&buf[..n]);
+            let (status, body) = if req.starts_with("GET /metrics") {
+                ("200 OK", w.metrics().render())
+            } else {
+                ("404 Not Found", "try /metrics\n".to_string())
+            };
+            let resp = format!(
+                "HTTP/1.1 {status}\r\nContent-Type: text/plain; version=0.0.4\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
+                body.len()
+            );
+            let _ = sock.write_all(resp.as_bytes()).await;
+        });
+    }
+}

@@ -1,0 +1,337 @@
+//! The policy service end to end on 127.0.0.1:0: answers equal the network's
+//! own, a followed learner's new version is picked up, Plan rolls the policy
+//! in the simulator, malformed requests are refused and counted.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use learner::dqn::{Dqn, DqnConfig};
+use policy::client::{observation_to_proto, PolicyClient};
+use policy::metrics::Metrics;
+use policy::model::Worker;
+use policy::server::{serve, PolicyConfig, PolicyService};
+use policy::PolicyError;
+use proto::policy as pb;
+use qnet::{ModelKind, NetConfig, QNet};
+use rand::SeedableRng;
+use sim::actions::ActionSetKind;
+use tch::Device;
+
+struct Server {
+    addr: String,
+    worker: Worker,
+    _rt: tokio::runtime::Runtime,
+    _stop: tokio::sync::oneshot::Sender<()>,
+}
+
+fn config(token: Option<&str>) -> PolicyConfig {
+    PolicyConfig {
+        token: token.map(String::from),
+        tls: None,
+        max_message_bytes: 1 << 20,
+        objects: sim::objects::ObjectSetSpec::Ycb7.load().unwrap(),
+        env: sim::EnvConfig::default(),
+    }
+}
+
+fn start(worker: Worker, cfg: PolicyConfig) -> Server {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let listener = rt
+        .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
+        .unwrap();
+    let addr = format!("http://{}", listener.local_addr().unwrap());
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    let service = PolicyService::new(worker.clone(), cfg);
+    rt.spawn(serve(service, listener, async {
+        let _ = rx.await;
+    }));
+    Server {
+        addr,
+        worker,
+        _rt: rt,
+        _stop: tx,
+    }
+}
+
+fn net_config() -> NetConfig {
+    NetConfig {
+        dropout: 0.0,
+        ..NetConfig::new(ModelKind::FusionLite, ActionSetKind::Paper)
+    }
+}
+
+fn observation(seed: u64) -> sim::Observation {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    qnet::batch::synthetic_observation(&mut rng, 8, 7)
+}
+
+fn argmax(q: &[f32]) -> usize {
+    policy::server::best_action(q, &[])
+}
+
+#[test]
+fn answers_equal_the_network_loaded_from_a_checkpoint() {
+    tch::manual_seed(1);
+    let dqn = Dqn::new(net_config(), DqnConfig::default(), Device::Cpu).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = learner::checkpoint::save(dir.path(), &dqn, 2).unwrap();
+    // The checkpoint root works as well as the checkpoint itself.
+    let (net, version) = policy::model::load_checkpoint(dir.path(), Device::Cpu).unwrap();
+    assert_eq!(version, dqn.iteration);
+    let metrics = Arc::new(Metrics::default());
+    let worker = Worker::start(
+        Some(net),
+        version,
+        ckpt.display().to_string(),
+        8,
+        Device::Cpu,
+        metrics,
+    );
+    let server = start(worker, config(None));
+    let mut c = PolicyClient::connect(&server.addr, None, None).unwrap();
+    for seed in 0..3 {
+        let obs = observation(seed);
+        let want = dqn.online.q_values_one(&obs).unwrap();
+        let got = c.act(&obs, &[], true).unwrap();
+        assert_eq!(got.q_values.len(), 729);
+        for (a, b) in got.q_values.iter().zip(&want) {
+            assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "{a} vs {b}");
+        }
+        assert_eq!(got.action as usize, argmax(&want));
+        let m = got.motion.unwrap();
+        let steps = sim::actions::ActionSet::new(ActionSetKind::Paper)
+            .decode(got.action as usize)
+            .unwrap();
+        assert_eq!([m.x, m.y, m.z], steps.translation());
+        assert!(!got.terminate);
+        // Restricted to a set of valid actions, the best of those.
+        let valid = [3u32, 100, 700];
+        let r = c.act(&obs, &valid, false).unwrap();
+        let best = valid
+            .iter()
+            .copied()
+            .max_by(|a, b| want[*a as usize].total_cmp(&want[*b as usize]))
+            .unwrap();
+        assert_eq!(r.action, best);
+        assert!(r.q_values.is_empty());
+    }
+    let info = c.info().unwrap();
+    assert_eq!(
+        (
+            info.model.as_str(),
+            info.action_set.as_str(),
+            info.num_actions,
+            info.num_classes
+        ),
+        ("fusion-lite", "paper", 729, 7)
+    );
+    assert_eq!(info.classes.len(), 7);
+}
+
+#[test]
+fn a_followed_learner_s_new_version_is_picked_up() {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .unwrap();
+    let source = params::ParamSource::new();
+    let listener = rt
+        .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
+        .unwrap();
+    let learner_addr = format!("http://{}", listener.local_addr().unwrap());
+    rt.spawn(source.clone().serve(listener, std::future::pending()));
+    tch::manual_seed(2);
+    let a = QNet::new(net_config(), Device::Cpu);
+    tch::manual_seed(3);
+    let b = QNet::new(net_config(), Device::Cpu);
+    source.publish(100, qnet::blob::encode(&a, 100));
+
+    let opts = policy::run::ServeOptions {
+        source: policy::run::Source::Follow(learner_addr),
+        device: Device::Cpu,
+        max_batch: 8,
+        service: config(None),
+    };
+    let worker = rt.block_on(policy::run::start_worker(&opts)).unwrap();
+    let server = start(worker, config(None));
+    let mut c = PolicyClient::connect(&server.addr, None, None).unwrap();
+    let obs = observation(5);
+    let wait_version = |c: &mut PolicyClient, v: u64| {
+        let t = Instant::now();
+        while c.info().unwrap().version != v {
+            assert!(
+                t.elapsed() < Duration::from_secs(20),
+                "version {v} never arrived"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    };
+    wait_version(&mut c, 100);
+    let r = c.act(&obs, &[], true).unwrap();
+    assert_eq!(r.version, 100);
+    assert_eq!(r.q_values, a.q_values_one(&obs).unwrap());
+    source.publish(200, qnet::blob::encode(&b, 200));
+    wait_version(&mut c, 200);
+    let r = c.act(&obs, &[], true).unwrap();
+    assert_eq!(r.version, 200);
+    assert_eq!(r.q_values, b.q_values_one(&obs).unwrap());
+    assert!(server
+        .worker
+        .metrics()
+        .render()
+        .contains("safepicking_policy_parameter_version 200"));
+}
+
+fn code(e: PolicyError) -> (tonic::Code, String) {
+    match e {
+        PolicyError::Rpc { code, message } => (code, message),
+        other => panic!("{other}"),
+    }
+}
+
+#[test]
+fn malformed_requests_are_refused_counted_and_serving_goes_on() {
+    let metrics = Arc::new(Metrics::default());
+    tch::manual_seed(4);
+    let net = QNet::new(net_config(), Device::Cpu);
+    let worker = Worker::start(Some(net), 1, "test".into(), 8, Device::Cpu, metrics.clone());
+    let server = start(worker, config(Some("tok")));
+    // Without the token: refused.
+    let mut anon = PolicyClient::connect(&server.addr, None, None).unwrap();
+    assert_eq!(
+        code(anon.info().unwrap_err()).0,
+        tonic::Code::Unauthenticated
+    );
+    let mut c = PolicyClient::connect(&server.addr, Some("tok".into()), None).unwrap();
+    let good = observation_to_proto(&observation(1));
+    let req = |o: proto::replay::Observation, valid: Vec<u32>| pb::ActRequest {
+        observation: Some(o),
+        valid_actions: valid,
+        return_q_values: false,
+    };
+    let mut short = good.clone();
+    short.heights = short.heights.slice(8..);
+    let mut nan = good.clone();
+    let mut h = nan.heights.to_vec();
+    h[0..4].copy_from_slice(&f32::NAN.to_le_bytes());
+    nan.heights = h.into();
+    let mut classes = good.clone();
+    classes.num_classes = 6;
+    let cases = [
+        (req(short, vec![]), "heights"),
+        (req(nan, vec![]), "non-finite"),
+        (req(classes, vec![]), "classes"),
+        (req(good.clone(), vec![5, 729]), "valid_actions"),
+        (
+            pb::ActRequest {
+                observation: None,
+                ..req(good.clone(), vec![])
+            },
+            "missing",
+        ),
+    ];
+    let n = cases.len() as u64;
+    for (r, want) in cases {
+        let (code, msg) = code(c.act_raw(r).unwrap_err());
+        assert_eq!(code, tonic::Code::InvalidArgument, "{msg}");
+        assert!(msg.contains(want), "{want}: {msg}");
+    }
+    assert_eq!(metrics.rejected(), n);
+    // Oversized: refused by the transport limit, with its own status.
+    let mut big = good.clone();
+    big.ee_history = vec![0.0; 400_000];
+    let (code2, msg) = code(c.act_raw(req(big, vec![])).unwrap_err());
+    assert!(
+        matches!(
+            code2,
+            tonic::Code::OutOfRange | tonic::Code::ResourceExhausted
+        ),
+        "{code2:?} {msg}"
+    );
+    // Still serving.
+    assert!(c.act_raw(req(good, vec![])).is_ok());
+    assert!(metrics
+        .render()
+        .contains("safepicking_policy_rejected_total 5"));
+}
+
+#[test]
+fn plan_rolls_the_policy_in_the_simulator_from_given_poses() {
+    let set = sim::objects::ObjectSetSpec::Ycb7.load().unwrap();
+    let pcfg = sim::pile::PileConfig::default();
+    // A scene the robot would see: the first evaluation pile with a
+    // reachable grasp, its target and grasp point as the simulator chose them.
+    let mut env = sim::PickingEnv::new(
+        sim::PileSource::Generate(set.clone(), pcfg.clone()),
+        sim::EnvConfig::default(),
+    )
+    .unwrap();
+    let seed = (9000..9020)
+        .find(|s| sim::Environment::reset(&mut env, *s).is_ok())
+        .unwrap();
+    let target = sim::Environment::episode_info(&env).unwrap().target;
+    let grasp = env.tool_pose().unwrap().translation;
+    let pile = sim::pile::generate_pile(&set, seed, &pcfg).unwrap();
+    let t = pile.objects[target];
+    let metrics = Arc::new(Metrics::default());
+    tch::manual_seed(5);
+    let net = QNet::new(net_config(), Device::Cpu);
+    let worker = Worker::start(Some(net), 7, "test".into(), 8, Device::Cpu, metrics);
+    let server = start(worker, config(None));
+    let mut c = PolicyClient::connect(&server.addr, None, None).unwrap();
+    let objects: Vec<pb::PlanObject> = pile
+        .objects
+        .iter()
+        .map(|o| pb::PlanObject {
+            class_index: o.class as u32,
+            pose: Some(pb::Pose {
+                x: o.position[0] as f64,
+                y: o.position[1] as f64,
+                z: o.position[2] as f64,
+                qx: o.rotation[0] as f64,
+                qy: o.rotation[1] as f64,
+                qz: o.rotation[2] as f64,
+                qw: o.rotation[3] as f64,
+            }),
+        })
+        .collect();
+    let req = pb::PlanRequest {
+        objects,
+        target: target as u32,
+        grasp_x: grasp.x,
+        grasp_y: grasp.y,
+        grasp_z: grasp.z,
+        max_steps: 3,
+    };
+    let plan = c.plan(req.clone()).unwrap();
+    assert_eq!(plan.version, 7);
+    let start = plan.start.unwrap();
+    // The tool starts at the target, above it.
+    assert!(
+        ((start.x - t.position[0] as f64).powi(2) + (start.y - t.position[1] as f64).powi(2))
+            .sqrt()
+            < 0.1
+    );
+    assert!(!plan.steps.is_empty() && plan.steps.len() <= 3);
+    let mut prev = start;
+    for s in &plan.steps {
+        let m = s.motion.unwrap();
+        let tool = s.tool.unwrap();
+        // Each step moves the tool by its motion (IK tolerance).
+        let moved = [tool.x - prev.x, tool.y - prev.y, tool.z - prev.z];
+        for (d, want) in moved.iter().zip([m.x, m.y, m.z]) {
+            assert!((d - want).abs() < 0.01, "{moved:?} vs {m:?}");
+        }
+        prev = tool;
+    }
+    assert!(plan.translation.is_finite() && plan.translation >= 0.0);
+    // A bad scene is INVALID_ARGUMENT.
+    let (code, msg) = code(c.plan(pb::PlanRequest { target: 99, ..req }).unwrap_err());
+    assert_eq!(code, tonic::Code::InvalidArgument, "{msg}");
+    assert!(msg.contains("target"), "{msg}");
+}
