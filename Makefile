@@ -10,13 +10,18 @@ BIN := target/debug/safepicking
 DEMO_PILES := .cache/demo-piles
 DEMO_RANGE := 9000..9100
 
-.PHONY: all setup build demo test fmt lint unit bench clean
+.PHONY: all setup python-setup build demo test fmt lint unit bench clean
 
 all: build
 
 # libtorch 2.11.0 for tch, into .venv (once; about 1.3 GB from PyPI).
 setup:
 	@bash scripts/setup-libtorch.sh
+
+# The Python client's virtualenv (.venv-py: grpcio, numpy) and its gRPC
+# stubs generated from proto/ (once; the stubs again when a .proto changes).
+python-setup:
+	@bash scripts/setup-python.sh
 
 build: setup
 	$(CARGO) build --bin safepicking
@@ -34,7 +39,7 @@ lint: setup
 # One libtorch thread per test process: the runner already runs tests in
 # parallel, and OpenMP threads spinning on an oversubscribed machine made the
 # suite 14x slower (measured: 257 s against 18 s).
-unit: setup
+unit: setup python-setup
 	OMP_NUM_THREADS=1 $(CARGO) test --workspace --doc
 	@if $(CARGO) nextest --version >/dev/null 2>&1; then \
 		OMP_NUM_THREADS=1 $(CARGO) nextest run --workspace --no-fail-fast; \

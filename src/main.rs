@@ -105,6 +105,22 @@ struct ReplayServeArgs {
 enum PilesCommand {
     /// Generate piles into a directory (parallel, resumable).
     Generate(GenerateArgs),
+    /// Write one pile's scene as JSON: object classes and poses, the target
+    /// and grasp point the simulator chooses, and the first observation (for
+    /// robot-code examples and the policy server's Plan).
+    Scene(SceneArgs),
+}
+
+#[derive(Args)]
+struct SceneArgs {
+    /// Pile seed; the first seed from here on with a reachable grasp is used.
+    #[arg(long, default_value_t = 9000)]
+    seed: u64,
+    /// Output file.
+    #[arg(long)]
+    out: PathBuf,
+    #[command(flatten)]
+    objects: ObjectsArg,
 }
 
 #[derive(Subcommand)]
@@ -321,6 +337,7 @@ fn reexec_with_huge_pages() {
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Piles(PilesCommand::Generate(a)) => piles_generate(a),
+        Command::Piles(PilesCommand::Scene(a)) => piles_scene(a),
         Command::Eval(a) => eval(a),
         Command::Bench(BenchCommand::Sim(a)) => bench_sim(a),
         Command::Bench(BenchCommand::Learner(a)) => bench_learner(a),
@@ -878,5 +895,65 @@ fn bench_serve(a: BenchServeArgs) -> Result<()> {
             .with_context(|| format!("writing {}", path.display()))?;
         println!("\nwrote {}", path.display());
     }
+    Ok(())
+}
+
+fn piles_scene(a: SceneArgs) -> Result<()> {
+    use sim::Environment;
+    let set = a.objects.load()?;
+    let pcfg = sim::pile::PileConfig::default();
+    let mut env = sim::PickingEnv::new(
+        sim::PileSource::Generate(set.clone(), pcfg.clone()),
+        sim::EnvConfig::default(),
+    )?;
+    let mut found = None;
+    for seed in a.seed..a.seed + 100 {
+        match env.reset(seed) {
+            Ok(obs) => {
+                found = Some((seed, obs));
+                break;
+            }
+            Err(e) => eprintln!("pile {seed}: {e}; trying the next"),
+        }
+    }
+    let Some((seed, obs)) = found else {
+        bail!(
+            "no pile from {} to {} has a reachable grasp",
+            a.seed,
+            a.seed + 99
+        );
+    };
+    let info = env.episode_info().context("episode started")?;
+    let tool = env.tool_pose().context("episode started")?;
+    let pile = sim::pile::generate_pile(&set, seed, &pcfg)?;
+    let n = 128 * 128;
+    let v = serde_json::json!({
+        "seed": seed,
+        "object_set": set.name(),
+        "classes": set.classes().iter().map(|c| c.name.clone()).collect::<Vec<_>>(),
+        "objects": pile.objects.iter().map(|o| serde_json::json!({
+            "class": o.class,
+            "pose": [o.position[0], o.position[1], o.position[2],
+                     o.rotation[0], o.rotation[1], o.rotation[2], o.rotation[3]],
+        })).collect::<Vec<_>>(),
+        "target": info.target,
+        "grasp": [tool.translation.x, tool.translation.y, tool.translation.z],
+        "observation": {
+            "grasp_xy": obs.grasp_xy,
+            "heights": &obs.heightmap[..n],
+            "target_mask": obs.heightmap[n..].iter().map(|v| u8::from(*v > 0.5)).collect::<Vec<_>>(),
+            "objects": obs.objects,
+            "object_mask": obs.object_mask,
+            "ee_history": obs.ee_history,
+        },
+    });
+    std::fs::write(&a.out, serde_json::to_string(&v)?)
+        .with_context(|| format!("writing {}", a.out.display()))?;
+    println!(
+        "pile {seed}: target {} of {} objects -> {}",
+        info.target,
+        pile.objects.len(),
+        a.out.display()
+    );
     Ok(())
 }

@@ -154,6 +154,7 @@ fn run(
     device: Device,
 ) {
     let mut pending: Option<Msg> = None;
+    let mut batching = Batching::default();
     loop {
         let first = match pending.take() {
             Some(m) => m,
@@ -163,11 +164,17 @@ fn run(
             },
         };
         match first {
-            Msg::Params(bytes) => swap(&mut net, &bytes, &info, &stats, device),
+            Msg::Params(bytes) => {
+                swap(&mut net, &bytes, &info, &stats, device);
+                // Another network may batch differently: measure again.
+                batching = Batching::default();
+            }
             Msg::Job(job) => {
-                // Everything queued right now joins this forward pass.
+                // Queries queued right now join this forward pass, while
+                // batching is measured to be faster per query.
+                let limit = batching.limit(max_batch);
                 let mut jobs = vec![job];
-                while jobs.len() < max_batch {
+                while jobs.len() < limit {
                     match rx.try_recv() {
                         Ok(Msg::Job(j)) => jobs.push(j),
                         Ok(p @ Msg::Params(_)) => {
@@ -177,9 +184,52 @@ fn run(
                         Err(_) => break,
                     }
                 }
+                let n = jobs.len();
+                let t = std::time::Instant::now();
                 answer(net.as_ref(), jobs, &info, &stats);
+                batching.observe(n, t.elapsed().as_secs_f64());
             }
         }
+    }
+}
+
+/// Whether batching pays: moving averages of the seconds per query of single
+/// and of batched forward passes. Batching is used while it is not slower
+/// per query (for `fusion-lite` it halves the cost; for `fusion`, which
+/// scores every action with the observation, a batch costs as much per query
+/// as single passes plus overhead); a batched pass is tried again every 64
+/// passes so the choice follows the load.
+#[derive(Default)]
+struct Batching {
+    single: Option<f64>,
+    batched: Option<f64>,
+    since_probe: u32,
+}
+
+impl Batching {
+    fn limit(&mut self, max_batch: usize) -> usize {
+        match (self.single, self.batched) {
+            (Some(s), Some(b)) if b >= s => {
+                self.since_probe += 1;
+                if self.since_probe >= 64 {
+                    self.since_probe = 0;
+                    max_batch
+                } else {
+                    1
+                }
+            }
+            _ => max_batch,
+        }
+    }
+
+    fn observe(&mut self, n: usize, secs: f64) {
+        let per = secs / n as f64;
+        let slot = if n == 1 {
+            &mut self.single
+        } else {
+            &mut self.batched
+        };
+        *slot = Some(slot.map_or(per, |old| 0.8 * old + 0.2 * per));
     }
 }
 

@@ -1,0 +1,161 @@
+//! `safepicking serve` as a process, queried by the Python client
+//! (`python/safepicking_client`, environment from scripts/setup-python.sh,
+//! which `make test` runs): same Q-values and action as the network itself;
+//! the example script plans a pile; a bad checkpoint is a clear error.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+
+use learner::dqn::{Dqn, DqnConfig};
+use qnet::{ModelKind, NetConfig};
+use rand::SeedableRng;
+use sim::actions::ActionSetKind;
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn python() -> PathBuf {
+    let p = root().join(".venv-py/bin/python");
+    assert!(
+        p.is_file()
+            && root()
+                .join("python/safepicking_client/_proto/policy_pb2.py")
+                .is_file(),
+        "the Python client environment is missing: run scripts/setup-python.sh (make test does)"
+    );
+    p
+}
+
+struct Served {
+    child: Child,
+    addr: String,
+}
+
+impl Drop for Served {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn serve(checkpoint: &Path) -> Served {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_safepicking"))
+        .args(["serve", "--checkpoint", checkpoint.to_str().unwrap()])
+        .args(["--listen", "127.0.0.1:0", "--metrics-listen", ""])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut out = BufReader::new(child.stdout.take().unwrap());
+    let mut line = String::new();
+    let addr = loop {
+        line.clear();
+        assert!(out.read_line(&mut line).unwrap() > 0, "server exited early");
+        if let Some(a) = line.trim().strip_prefix("policy listening on ") {
+            break a.to_string();
+        }
+    };
+    std::thread::spawn(move || {
+        let mut sink = String::new();
+        while out.read_line(&mut sink).map(|n| n > 0).unwrap_or(false) {
+            sink.clear();
+        }
+    });
+    Served { child, addr }
+}
+
+fn run_python(args: &[&str]) -> String {
+    let out = Command::new(python()).args(args).output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(
+        out.status.success(),
+        "{args:?} failed:\n{text}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    text
+}
+
+#[test]
+fn the_python_client_gets_the_network_s_own_answers_and_plans_a_pile() {
+    let dir = tempfile::tempdir().unwrap();
+    tch::manual_seed(11);
+    let cfg = NetConfig {
+        dropout: 0.0,
+        ..NetConfig::new(ModelKind::FusionLite, ActionSetKind::Paper)
+    };
+    let dqn = Dqn::new(cfg, DqnConfig::default(), tch::Device::Cpu).unwrap();
+    let ckpt = dir.path().join("ckpt");
+    learner::checkpoint::save(&ckpt, &dqn, 1).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let obs = qnet::batch::synthetic_observation(&mut rng, 8, 7);
+    let q = dqn.online.q_values_one(&obs).unwrap();
+    let action = policy::server::best_action(&q, &[]);
+    let n = 128 * 128;
+    let case = serde_json::json!({
+        "observation": {
+            "grasp_xy": obs.grasp_xy,
+            "heights": &obs.heightmap[..n],
+            "target_mask": obs.heightmap[n..].iter().map(|v| u8::from(*v > 0.5)).collect::<Vec<_>>(),
+            "objects": obs.objects,
+            "object_mask": obs.object_mask,
+            "ee_history": obs.ee_history,
+        },
+        "q_values": q,
+        "action": action,
+        "version": dqn.iteration,
+        "model": "fusion-lite",
+    });
+    let case_path = dir.path().join("case.json");
+    std::fs::write(&case_path, case.to_string()).unwrap();
+
+    let server = serve(&ckpt);
+    let check = root().join("python/tests/check_server.py");
+    let out = run_python(&[
+        check.to_str().unwrap(),
+        &server.addr,
+        case_path.to_str().unwrap(),
+    ]);
+    assert!(out.contains("python client: ok"), "{out}");
+
+    // The example: a pile's scene from the CLI, then Act and Plan.
+    let scene = dir.path().join("scene.json");
+    let st = Command::new(env!("CARGO_BIN_EXE_safepicking"))
+        .args([
+            "piles",
+            "scene",
+            "--seed",
+            "9000",
+            "--out",
+            scene.to_str().unwrap(),
+        ])
+        .stderr(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let example = root().join("python/examples/plan_pile.py");
+    let out = run_python(&[
+        example.to_str().unwrap(),
+        &server.addr,
+        scene.to_str().unwrap(),
+    ]);
+    assert!(
+        out.contains("plan for pile") && out.contains("step  1"),
+        "{out}"
+    );
+}
+
+#[test]
+fn a_checkpoint_that_does_not_load_is_a_clear_error_at_start() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_safepicking"))
+        .args(["serve", "--checkpoint", dir.path().to_str().unwrap()])
+        .args(["--listen", "127.0.0.1:0", "--metrics-listen", ""])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("no complete checkpoint"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+}
