@@ -11,6 +11,7 @@ use policy::metrics::Metrics;
 use policy::model::Worker;
 use policy::server::{serve, PolicyConfig, PolicyService};
 use policy::PolicyError;
+
 use proto::policy as pb;
 use qnet::{ModelKind, NetConfig, QNet};
 use rand::SeedableRng;
@@ -334,4 +335,41 @@ fn plan_rolls_the_policy_in_the_simulator_from_given_poses() {
     let (code, msg) = code(c.plan(pb::PlanRequest { target: 99, ..req }).unwrap_err());
     assert_eq!(code, tonic::Code::InvalidArgument, "{msg}");
     assert!(msg.contains("target"), "{msg}");
+}
+
+#[test]
+fn tls_and_token_together() {
+    let ck = rcgen::generate_simple_self_signed(vec!["localhost".to_string()]).unwrap();
+    let cert = ck.cert.pem().into_bytes();
+    let metrics = Arc::new(Metrics::default());
+    tch::manual_seed(6);
+    let net = QNet::new(net_config(), Device::Cpu);
+    let worker = Worker::start(Some(net), 1, "test".into(), 8, Device::Cpu, metrics);
+    let cfg = PolicyConfig {
+        tls: Some(replay::grpc::server::TlsIdentity {
+            cert_pem: cert.clone(),
+            key_pem: ck.key_pair.serialize_pem().into_bytes(),
+        }),
+        ..config(Some("t0k"))
+    };
+    let server = start(worker, cfg);
+    let https = server.addr.replace("http://", "https://");
+    let tls = replay::grpc::client::ClientTls {
+        ca_pem: cert,
+        domain: Some("localhost".into()),
+    };
+    let mut c = PolicyClient::connect(&https, Some("t0k".into()), Some(tls.clone())).unwrap();
+    assert_eq!(c.act(&observation(2), &[], false).unwrap().version, 1);
+    // The right certificate but no token: refused.
+    let mut anon = PolicyClient::connect(&https, None, Some(tls)).unwrap();
+    assert_eq!(
+        code(anon.info().unwrap_err()).0,
+        tonic::Code::Unauthenticated
+    );
+    // Plaintext to the TLS port fails.
+    assert!(
+        PolicyClient::connect(&server.addr, Some("t0k".into()), None)
+            .and_then(|mut c| c.info())
+            .is_err()
+    );
 }
