@@ -42,6 +42,37 @@ enum Command {
     Replay(ReplayCommand),
     /// Serve a trained policy over gRPC (Act, Plan, Info) for robot code.
     Serve(PolicyServeArgs),
+    /// Train: the replay service and learner here, N actor processes; a
+    /// progress line; Ctrl-C stops cleanly with checkpoints.
+    Train(TrainArgs),
+    /// One actor process of `train` (started by it).
+    #[command(hide = true)]
+    Actor {
+        #[arg(long)]
+        config: PathBuf,
+        #[arg(long)]
+        id: u64,
+        #[arg(long)]
+        replay: String,
+        #[arg(long)]
+        params: String,
+    },
+}
+
+#[derive(Args)]
+struct TrainArgs {
+    /// Experiment config (TOML; config/train.toml documents every field).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Override `actors`.
+    #[arg(long)]
+    actors: Option<usize>,
+    /// Override `learner.iterations`.
+    #[arg(long)]
+    iterations: Option<u64>,
+    /// Override `run_dir`.
+    #[arg(long)]
+    run_dir: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -343,6 +374,17 @@ fn run(cli: Cli) -> Result<()> {
         Command::Bench(BenchCommand::Learner(a)) => bench_learner(a),
         Command::Replay(ReplayCommand::Serve(a)) => replay_serve(a),
         Command::Serve(a) => policy_serve(a),
+        Command::Train(a) => train(a),
+        Command::Actor {
+            config,
+            id,
+            replay,
+            params,
+        } => {
+            install_stop_handlers();
+            fleet::actor_process(&config, id, &replay, &params, &STOP)?;
+            Ok(())
+        }
         Command::Bench(BenchCommand::Serve(a)) => bench_serve(a),
         Command::Bench(BenchCommand::Replay(a)) => bench_replay(a),
         Command::Bench(BenchCommand::ReplayWriter {
@@ -954,6 +996,73 @@ fn piles_scene(a: SceneArgs) -> Result<()> {
         info.target,
         pile.objects.len(),
         a.out.display()
+    );
+    Ok(())
+}
+
+/// Set by SIGINT / SIGTERM (see [`install_stop_handlers`]).
+static STOP: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+extern "C" fn on_stop_signal(_: libc::c_int) {
+    STOP.store(true, std::sync::atomic::Ordering::SeqCst);
+}
+
+/// Makes SIGINT and SIGTERM set [`STOP`] (the loops stop cleanly).
+fn install_stop_handlers() {
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        libc::signal(
+            libc::SIGINT,
+            on_stop_signal as *const () as libc::sighandler_t,
+        );
+        libc::signal(
+            libc::SIGTERM,
+            on_stop_signal as *const () as libc::sighandler_t,
+        );
+    }
+}
+
+fn train(a: TrainArgs) -> Result<()> {
+    let mut cfg = match &a.config {
+        Some(p) => fleet::TrainConfig::load(p)?,
+        None => fleet::TrainConfig::default(),
+    };
+    if let Some(n) = a.actors {
+        cfg.actors = n;
+    }
+    if let Some(i) = a.iterations {
+        cfg.learner.iterations = i;
+    }
+    if let Some(d) = a.run_dir {
+        cfg.run_dir = d;
+    }
+    let cfg = cfg.resolved();
+    cfg.validate()?;
+    install_stop_handlers();
+    let exe = std::env::current_exe()?;
+    eprintln!(
+        "training {} ({} actors over {:?}) into {}; Ctrl-C stops with checkpoints",
+        cfg.learner.model,
+        cfg.actors,
+        cfg.transport,
+        cfg.run_dir.display()
+    );
+    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let p = fleet::train(&cfg, &exe, &STOP, |p| {
+        if tty {
+            eprint!("\r\x1b[2K{}", p.line());
+        } else {
+            eprintln!("{}", p.line());
+        }
+    })?;
+    if tty {
+        eprintln!();
+    }
+    println!("{}", p.line());
+    println!(
+        "run directory {}: config.toml, checkpoints/ (iteration {}), replay/, metrics.csv",
+        cfg.run_dir.display(),
+        p.learner.iteration
     );
     Ok(())
 }

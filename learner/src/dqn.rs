@@ -20,6 +20,7 @@ pub enum TargetUpdate {
 
 /// Learner hyper-parameters; the defaults are DESIGN.md's.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct DqnConfig {
     pub gamma: f64,
     pub adam: AdamConfig,

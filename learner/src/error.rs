@@ -28,6 +28,9 @@ pub enum LearnerError {
     #[error(transparent)]
     Net(#[from] qnet::QnetError),
     /// From libtorch directly.
+    /// The replay service failed (learner process).
+    #[error("replay service: {0}")]
+    Replay(#[from] replay::ReplayError),
     #[error("libtorch: {0}")]
     Torch(#[from] tch::TchError),
 }

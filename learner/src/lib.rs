@@ -32,5 +32,6 @@ pub mod checkpoint;
 pub mod dqn;
 pub mod error;
 pub mod loss;
+pub mod worker;
 
 pub use error::{LearnerError, Result};

@@ -1,0 +1,427 @@
+//! The actor: K pile environments in one process acting epsilon-greedily
+//! with its own copy of the policy at a known parameter version, sending
+//! every step (with that version) to the replay service.
+//!
+//! ```no_run
+//! # fn demo(cfg: actor::ActorConfig, writer: Box<dyn actor::ReplayWriter>) -> actor::Result<()> {
+//! let stop = std::sync::atomic::AtomicBool::new(false);
+//! let params = actor::Parameters::follow("http://127.0.0.1:50070".into());
+//! actor::run(&cfg, writer, &params, &stop, |status| println!("{status:?}"))?;
+//! # Ok(()) }
+//! ```
+//!
+//! New parameters are taken between steps, never during one. When the
+//! replay service is away, unsent steps are kept up to a bound (older whole
+//! episodes are dropped first, and counted) and sending is retried with
+//! backoff.
+
+mod writer;
+
+use std::collections::VecDeque;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use qnet::policy::{select_action, EpsilonSchedule};
+use qnet::{NetConfig, QNet};
+use rand::SeedableRng;
+use replay::table::InsertStep;
+use replay::PackedObservation;
+use sim::{EnvConfig, Environment, PickingEnv, PileSource};
+
+pub use writer::{GrpcWriter, ReplayWriter, ShmReplayWriter};
+
+/// Errors of the actor.
+#[derive(Debug, thiserror::Error)]
+pub enum ActorError {
+    #[error("simulator: {0}")]
+    Sim(#[from] sim::SimError),
+    #[error("network: {0}")]
+    Net(#[from] qnet::QnetError),
+    #[error("replay: {0}")]
+    Replay(#[from] replay::ReplayError),
+    #[error("invalid configuration: {0}")]
+    Config(String),
+}
+
+pub type Result<T, E = ActorError> = std::result::Result<T, E>;
+
+/// Actor settings (the `[actor]` section of the experiment config).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ActorConfig {
+    /// Environments stepped by this process.
+    pub envs: usize,
+    /// Training piles: seeds `first_pile .. first_pile + piles` (kept below
+    /// the evaluation seeds 9000 and up), cached in `pile_dir`.
+    pub first_pile: u64,
+    pub piles: u64,
+    pub pile_dir: PathBuf,
+    /// Object set (`ycb7` or a mesh directory).
+    pub objects: String,
+    pub epsilon: EpsilonConfig,
+    /// Unsent steps kept while the replay service is away.
+    pub max_buffered_steps: usize,
+    /// Steps sent per insert call.
+    pub send_batch: usize,
+    /// Seed of this actor's random stream (episodes, exploration).
+    pub seed: u64,
+    pub env: EnvConfig,
+}
+
+/// Epsilon by learner iteration: `start` to `end` linearly over `steps`.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EpsilonConfig {
+    pub start: f64,
+    pub end: f64,
+    pub steps: u64,
+}
+
+impl Default for EpsilonConfig {
+    fn default() -> Self {
+        let d = EpsilonSchedule::default();
+        Self {
+            start: d.start,
+            end: d.end,
+            steps: d.steps,
+        }
+    }
+}
+
+impl Default for ActorConfig {
+    fn default() -> Self {
+        Self {
+            envs: 1,
+            first_pile: 0,
+            piles: 1000,
+            pile_dir: PathBuf::from(".cache/train-piles"),
+            objects: "ycb7".into(),
+            epsilon: EpsilonConfig::default(),
+            max_buffered_steps: 2000,
+            send_batch: 8,
+            seed: 0,
+            env: EnvConfig::default(),
+        }
+    }
+}
+
+impl ActorConfig {
+    /// Checks the values; the message names the field.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(ActorError::Config(format!("actor.{m}")));
+        if self.envs == 0 {
+            return bad("envs must be at least 1".into());
+        }
+        if self.piles == 0 {
+            return bad("piles must be at least 1".into());
+        }
+        if self.first_pile + self.piles > 9000 {
+            return bad(format!(
+                "first_pile + piles = {} reaches the evaluation seeds (9000 and up)",
+                self.first_pile + self.piles
+            ));
+        }
+        let e = self.epsilon;
+        if !(0.0..=1.0).contains(&e.start) || !(0.0..=1.0).contains(&e.end) {
+            return bad(format!(
+                "epsilon start {} and end {} must be in [0, 1]",
+                e.start, e.end
+            ));
+        }
+        if self.send_batch == 0 || self.max_buffered_steps < self.send_batch {
+            return bad("send_batch must be >= 1 and <= max_buffered_steps".into());
+        }
+        self.env.validate().map_err(ActorError::Sim)
+    }
+}
+
+/// The newest parameters seen, shared between the follower and the actor loop.
+#[derive(Clone, Default)]
+pub struct Parameters {
+    latest: Arc<Mutex<Option<params::Published>>>,
+}
+
+impl Parameters {
+    /// Follows a parameter source on a background thread (reconnecting with backoff).
+    pub fn follow(addr: String) -> Self {
+        let p = Parameters::default();
+        let latest = p.latest.clone();
+        std::thread::Builder::new()
+            .name("actor-params".into())
+            .spawn(move || {
+                let rt = tokio::runtime::Builder::new_current_thread()
+                    .enable_all()
+                    .build()
+                    .expect("tokio runtime");
+                let _ = rt.block_on(params::follow(
+                    &addr,
+                    params::FollowConfig::default(),
+                    |v| {
+                        *latest.lock().unwrap_or_else(|e| e.into_inner()) = Some(v);
+                        true
+                    },
+                ));
+            })
+            .expect("spawning the parameter follower");
+        p
+    }
+
+    /// Sets the newest parameters (in-process sources and tests).
+    pub fn set(&self, p: params::Published) {
+        *self.latest.lock().unwrap_or_else(|e| e.into_inner()) = Some(p);
+    }
+
+    fn newer_than(&self, version: Option<u64>) -> Option<params::Published> {
+        let g = self.latest.lock().unwrap_or_else(|e| e.into_inner());
+        g.as_ref().filter(|p| Some(p.version) != version).cloned()
+    }
+
+    /// The newest version seen, if any.
+    pub fn latest_version(&self) -> Option<u64> {
+        self.latest
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .as_ref()
+            .map(|p| p.version)
+    }
+}
+
+/// What the actor has done so far (reported through `on_status`).
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
+pub struct ActorStatus {
+    pub env_steps: u64,
+    pub episodes: u64,
+    /// Parameter version acted with (None before the first arrived).
+    pub version: Option<u64>,
+    /// Newest version published minus the version acted with.
+    pub policy_lag: u64,
+    pub epsilon: f64,
+    pub steps_sent: u64,
+    pub steps_refused: u64,
+    pub steps_dropped: u64,
+    pub buffered: usize,
+    /// Mean over the last 100 episodes.
+    pub mean_return: f64,
+    pub mean_translation: f64,
+    pub target_out_rate: f64,
+    pub env_steps_per_s: f64,
+}
+
+struct Slot {
+    env: PickingEnv,
+    episode: u64,
+    t: u32,
+    obs: Option<sim::Observation>,
+    first: bool,
+}
+
+/// Runs until `stop` is set: acts, sends, and reports its status about
+/// once a second. Waits for the first parameters before acting.
+pub fn run(
+    cfg: &ActorConfig,
+    mut writer: Box<dyn ReplayWriter>,
+    params: &Parameters,
+    stop: &AtomicBool,
+    mut on_status: impl FnMut(&ActorStatus),
+) -> Result<ActorStatus> {
+    cfg.validate()?;
+    let set = sim::objects::ObjectSetSpec::parse(&cfg.objects)?.load()?;
+    let cache =
+        sim::pile::PileCache::new(&cfg.pile_dir, set.clone(), sim::pile::PileConfig::default())?;
+    let mut slots: Vec<Slot> = (0..cfg.envs)
+        .map(|_| {
+            Ok(Slot {
+                env: PickingEnv::new(PileSource::Cache(cache.clone()), cfg.env.clone())?,
+                episode: 0,
+                t: 0,
+                obs: None,
+                first: true,
+            })
+        })
+        .collect::<Result<_>>()?;
+    let num_classes = set.len();
+    let schedule = EpsilonSchedule {
+        start: cfg.epsilon.start,
+        end: cfg.epsilon.end,
+        steps: cfg.epsilon.steps,
+    };
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed);
+    let mut net: Option<QNet> = None;
+    let mut st = ActorStatus::default();
+    let mut buffer: VecDeque<InsertStep> = VecDeque::new();
+    let mut next_episode = cfg.seed << 32;
+    let mut pile_cursor = cfg.seed % cfg.piles;
+    let mut recent: VecDeque<(f32, f32, bool)> = VecDeque::new();
+    let started = Instant::now();
+    let mut last_report = Instant::now();
+    let mut backoff = Duration::from_millis(100);
+    let mut retry_at = Instant::now();
+    while !stop.load(Ordering::Relaxed) {
+        // New parameters between steps, never during one.
+        if let Some(p) = params.newer_than(st.version) {
+            match load(&mut net, &p.blob, num_classes) {
+                Ok(()) => {
+                    st.version = Some(p.version);
+                    tracing::info!(version = p.version, "actor acting with new parameters");
+                }
+                Err(e) => tracing::error!(error = %e, "parameters refused"),
+            }
+        }
+        let Some(q_net) = net.as_ref() else {
+            std::thread::sleep(Duration::from_millis(20));
+            report(
+                &mut st,
+                params,
+                &started,
+                &mut last_report,
+                buffer.len(),
+                &recent,
+                &mut on_status,
+            );
+            continue;
+        };
+        let version = st.version.unwrap_or(0);
+        st.epsilon = schedule.at(version);
+        for slot in slots.iter_mut() {
+            if slot.obs.is_none() {
+                let seed = cfg.first_pile + pile_cursor;
+                pile_cursor = (pile_cursor + 1) % cfg.piles;
+                match slot.env.reset(seed) {
+                    Ok(o) => {
+                        slot.obs = Some(o);
+                        slot.t = 0;
+                        slot.first = true;
+                        slot.episode = next_episode;
+                        next_episode += 1;
+                    }
+                    Err(sim::SimError::NoGrasp { .. } | sim::SimError::NoTarget { .. }) => continue,
+                    Err(e) => return Err(e.into()),
+                }
+            }
+            let obs = slot.obs.take().expect("reset above");
+            let q = q_net.q_values_one(&obs)?;
+            let env = &slot.env;
+            let choice = select_action(&q, st.epsilon, &mut rng, |a| env.action_valid(a))?;
+            let Some(choice) = choice else {
+                // No feasible action: the episode ends here without a step.
+                continue;
+            };
+            let out = slot.env.step(choice.action())?;
+            st.env_steps += 1;
+            buffer.push_back(InsertStep {
+                episode: slot.episode,
+                step: slot.t,
+                observation: slot.first.then(|| PackedObservation::pack(&obs)),
+                action: choice.action() as u32,
+                reward: out.reward,
+                terminal: out.done,
+                next_observation: (!out.done).then(|| PackedObservation::pack(&out.observation)),
+                policy_version: version,
+            });
+            slot.first = false;
+            slot.t += 1;
+            if out.done {
+                st.episodes += 1;
+                if let Some(i) = slot.env.episode_info() {
+                    recent.push_back((i.episode_return, i.translation, i.target_out));
+                    if recent.len() > 100 {
+                        recent.pop_front();
+                    }
+                }
+            } else {
+                slot.obs = Some(out.observation);
+            }
+        }
+        // Send; keep what could not be sent, within the bound.
+        if buffer.len() >= cfg.send_batch && Instant::now() >= retry_at {
+            let n = buffer.len().min(cfg.send_batch.max(buffer.len()));
+            let batch: Vec<InsertStep> = buffer.iter().take(n).cloned().collect();
+            match writer.insert(&batch) {
+                Ok(refused) => {
+                    buffer.drain(..n);
+                    st.steps_sent += (n - refused) as u64;
+                    st.steps_refused += refused as u64;
+                    backoff = Duration::from_millis(100);
+                }
+                Err(e) => {
+                    tracing::warn!(error = %e, retry_in = ?backoff, "replay service unavailable");
+                    retry_at = Instant::now() + backoff;
+                    backoff = (backoff * 2).min(Duration::from_secs(5));
+                }
+            }
+        }
+        while buffer.len() > cfg.max_buffered_steps {
+            // Drop the oldest whole episode.
+            let ep = buffer.front().map(|s| s.episode).expect("non-empty");
+            while buffer.front().is_some_and(|s| s.episode == ep) {
+                buffer.pop_front();
+                st.steps_dropped += 1;
+            }
+        }
+        report(
+            &mut st,
+            params,
+            &started,
+            &mut last_report,
+            buffer.len(),
+            &recent,
+            &mut on_status,
+        );
+    }
+    Ok(st)
+}
+
+fn load(net: &mut Option<QNet>, blob: &[u8], num_classes: usize) -> Result<()> {
+    let info = qnet::blob::info(blob)?;
+    if info.num_classes != num_classes {
+        return Err(ActorError::Config(format!(
+            "parameters for {} classes, the actor's object set has {num_classes}",
+            info.num_classes
+        )));
+    }
+    let same = net.as_ref().is_some_and(|n| {
+        let c = n.config();
+        c.kind.name() == info.model && c.action_set.to_string() == info.action_set
+    });
+    if !same {
+        let cfg = NetConfig {
+            kind: info.model.parse()?,
+            action_set: info.action_set.parse()?,
+            num_classes,
+            dropout: 0.0,
+        };
+        *net = Some(QNet::new(cfg, tch::Device::Cpu));
+    }
+    qnet::blob::load_into(net.as_mut().expect("built"), blob)?;
+    Ok(())
+}
+
+fn report(
+    st: &mut ActorStatus,
+    params: &Parameters,
+    started: &Instant,
+    last: &mut Instant,
+    buffered: usize,
+    recent: &VecDeque<(f32, f32, bool)>,
+    on_status: &mut impl FnMut(&ActorStatus),
+) {
+    if last.elapsed() < Duration::from_secs(1) {
+        return;
+    }
+    *last = Instant::now();
+    st.buffered = buffered;
+    st.policy_lag = params
+        .latest_version()
+        .zip(st.version)
+        .map_or(0, |(l, v)| l.saturating_sub(v));
+    st.env_steps_per_s = st.env_steps as f64 / started.elapsed().as_secs_f64().max(1e-9);
+    if !recent.is_empty() {
+        let n = recent.len() as f64;
+        st.mean_return = recent.iter().map(|r| r.0 as f64).sum::<f64>() / n;
+        st.mean_translation = recent.iter().map(|r| r.1 as f64).sum::<f64>() / n;
+        st.target_out_rate = recent.iter().filter(|r| r.2).count() as f64 / n;
+    }
+    on_status(st);
+}

@@ -1,0 +1,526 @@
+//! The training fleet on one machine (`safepicking train`): the replay
+//! service and the learner in this process, N actor processes
+//! (`safepicking actor`), a parameter source, a progress line, a run
+//! directory (resolved config, checkpoints, metrics CSV).
+
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use actor::{ActorConfig, ActorStatus};
+use learner::worker::{LearnerConfig, LearnerStatus};
+use replay::grpc::runner::ServeConfig;
+use replay::shm::ShmConfig;
+
+/// Errors of the launcher.
+#[derive(Debug, thiserror::Error)]
+pub enum FleetError {
+    #[error("invalid configuration: {0}")]
+    Config(String),
+    #[error("{what}: {source}")]
+    Io {
+        what: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("learner: {0}")]
+    Learner(#[from] learner::LearnerError),
+    #[error("replay: {0}")]
+    Replay(#[from] replay::ReplayError),
+    #[error("actor: {0}")]
+    Actor(#[from] actor::ActorError),
+}
+
+pub type Result<T, E = FleetError> = std::result::Result<T, E>;
+
+fn io(what: impl Into<String>) -> impl FnOnce(std::io::Error) -> FleetError {
+    let what = what.into();
+    move |source| FleetError::Io { what, source }
+}
+
+/// How actors send transitions.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Transport {
+    /// iceoryx2 shared memory (actors on the replay service's host).
+    Shm,
+    /// gRPC (any host).
+    Grpc,
+}
+
+/// The experiment config (`config/train.toml` documents every field).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Run directory: config.toml, checkpoints/, replay/, metrics.csv.
+    pub run_dir: PathBuf,
+    /// Actor processes.
+    pub actors: usize,
+    pub transport: Transport,
+    /// The parameter source's address (actors and policy servers follow it).
+    pub params_listen: String,
+    /// Seconds between metrics CSV rows.
+    pub metrics_every_s: f64,
+    pub replay: ServeConfig,
+    pub learner: LearnerConfig,
+    pub actor: ActorConfig,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            run_dir: PathBuf::from("runs/default"),
+            actors: 1,
+            transport: Transport::Shm,
+            params_listen: "127.0.0.1:50070".into(),
+            metrics_every_s: 5.0,
+            replay: ServeConfig {
+                shm: Some(ShmConfig::default()),
+                ..ServeConfig::default()
+            },
+            learner: LearnerConfig::default(),
+            actor: ActorConfig::default(),
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Reads a TOML file (every field optional).
+    pub fn load(path: &Path) -> Result<Self> {
+        let text =
+            std::fs::read_to_string(path).map_err(io(format!("reading {}", path.display())))?;
+        let cfg: Self = toml::from_str(&text)
+            .map_err(|e| FleetError::Config(format!("{}: {e}", path.display())))?;
+        Ok(cfg.resolved())
+    }
+
+    /// Fills what follows from other fields: the shared-memory settings
+    /// when actors use shared memory (defaults if `[replay.shm]` is absent),
+    /// with the table's class count.
+    pub fn resolved(mut self) -> Self {
+        match self.transport {
+            Transport::Shm => {
+                let mut s = self.replay.shm.take().unwrap_or_default();
+                s.num_classes = self.replay.table.num_classes;
+                self.replay.shm = Some(s);
+            }
+            Transport::Grpc => self.replay.shm = None,
+        }
+        self
+    }
+
+    /// Checks everything once, at start; the message names the field.
+    pub fn validate(&self) -> Result<()> {
+        if self.actors == 0 {
+            return Err(FleetError::Config("actors must be at least 1".into()));
+        }
+        if self.learner.num_classes != self.replay.table.num_classes {
+            return Err(FleetError::Config(format!(
+                "learner.num_classes {} and replay.table.num_classes {} differ",
+                self.learner.num_classes, self.replay.table.num_classes
+            )));
+        }
+        let actions = sim::actions::ActionSet::new(self.learner.action_set).len();
+        if actions != self.replay.table.num_actions {
+            return Err(FleetError::Config(format!(
+                "replay.table.num_actions {} but the {} action set has {actions}",
+                self.replay.table.num_actions, self.learner.action_set
+            )));
+        }
+        if self.learner.action_set != self.actor.env.action_set {
+            return Err(FleetError::Config(
+                "learner.action_set and actor.env.action_set differ".into(),
+            ));
+        }
+        if self.learner.batch != self.replay.table.sample_batch {
+            return Err(FleetError::Config(format!(
+                "learner.batch {} and replay.table.sample_batch {} differ",
+                self.learner.batch, self.replay.table.sample_batch
+            )));
+        }
+        self.replay.validate()?;
+        self.learner.validate()?;
+        self.actor.validate()?;
+        Ok(())
+    }
+}
+
+/// What the launcher shows and writes.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct Progress {
+    pub elapsed_s: f64,
+    pub learner: LearnerStatus,
+    /// Latest status of each actor (index = actor id).
+    pub actors: Vec<Option<ActorStatus>>,
+    pub actor_restarts: u64,
+    pub replay_size: usize,
+    pub replay_inserts: u64,
+    pub replay_ratio: f64,
+}
+
+impl Progress {
+    pub fn env_steps(&self) -> u64 {
+        self.actors.iter().flatten().map(|a| a.env_steps).sum()
+    }
+
+    pub fn env_steps_per_s(&self) -> f64 {
+        self.actors
+            .iter()
+            .flatten()
+            .map(|a| a.env_steps_per_s)
+            .sum()
+    }
+
+    /// One line for the terminal.
+    pub fn line(&self) -> String {
+        let lag: Vec<String> = self
+            .actors
+            .iter()
+            .map(|a| a.as_ref().map_or("-".into(), |a| a.policy_lag.to_string()))
+            .collect();
+        let ret: Vec<f64> = self
+            .actors
+            .iter()
+            .flatten()
+            .map(|a| a.mean_return)
+            .collect();
+        let mean_ret = if ret.is_empty() {
+            0.0
+        } else {
+            ret.iter().sum::<f64>() / ret.len() as f64
+        };
+        format!(
+            "it {} ({:.2} upd/s) | v{} | env {} steps ({:.1}/s) | replay {} (ratio {:.2}) | lag [{}] | return {:.3} | restarts {}",
+            self.learner.iteration,
+            self.learner.updates_per_s,
+            self.learner.version,
+            self.env_steps(),
+            self.env_steps_per_s(),
+            self.replay_size,
+            self.replay_ratio,
+            lag.join(","),
+            mean_ret,
+            self.actor_restarts,
+        )
+    }
+}
+
+const CSV_HEADER: &str = "elapsed_s,iteration,version,updates_per_s,loss,q_mean,env_steps,env_steps_per_s,replay_size,replay_inserts,replay_ratio,mean_return,mean_translation,target_out_rate,max_policy_lag,min_actor_version,actor_restarts,started_at";
+
+fn csv_row(p: &Progress) -> String {
+    let a: Vec<&ActorStatus> = p.actors.iter().flatten().collect();
+    let mean = |f: &dyn Fn(&ActorStatus) -> f64| {
+        if a.is_empty() {
+            0.0
+        } else {
+            a.iter().map(|s| f(s)).sum::<f64>() / a.len() as f64
+        }
+    };
+    format!(
+        "{:.1},{},{},{:.4},{:.6},{:.6},{},{:.3},{},{},{:.4},{:.5},{:.5},{:.4},{},{},{},{}",
+        p.elapsed_s,
+        p.learner.iteration,
+        p.learner.version,
+        p.learner.updates_per_s,
+        p.learner.loss,
+        p.learner.q_mean,
+        p.env_steps(),
+        p.env_steps_per_s(),
+        p.replay_size,
+        p.replay_inserts,
+        p.replay_ratio,
+        mean(&|s| s.mean_return),
+        mean(&|s| s.mean_translation),
+        mean(&|s| s.target_out_rate),
+        a.iter().map(|s| s.policy_lag).max().unwrap_or(0),
+        a.iter()
+            .map(|s| s.version.map_or(-1, |v| v as i64))
+            .min()
+            .unwrap_or(-1),
+        p.actor_restarts,
+        p.learner.started_at,
+    )
+}
+
+struct ActorProc {
+    child: Option<Child>,
+    restarts: u64,
+    next_start: Instant,
+}
+
+/// Runs the fleet until the learner reaches `learner.iterations` or `stop`
+/// is set; then stops the actors, checkpoints the learner and the replay
+/// table. `exe` is the `safepicking` binary (for the actor processes).
+/// `on_progress` is called about once a second.
+pub fn train(
+    cfg: &TrainConfig,
+    exe: &Path,
+    stop: &AtomicBool,
+    mut on_progress: impl FnMut(&Progress),
+) -> Result<Progress> {
+    cfg.validate()?;
+    let run = &cfg.run_dir;
+    std::fs::create_dir_all(run).map_err(io(format!("creating {}", run.display())))?;
+    let mut cfg = cfg.clone().resolved();
+    if cfg.replay.checkpoint_dir.is_empty() {
+        cfg.replay.checkpoint_dir = run.join("replay").display().to_string();
+    }
+    let resolved = toml::to_string_pretty(&cfg).map_err(|e| FleetError::Config(e.to_string()))?;
+    let config_path = run.join("config.toml");
+    std::fs::write(&config_path, &resolved)
+        .map_err(io(format!("writing {}", config_path.display())))?;
+
+    // The replay service, in this process.
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .map_err(io("tokio runtime"))?;
+    let listener = rt
+        .block_on(tokio::net::TcpListener::bind(&cfg.replay.listen))
+        .map_err(io(format!("binding {}", cfg.replay.listen)))?;
+    let replay_addr = format!(
+        "http://{}",
+        listener.local_addr().map_err(io("local address"))?
+    );
+    eprintln!("replay service on {replay_addr}");
+    let metrics = if cfg.replay.metrics_listen.is_empty() {
+        None
+    } else {
+        Some(
+            rt.block_on(tokio::net::TcpListener::bind(&cfg.replay.metrics_listen))
+                .map_err(io(format!("binding {}", cfg.replay.metrics_listen)))?,
+        )
+    };
+    if let Some(m) = metrics.as_ref().and_then(|m| m.local_addr().ok()) {
+        eprintln!("replay metrics on http://{m}/metrics");
+    }
+    let (replay_stop_tx, replay_stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let replay_task = rt.spawn(replay::grpc::runner::run(
+        cfg.replay.clone(),
+        listener,
+        metrics,
+        async {
+            let _ = replay_stop_rx.await;
+        },
+    ));
+    let info_client = Arc::new(Mutex::new(None::<replay::grpc::client::BlockingClient>));
+
+    // The parameter source.
+    let source = params::ParamSource::new();
+    let plistener = rt
+        .block_on(tokio::net::TcpListener::bind(&cfg.params_listen))
+        .map_err(io(format!("binding {}", cfg.params_listen)))?;
+    let params_addr = format!(
+        "http://{}",
+        plistener.local_addr().map_err(io("local address"))?
+    );
+    eprintln!("parameters on {params_addr}");
+    rt.spawn(source.clone().serve(plistener, std::future::pending()));
+
+    // The learner, on its own thread.
+    let progress = Arc::new(Mutex::new(Progress {
+        actors: vec![None; cfg.actors],
+        ..Progress::default()
+    }));
+    let learner_stop = Arc::new(AtomicBool::new(false));
+    let learner = {
+        let (cfg2, addr, src, p, ls) = (
+            cfg.clone(),
+            replay_addr.clone(),
+            source.clone(),
+            progress.clone(),
+            learner_stop.clone(),
+        );
+        std::thread::Builder::new()
+            .name("learner".into())
+            .spawn(move || {
+                learner::worker::run(
+                    &cfg2.learner,
+                    &addr,
+                    replay::grpc::client::ClientConfig::default(),
+                    &cfg2.run_dir.join("checkpoints"),
+                    &src,
+                    &ls,
+                    |s| p.lock().unwrap_or_else(|e| e.into_inner()).learner = s.clone(),
+                )
+            })
+            .map_err(io("spawning the learner"))?
+    };
+
+    // The actors, as processes (restarted when they die).
+    let mut actors: Vec<ActorProc> = (0..cfg.actors)
+        .map(|_| ActorProc {
+            child: None,
+            restarts: 0,
+            next_start: Instant::now(),
+        })
+        .collect();
+    let spawn_actor = |id: usize| -> std::io::Result<Child> {
+        let mut child = Command::new(exe)
+            .args(["actor", "--config"])
+            .arg(&config_path)
+            .args([
+                "--id",
+                &id.to_string(),
+                "--replay",
+                &replay_addr,
+                "--params",
+                &params_addr,
+            ])
+            .stdout(Stdio::piped())
+            .spawn()?;
+        let out = child.stdout.take().expect("piped");
+        let p = progress.clone();
+        std::thread::spawn(move || {
+            for line in BufReader::new(out).lines() {
+                let Ok(line) = line else { break };
+                if let Some(j) = line.strip_prefix("status ") {
+                    if let Ok(s) = serde_json::from_str::<ActorStatus>(j) {
+                        p.lock().unwrap_or_else(|e| e.into_inner()).actors[id] = Some(s);
+                    }
+                }
+            }
+        });
+        Ok(child)
+    };
+
+    let csv_path = run.join("metrics.csv");
+    let fresh = !csv_path.exists();
+    let mut csv = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&csv_path)
+        .map_err(io(format!("opening {}", csv_path.display())))?;
+    if fresh {
+        writeln!(csv, "{CSV_HEADER}").map_err(io("writing metrics.csv"))?;
+    }
+    let started = Instant::now();
+    let mut last_csv = Instant::now();
+    let mut last_show = Instant::now();
+    let result = loop {
+        // Actors: start, and restart the ones that died.
+        for (id, a) in actors.iter_mut().enumerate() {
+            if let Some(c) = a.child.as_mut() {
+                if let Ok(Some(status)) = c.try_wait() {
+                    tracing::warn!(actor = id, %status, "actor died; restarting");
+                    a.child = None;
+                    a.restarts += 1;
+                    a.next_start = Instant::now() + Duration::from_secs(1);
+                }
+            }
+            if a.child.is_none() && Instant::now() >= a.next_start && !stop.load(Ordering::Relaxed)
+            {
+                match spawn_actor(id) {
+                    Ok(c) => a.child = Some(c),
+                    Err(e) => {
+                        tracing::error!(actor = id, error = %e, "cannot start actor");
+                        a.next_start = Instant::now() + Duration::from_secs(5);
+                    }
+                }
+            }
+        }
+        if learner.is_finished() || stop.load(Ordering::Relaxed) {
+            learner_stop.store(true, Ordering::Relaxed);
+            break learner.join();
+        }
+        std::thread::sleep(Duration::from_millis(100));
+        if last_show.elapsed() >= Duration::from_secs(1) {
+            last_show = Instant::now();
+            let mut g = info_client.lock().unwrap_or_else(|e| e.into_inner());
+            if g.is_none() {
+                *g = replay::grpc::client::BlockingClient::connect(
+                    &replay_addr,
+                    replay::grpc::client::ClientConfig {
+                        max_retries: 0,
+                        ..Default::default()
+                    },
+                )
+                .ok();
+            }
+            let info = g.as_mut().and_then(|c| c.info().ok());
+            let mut p = progress.lock().unwrap_or_else(|e| e.into_inner());
+            p.elapsed_s = started.elapsed().as_secs_f64();
+            p.actor_restarts = actors.iter().map(|a| a.restarts).sum();
+            if let Some(i) = info {
+                p.replay_size = i.size as usize;
+                p.replay_inserts = i.inserts;
+                p.replay_ratio = i.ratio;
+            }
+            on_progress(&p);
+            if last_csv.elapsed().as_secs_f64() >= cfg.metrics_every_s {
+                last_csv = Instant::now();
+                let _ = writeln!(csv, "{}", csv_row(&p));
+            }
+        }
+    };
+    // Stop: actors first (no more inserts), then the replay service (final checkpoint).
+    for a in actors.iter_mut() {
+        if let Some(mut c) = a.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+    let learner_result =
+        result.map_err(|_| FleetError::Config("the learner thread panicked".into()))?;
+    // Our own open connection would hold the replay service's graceful shutdown.
+    info_client.lock().unwrap_or_else(|e| e.into_inner()).take();
+    let _ = replay_stop_tx.send(());
+    match rt.block_on(replay_task) {
+        Ok(Ok(Some(p))) => tracing::info!(path = %p.display(), "replay checkpoint"),
+        Ok(Ok(None)) => {}
+        Ok(Err(e)) => tracing::error!(error = %e, "replay service"),
+        Err(e) => tracing::error!(error = %e, "replay task"),
+    }
+    let mut p = progress.lock().unwrap_or_else(|e| e.into_inner()).clone();
+    p.learner = learner_result?;
+    p.elapsed_s = started.elapsed().as_secs_f64();
+    let _ = writeln!(csv, "{}", csv_row(&p));
+    Ok(p)
+}
+
+/// The actor process (`safepicking actor`): reads the run's resolved config,
+/// sends over the configured transport, follows the parameter source, and
+/// prints `status {json}` lines about once a second.
+pub fn actor_process(
+    config: &Path,
+    id: u64,
+    replay_addr: &str,
+    params_addr: &str,
+    stop: &AtomicBool,
+) -> Result<()> {
+    let cfg = TrainConfig::load(config)?;
+    let mut acfg = cfg.actor.clone();
+    acfg.seed = acfg.seed.wrapping_add(id * 7919 + 1);
+    let writer: Box<dyn actor::ReplayWriter> = match (cfg.transport, &cfg.replay.shm) {
+        (Transport::Shm, Some(s)) => Box::new(actor::ShmReplayWriter::connect(&ShmConfig {
+            num_classes: cfg.replay.table.num_classes,
+            ..s.clone()
+        })?),
+        _ => Box::new(actor::GrpcWriter::new(
+            replay_addr.to_string(),
+            replay::grpc::client::ClientConfig::default(),
+        )),
+    };
+    let params = actor::Parameters::follow(params_addr.to_string());
+    let out = std::io::stdout();
+    actor::run(&acfg, writer, &params, stop, |s| {
+        let mut o = out.lock();
+        let _ = writeln!(o, "status {}", serde_json::to_string(s).unwrap_or_default());
+        let _ = o.flush();
+    })?;
+    Ok(())
+}
+
+/// The run directory's metrics CSV, for tests and plots.
+pub fn read_metrics(run_dir: &Path) -> Result<Vec<Vec<String>>> {
+    let p: PathBuf = run_dir.join("metrics.csv");
+    let text = std::fs::read_to_string(&p).map_err(io(format!("reading {}", p.display())))?;
+    Ok(text
+        .lines()
+        .map(|l| l.split(',').map(String::from).collect())
+        .collect())
+}

@@ -1,0 +1,240 @@
+//! The learner process loop: sample from the replay service, update, write
+//! priorities back, publish parameters every `publish_every` iterations,
+//! checkpoint every `checkpoint_every` and at the end; resumes from the
+//! newest checkpoint. The replay service's rate limiter holds the replay
+//! ratio (sampling waits while the actors are behind).
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use qnet::{ModelKind, NetConfig};
+use replay::grpc::client::{BlockingClient, ClientConfig};
+use sim::actions::ActionSetKind;
+use tch::Device;
+
+use crate::dqn::{Batch, Dqn, DqnConfig, TransitionRef};
+use crate::error::{LearnerError, Result};
+
+/// The `[learner]` section of the experiment config.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LearnerConfig {
+    pub model: ModelKind,
+    pub action_set: ActionSetKind,
+    pub num_classes: usize,
+    /// Transformer dropout while training.
+    pub dropout: f64,
+    pub batch: usize,
+    /// Parameters are published every this many iterations (and at start).
+    pub publish_every: u64,
+    pub checkpoint_every: u64,
+    pub keep_checkpoints: usize,
+    /// Stop after this iteration (0: run until stopped).
+    pub iterations: u64,
+    /// Longest wait for one batch (the rate limiter or the service) before retrying.
+    pub sample_timeout_s: f64,
+    /// `cpu`, `cuda`, `cuda:N` or `auto`.
+    pub device: String,
+    pub dqn: DqnConfig,
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        Self {
+            model: ModelKind::Fusion,
+            action_set: ActionSetKind::Paper,
+            num_classes: 7,
+            dropout: 0.1,
+            batch: 128,
+            publish_every: 100,
+            checkpoint_every: 1000,
+            keep_checkpoints: 3,
+            iterations: 0,
+            sample_timeout_s: 10.0,
+            device: "cpu".into(),
+            dqn: DqnConfig::default(),
+        }
+    }
+}
+
+impl LearnerConfig {
+    /// Checks the values; the message names the field.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(LearnerError::Config(format!("learner.{m}")));
+        if self.batch == 0 {
+            return bad("batch must be at least 1".into());
+        }
+        if self.publish_every == 0 || self.checkpoint_every == 0 {
+            return bad("publish_every and checkpoint_every must be at least 1".into());
+        }
+        if !(self.sample_timeout_s > 0.0 && self.sample_timeout_s.is_finite()) {
+            return bad(format!(
+                "sample_timeout_s {} must be > 0",
+                self.sample_timeout_s
+            ));
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return bad(format!("dropout {} must be in [0, 1)", self.dropout));
+        }
+        self.dqn.validate()
+    }
+
+    pub fn net(&self) -> NetConfig {
+        NetConfig {
+            kind: self.model,
+            action_set: self.action_set,
+            num_classes: self.num_classes,
+            dropout: self.dropout,
+        }
+    }
+}
+
+/// Progress, reported after every update and at the end.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct LearnerStatus {
+    pub iteration: u64,
+    /// Last published parameter version (= the iteration it was taken at).
+    pub version: u64,
+    pub loss: f64,
+    pub q_mean: f64,
+    pub updates_per_s: f64,
+    /// Iteration the run started (resumed) from.
+    pub started_at: u64,
+    /// Path of the last checkpoint written.
+    pub checkpoint: Option<PathBuf>,
+}
+
+/// Where the learner publishes parameters (the fleet's parameter source).
+pub trait ParamSink {
+    fn publish(&self, version: u64, blob: Vec<u8>);
+}
+
+impl ParamSink for params::ParamSource {
+    fn publish(&self, version: u64, blob: Vec<u8>) {
+        params::ParamSource::publish(self, version, blob);
+    }
+}
+
+/// Runs until `stop` is set or `cfg.iterations` is reached; checkpoints at
+/// the end either way. `replay` is the replay service's address.
+pub fn run(
+    cfg: &LearnerConfig,
+    replay: &str,
+    client: ClientConfig,
+    checkpoint_dir: &std::path::Path,
+    sink: &dyn ParamSink,
+    stop: &AtomicBool,
+    mut on_status: impl FnMut(&LearnerStatus),
+) -> Result<LearnerStatus> {
+    cfg.validate()?;
+    let device: Device = qnet::device::parse(&cfg.device)?;
+    let mut dqn = match crate::checkpoint::latest(checkpoint_dir)? {
+        Some(p) => {
+            let d = crate::checkpoint::load(&p, device)?;
+            if *d.online.config() != cfg.net() {
+                return Err(LearnerError::Config(format!(
+                    "checkpoint {} holds another network ({:?}) than the config ({:?})",
+                    p.display(),
+                    d.online.config(),
+                    cfg.net()
+                )));
+            }
+            tracing::info!(path = %p.display(), iteration = d.iteration, "learner resumed");
+            d
+        }
+        None => Dqn::new(cfg.net(), cfg.dqn, device)?,
+    };
+    let mut st = LearnerStatus {
+        iteration: dqn.iteration,
+        version: dqn.iteration,
+        started_at: dqn.iteration,
+        ..LearnerStatus::default()
+    };
+    sink.publish(
+        dqn.iteration,
+        qnet::blob::encode(&dqn.online, dqn.iteration),
+    );
+    let mut c = BlockingClient::connect(replay, client)?;
+    let timeout = Duration::from_secs_f64(cfg.sample_timeout_s);
+    let num_actions = dqn.online.num_actions();
+    let started = Instant::now();
+    let mut done_here = 0u64;
+    while !stop.load(Ordering::Relaxed) && (cfg.iterations == 0 || dqn.iteration < cfg.iterations) {
+        let batch = match c.sample(cfg.batch as u32, timeout) {
+            Ok(b) => b,
+            Err(replay::ReplayError::Rpc { code, message }) => {
+                // Waiting on the rate limiter (actors behind) or the service
+                // restarting: try again, unless stopping.
+                tracing::debug!(?code, %message, "no batch yet");
+                if matches!(
+                    code,
+                    tonic::Code::DeadlineExceeded | tonic::Code::Unavailable
+                ) {
+                    continue;
+                }
+                return Err(replay::ReplayError::Rpc { code, message }.into());
+            }
+            Err(e) => return Err(e.into()),
+        };
+        let obs: Vec<sim::Observation> = batch.iter().map(|s| s.observation.unpack()).collect();
+        let next: Vec<Option<sim::Observation>> = batch
+            .iter()
+            .map(|s| s.next_observation.as_ref().map(|o| o.unpack()))
+            .collect();
+        let ts: Vec<TransitionRef> = batch
+            .iter()
+            .enumerate()
+            .map(|(i, s)| TransitionRef {
+                obs: &obs[i],
+                action: s.action as usize,
+                reward: s.reward,
+                next_obs: next[i].as_ref(),
+                weight: s.weight,
+            })
+            .collect();
+        let b = Batch::new(&ts, cfg.num_classes, num_actions, device)?;
+        let stats = dqn.update(&b)?;
+        let prios: Vec<(u64, f64)> = batch
+            .iter()
+            .zip(&stats.priorities)
+            .map(|(s, p)| (s.key, *p as f64))
+            .collect();
+        if let Err(e) = c.update_priorities(&prios) {
+            tracing::warn!(error = %e, "priority update failed");
+        }
+        done_here += 1;
+        st.iteration = dqn.iteration;
+        st.loss = stats.loss;
+        st.q_mean = stats.q_mean;
+        st.updates_per_s = done_here as f64 / started.elapsed().as_secs_f64().max(1e-9);
+        if dqn.iteration.is_multiple_of(cfg.publish_every) {
+            sink.publish(
+                dqn.iteration,
+                qnet::blob::encode(&dqn.online, dqn.iteration),
+            );
+            st.version = dqn.iteration;
+        }
+        if dqn.iteration.is_multiple_of(cfg.checkpoint_every) {
+            st.checkpoint = Some(crate::checkpoint::save(
+                checkpoint_dir,
+                &dqn,
+                cfg.keep_checkpoints,
+            )?);
+        }
+        on_status(&st);
+    }
+    if st
+        .checkpoint
+        .as_ref()
+        .is_none_or(|p| !p.ends_with(format!("ckpt-{:010}", dqn.iteration)))
+    {
+        st.checkpoint = Some(crate::checkpoint::save(
+            checkpoint_dir,
+            &dqn,
+            cfg.keep_checkpoints,
+        )?);
+    }
+    on_status(&st);
+    Ok(st)
+}

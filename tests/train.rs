@@ -1,0 +1,170 @@
+//! The reduced training run: `safepicking train` with the replay service and
+//! the learner in one process and one actor process, a tiny config, a few
+//! hundred iterations; then a restart from the checkpoints.
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+fn config(dir: &Path, iterations: u64) -> std::path::PathBuf {
+    let p = dir.join("tiny.toml");
+    std::fs::write(
+        &p,
+        format!(
+            r#"run_dir = "{run}"
+actors = 1
+params_listen = "127.0.0.1:0"
+metrics_every_s = 1.0
+
+[replay]
+listen = "127.0.0.1:0"
+metrics_listen = "127.0.0.1:0"
+[replay.table]
+capacity = 5000
+sample_batch = 16
+[replay.table.limiter]
+samples_per_insert = 16.0
+min_size_to_sample = 64
+error_buffer = 320.0
+[replay.shm]
+service = "safepicking/test-train-{pid}"
+
+[learner]
+model = "fusion-lite"
+batch = 16
+iterations = {iterations}
+checkpoint_every = 100
+
+[actor]
+envs = 2
+piles = 40
+pile_dir = "{piles}"
+"#,
+            run = dir.join("run").display(),
+            piles = dir.join("piles").display(),
+            pid = std::process::id(),
+        ),
+    )
+    .unwrap();
+    p
+}
+
+fn scrape(url: &str) -> String {
+    let addr = url
+        .trim_start_matches("http://")
+        .trim_end_matches("/metrics");
+    let mut s = std::net::TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    s.write_all(b"GET /metrics HTTP/1.1\r\nHost: x\r\n\r\n")
+        .unwrap();
+    let mut body = String::new();
+    s.read_to_string(&mut body).unwrap();
+    body
+}
+
+/// Runs `train`; scrapes the replay metrics once the learner is running.
+/// Returns (stdout, the scraped metrics).
+fn train(cfg: &Path, iterations: u64) -> (String, String) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_safepicking"))
+        .args(["train", "--config", cfg.to_str().unwrap()])
+        .args(["--iterations", &iterations.to_string()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let err = BufReader::new(child.stderr.take().unwrap());
+    let mut metrics_url = None;
+    let mut scraped = String::new();
+    let mut log = Vec::new();
+    for line in err.lines() {
+        let line = line.unwrap();
+        if let Some(u) = line.strip_prefix("replay metrics on ") {
+            metrics_url = Some(u.trim().to_string());
+        }
+        if scraped.is_empty() && line.starts_with("it ") && !line.starts_with("it 0 ") {
+            if let Some(u) = &metrics_url {
+                scraped = scrape(u);
+            }
+        }
+        log.push(line);
+    }
+    let mut out = String::new();
+    child
+        .stdout
+        .take()
+        .unwrap()
+        .read_to_string(&mut out)
+        .unwrap();
+    let status = child.wait().unwrap();
+    assert!(status.success(), "train failed:\n{}", log.join("\n"));
+    (out, scraped)
+}
+
+fn column(rows: &[Vec<String>], name: &str) -> Vec<f64> {
+    let i = rows[0].iter().position(|h| h == name).unwrap();
+    rows[1..].iter().map(|r| r[i].parse().unwrap()).collect()
+}
+
+#[test]
+fn a_learner_and_an_actor_process_train_and_resume() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(dir.path(), 200);
+    let (out, metrics) = train(&cfg, 200);
+    assert!(out.contains("it 200 "), "{out}");
+    assert!(out.contains("| v200 |"), "{out}");
+    assert!(
+        metrics.contains("safepicking_replay_inserts_total"),
+        "{metrics}"
+    );
+    let run = dir.path().join("run");
+    assert!(run.join("config.toml").is_file());
+    assert!(run.join("checkpoints/ckpt-0000000200/DONE").is_file());
+    assert!(run.join("checkpoints/ckpt-0000000100/DONE").is_file());
+    let rows = fleet::read_metrics(&run).unwrap();
+    let it = column(&rows, "iteration");
+    assert!(it.windows(2).all(|w| w[1] >= w[0]), "{it:?}");
+    assert_eq!(*it.last().unwrap(), 200.0);
+    // Versions step every 100 iterations and reach the actor.
+    let version = column(&rows, "version");
+    assert!(
+        version.iter().all(|v| [0.0, 100.0, 200.0].contains(v)),
+        "{version:?}"
+    );
+    let acting = column(&rows, "min_actor_version");
+    assert!(
+        acting.contains(&100.0) || acting.contains(&200.0),
+        "{acting:?}"
+    );
+    // The rate limiter held the ratio: never more samples than its band allows.
+    let inserts = column(&rows, "replay_inserts");
+    let ratio = column(&rows, "replay_ratio");
+    for (n, r) in inserts.iter().zip(&ratio) {
+        if *n > 0.0 {
+            let samples = r * n;
+            assert!(
+                samples <= 16.0 * n + 320.0 + 16.0,
+                "{samples} samples for {n} inserts"
+            );
+        }
+    }
+    // The environment ran and the actor sent what it stepped.
+    assert!(*column(&rows, "env_steps").last().unwrap() > 64.0);
+
+    // A restart continues from the checkpoints where it stopped.
+    let (out, _) = train(&cfg, 250);
+    assert!(out.contains("it 250 "), "{out}");
+    let rows = fleet::read_metrics(&run).unwrap();
+    let started = column(&rows, "started_at");
+    assert_eq!(*started.last().unwrap(), 200.0, "{started:?}");
+    assert!(run.join("checkpoints/ckpt-0000000250/DONE").is_file());
+    // The replay table came back from its checkpoint: the second run's
+    // first row already counts the first run's inserts.
+    let inserts = column(&rows, "replay_inserts");
+    let first_of_second = started.iter().position(|s| *s == 200.0).unwrap();
+    let before = inserts[..first_of_second]
+        .iter()
+        .cloned()
+        .fold(0.0, f64::max);
+    assert!(inserts[first_of_second] >= before, "{inserts:?}");
+}
