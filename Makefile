@@ -1,5 +1,6 @@
 # SafePicking-rs: the two entry points of the README, plus helpers.
-#   make demo   generate evaluation piles and evaluate the baselines (prints the table)
+#   make demo   a short training run (config/demo.toml), then evaluation piles and
+#               the baselines' evaluation (prints the table)
 #   make test   formatting, lints and the whole test suite
 # Every step is idempotent; nothing needs to be installed by hand on a machine
 # with the Rust toolchain and Python 3 (cargo-nextest is used when present);
@@ -27,6 +28,8 @@ build: setup
 	$(CARGO) build --bin safepicking
 
 demo: build
+	rm -rf runs/demo
+	$(BIN) train --config config/demo.toml
 	$(BIN) piles generate --first 9000 --count 100 --out $(DEMO_PILES)
 	$(BIN) eval --method naive,heuristic --piles $(DEMO_RANGE) --piles-dir $(DEMO_PILES) --json .cache/demo-eval.json
 

@@ -168,3 +168,75 @@ fn a_learner_and_an_actor_process_train_and_resume() {
         .fold(0.0, f64::max);
     assert!(inserts[first_of_second] >= before, "{inserts:?}");
 }
+
+#[test]
+fn the_documented_configs_parse_and_the_training_one_holds_the_defaults() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let cfg = fleet::TrainConfig::load(&root.join("config/train.toml")).unwrap();
+    assert_eq!(cfg, fleet::TrainConfig::default().resolved());
+    cfg.validate().unwrap();
+    let demo = fleet::TrainConfig::load(&root.join("config/demo.toml")).unwrap();
+    demo.validate().unwrap();
+    // A bad value is refused at start with the field named.
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("bad.toml");
+    std::fs::write(&bad, "[learner]\nbatch = 64\n").unwrap();
+    let e = fleet::TrainConfig::load(&bad)
+        .unwrap()
+        .validate()
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("learner.batch") && e.contains("sample_batch"),
+        "{e}"
+    );
+}
+
+#[test]
+fn an_actor_killed_with_sigkill_is_restarted_and_training_goes_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(dir.path(), 150);
+    let mut child = Command::new(env!("CARGO_BIN_EXE_safepicking"))
+        .args(["train", "--config", cfg.to_str().unwrap()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let err = BufReader::new(child.stderr.take().unwrap());
+    let (mut first_pid, mut killed, mut restarted) = (None, false, false);
+    let mut log = Vec::new();
+    for line in err.lines() {
+        let line = line.unwrap();
+        if let Some(rest) = line.strip_prefix("actor 0 started (pid ") {
+            let pid: i32 = rest.trim_end_matches(')').parse().unwrap();
+            if killed {
+                restarted = true;
+            } else {
+                first_pid = Some(pid);
+            }
+        }
+        // Once the learner is training, kill the actor mid-run.
+        if !killed && line.starts_with("it ") && !line.starts_with("it 0 ") {
+            if let Some(pid) = first_pid {
+                unsafe {
+                    libc::kill(pid, libc::SIGKILL);
+                }
+                killed = true;
+            }
+        }
+        log.push(line);
+    }
+    let mut out = String::new();
+    child
+        .stdout
+        .take()
+        .unwrap()
+        .read_to_string(&mut out)
+        .unwrap();
+    assert!(child.wait().unwrap().success(), "{}", log.join("\n"));
+    assert!(killed && restarted, "{}", log.join("\n"));
+    assert!(
+        out.contains("it 150 ") && out.contains("restarts 1"),
+        "{out}"
+    );
+}

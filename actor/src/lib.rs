@@ -251,7 +251,9 @@ pub fn run(
     let mut net: Option<QNet> = None;
     let mut st = ActorStatus::default();
     let mut buffer: VecDeque<InsertStep> = VecDeque::new();
-    let mut next_episode = cfg.seed << 32;
+    // Episode ids must not repeat across processes or restarts (the table
+    // refuses a step 0 for an id it holds): random high 32 bits per run.
+    let mut next_episode = episode_id_base(cfg.seed);
     let mut pile_cursor = cfg.seed % cfg.piles;
     let mut recent: VecDeque<(f32, f32, bool)> = VecDeque::new();
     let started = Instant::now();
@@ -371,6 +373,18 @@ pub fn run(
         );
     }
     Ok(st)
+}
+
+fn episode_id_base(seed: u64) -> u64 {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64);
+    let mut x = seed ^ nanos ^ ((std::process::id() as u64) << 20);
+    // splitmix64
+    x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    (x ^ (x >> 31)) & !0xFFFF_FFFF
 }
 
 fn load(net: &mut Option<QNet>, blob: &[u8], num_classes: usize) -> Result<()> {

@@ -415,7 +415,10 @@ pub fn train(
             if a.child.is_none() && Instant::now() >= a.next_start && !stop.load(Ordering::Relaxed)
             {
                 match spawn_actor(id) {
-                    Ok(c) => a.child = Some(c),
+                    Ok(c) => {
+                        eprintln!("actor {id} started (pid {})", c.id());
+                        a.child = Some(c);
+                    }
                     Err(e) => {
                         tracing::error!(actor = id, error = %e, "cannot start actor");
                         a.next_start = Instant::now() + Duration::from_secs(5);
@@ -493,6 +496,9 @@ pub fn actor_process(
     stop: &AtomicBool,
 ) -> Result<()> {
     let cfg = TrainConfig::load(config)?;
+    // One libtorch thread per actor: the cores are shared with the learner
+    // and the other actors.
+    tch::set_num_threads(1);
     let mut acfg = cfg.actor.clone();
     acfg.seed = acfg.seed.wrapping_add(id * 7919 + 1);
     let writer: Box<dyn actor::ReplayWriter> = match (cfg.transport, &cfg.replay.shm) {
