@@ -16,6 +16,7 @@ fn config(dir: &Path, iterations: u64) -> std::path::PathBuf {
 actors = 1
 params_listen = "127.0.0.1:0"
 metrics_every_s = 1.0
+metrics_listen = "127.0.0.1:0"
 
 [replay]
 listen = "127.0.0.1:0"
@@ -74,17 +75,22 @@ fn train(cfg: &Path, iterations: u64) -> (String, String) {
         .spawn()
         .unwrap();
     let err = BufReader::new(child.stderr.take().unwrap());
-    let mut metrics_url = None;
+    let mut urls = Vec::new();
     let mut scraped = String::new();
     let mut log = Vec::new();
     for line in err.lines() {
         let line = line.unwrap();
-        if let Some(u) = line.strip_prefix("replay metrics on ") {
-            metrics_url = Some(u.trim().to_string());
+        if let Some((_, u)) = line.split_once(" metrics on ") {
+            urls.push(u.trim().to_string());
         }
-        if scraped.is_empty() && line.starts_with("it ") && !line.starts_with("it 0 ") {
-            if let Some(u) = &metrics_url {
-                scraped = scrape(u);
+        // Every process's endpoint, once the learner is training.
+        if scraped.is_empty()
+            && line.starts_with("it ")
+            && !line.starts_with("it 0 ")
+            && urls.len() >= 3
+        {
+            for u in &urls {
+                scraped.push_str(&scrape(u));
             }
         }
         log.push(line);

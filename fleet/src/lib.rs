@@ -51,6 +51,35 @@ pub enum Transport {
     Grpc,
 }
 
+/// Serves `render()` as Prometheus text at `/metrics` on `listener`, on a
+/// thread of its own (each scrape is one short connection).
+pub fn serve_metrics(
+    listener: std::net::TcpListener,
+    render: impl Fn() -> String + Send + 'static,
+) {
+    std::thread::Builder::new()
+        .name("metrics".into())
+        .spawn(move || {
+            for conn in listener.incoming() {
+                let Ok(mut sock) = conn else { continue };
+                let _ = sock.set_read_timeout(Some(Duration::from_secs(5)));
+                let mut buf = [0u8; 2048];
+                let n = std::io::Read::read(&mut sock, &mut buf).unwrap_or(0);
+                let (status, body) = if buf[..n].starts_with(b"GET /metrics") {
+                    ("200 OK", render())
+                } else {
+                    ("404 Not Found", "try /metrics\n".to_string())
+                };
+                let _ = write!(
+                    sock,
+                    "HTTP/1.1 {status}\r\nContent-Type: text/plain; version=0.0.4\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
+                    body.len()
+                );
+            }
+        })
+        .expect("spawning the metrics thread");
+}
+
 /// The experiment config (`config/train.toml` documents every field).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -64,6 +93,12 @@ pub struct TrainConfig {
     pub params_listen: String,
     /// Seconds between metrics CSV rows.
     pub metrics_every_s: f64,
+    /// Prometheus metrics of the learner (and of the actors as the launcher
+    /// sees them, labelled by actor) served by the launcher; "" = off.
+    pub metrics_listen: String,
+    /// Where each actor process serves its own metrics ("" = off; port 0 =
+    /// any free port, printed at start).
+    pub actor_metrics_listen: String,
     pub replay: ServeConfig,
     pub learner: LearnerConfig,
     pub actor: ActorConfig,
@@ -77,6 +112,8 @@ impl Default for TrainConfig {
             transport: Transport::Shm,
             params_listen: "127.0.0.1:50070".into(),
             metrics_every_s: 5.0,
+            metrics_listen: "127.0.0.1:9100".into(),
+            actor_metrics_listen: "127.0.0.1:0".into(),
             replay: ServeConfig {
                 shm: Some(ShmConfig::default()),
                 ..ServeConfig::default()
@@ -351,6 +388,34 @@ pub fn train(
             .map_err(io("spawning the learner"))?
     };
 
+    if !cfg.metrics_listen.is_empty() {
+        let l = std::net::TcpListener::bind(&cfg.metrics_listen)
+            .map_err(io(format!("binding {}", cfg.metrics_listen)))?;
+        if let Ok(a) = l.local_addr() {
+            eprintln!("learner metrics on http://{a}/metrics");
+        }
+        let p = progress.clone();
+        serve_metrics(l, move || {
+            let g = p.lock().unwrap_or_else(|e| e.into_inner());
+            let mut s = g.learner.prometheus();
+            s.push_str("# HELP safepicking_fleet_actor_restarts_total Actor processes restarted.\n# TYPE safepicking_fleet_actor_restarts_total counter\n");
+            s.push_str(&format!(
+                "safepicking_fleet_actor_restarts_total {}\n",
+                g.actor_restarts
+            ));
+            s.push_str("# HELP safepicking_fleet_actor_policy_lag_versions Policy lag by actor.\n# TYPE safepicking_fleet_actor_policy_lag_versions gauge\n");
+            for (i, a) in g.actors.iter().enumerate() {
+                if let Some(a) = a {
+                    s.push_str(&format!(
+                        "safepicking_fleet_actor_policy_lag_versions{{actor=\"{i}\"}} {}\n",
+                        a.policy_lag
+                    ));
+                }
+            }
+            s
+        });
+    }
+
     // The actors, as processes (restarted when they die).
     let mut actors: Vec<ActorProc> = (0..cfg.actors)
         .map(|_| ActorProc {
@@ -512,8 +577,21 @@ pub fn actor_process(
         )),
     };
     let params = actor::Parameters::follow(params_addr.to_string());
+    let latest = Arc::new(Mutex::new(ActorStatus::default()));
+    if !cfg.actor_metrics_listen.is_empty() {
+        let l = std::net::TcpListener::bind(&cfg.actor_metrics_listen)
+            .map_err(io(format!("binding {}", cfg.actor_metrics_listen)))?;
+        if let Ok(a) = l.local_addr() {
+            eprintln!("actor {id} metrics on http://{a}/metrics");
+        }
+        let l2 = latest.clone();
+        serve_metrics(l, move || {
+            l2.lock().unwrap_or_else(|e| e.into_inner()).prometheus()
+        });
+    }
     let out = std::io::stdout();
     actor::run(&acfg, writer, &params, stop, |s| {
+        *latest.lock().unwrap_or_else(|e| e.into_inner()) = s.clone();
         let mut o = out.lock();
         let _ = writeln!(o, "status {}", serde_json::to_string(s).unwrap_or_default());
         let _ = o.flush();

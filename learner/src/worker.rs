@@ -105,6 +105,50 @@ pub struct LearnerStatus {
     pub checkpoint: Option<PathBuf>,
 }
 
+impl LearnerStatus {
+    /// Prometheus text exposition (`safepicking_learner_*`).
+    pub fn prometheus(&self) -> String {
+        let mut s = String::new();
+        for (name, kind, help, v) in [
+            (
+                "safepicking_learner_iterations_total",
+                "counter",
+                "Updates done.",
+                self.iteration as f64,
+            ),
+            (
+                "safepicking_learner_parameter_version",
+                "gauge",
+                "Last published parameter version.",
+                self.version as f64,
+            ),
+            (
+                "safepicking_learner_loss",
+                "gauge",
+                "Loss of the last update.",
+                self.loss,
+            ),
+            (
+                "safepicking_learner_q_mean",
+                "gauge",
+                "Mean Q of the taken actions, last batch.",
+                self.q_mean,
+            ),
+            (
+                "safepicking_learner_updates_per_second",
+                "gauge",
+                "Updates per second since start.",
+                self.updates_per_s,
+            ),
+        ] {
+            s.push_str(&format!(
+                "# HELP {name} {help}\n# TYPE {name} {kind}\n{name} {v}\n"
+            ));
+        }
+        s
+    }
+}
+
 /// Where the learner publishes parameters (the fleet's parameter source).
 pub trait ParamSink {
     fn publish(&self, version: u64, blob: Vec<u8>);
