@@ -164,6 +164,8 @@ enum BenchCommand {
     Replay(BenchReplayArgs),
     /// Act requests/s and latency of the policy server with 1 and 8 clients.
     Serve(BenchServeArgs),
+    /// The training fleet: env steps/s, updates/s, policy lag, parameter latency.
+    Fleet(BenchFleetArgs),
     /// (internal) One writer process of `bench replay`.
     #[command(hide = true)]
     ReplayWriter {
@@ -178,6 +180,22 @@ enum BenchCommand {
         #[arg(long)]
         episodes: u64,
     },
+}
+
+#[derive(Args)]
+struct BenchFleetArgs {
+    /// Actor counts to measure (comma-separated).
+    #[arg(long, default_value = "1,2", value_delimiter = ',')]
+    actors: Vec<usize>,
+    /// Base experiment config (default: config/train.toml's defaults with
+    /// fusion-lite, parameters published every 10 iterations, ephemeral ports).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Seconds measured per fleet size (after the learner's first update).
+    #[arg(long, default_value_t = 60.0)]
+    seconds: f64,
+    #[arg(long)]
+    json: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -386,6 +404,7 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Bench(BenchCommand::Serve(a)) => bench_serve(a),
+        Command::Bench(BenchCommand::Fleet(a)) => bench_fleet(a),
         Command::Bench(BenchCommand::Replay(a)) => bench_replay(a),
         Command::Bench(BenchCommand::ReplayWriter {
             addr,
@@ -1064,5 +1083,68 @@ fn train(a: TrainArgs) -> Result<()> {
         cfg.run_dir.display(),
         p.learner.iteration
     );
+    Ok(())
+}
+
+fn bench_fleet(a: BenchFleetArgs) -> Result<()> {
+    let base = match &a.config {
+        Some(p) => fleet::TrainConfig::load(p)?,
+        None => {
+            let mut c = fleet::TrainConfig::default();
+            c.run_dir = PathBuf::from(".cache/bench-fleet");
+            c.learner.model = qnet::ModelKind::FusionLite;
+            // Often enough that a short run sees parameters travel.
+            c.learner.publish_every = 10;
+            c.params_listen = "127.0.0.1:0".into();
+            c.metrics_listen = String::new();
+            c.actor_metrics_listen = String::new();
+            c.metrics_every_s = 1.0;
+            c.replay.listen = "127.0.0.1:0".into();
+            c.replay.metrics_listen = String::new();
+            c.replay.shm = Some(replay::shm::ShmConfig {
+                service: format!("safepicking/bench-fleet-{}", std::process::id()),
+                ..Default::default()
+            });
+            c.actor.pile_dir = PathBuf::from(".cache/train-piles");
+            c.resolved()
+        }
+    };
+    base.validate()?;
+    install_stop_handlers();
+    let exe = std::env::current_exe()?;
+    eprintln!(
+        "benchmarking the fleet ({}, batch {}, ratio {}) for {} s per size",
+        base.learner.model,
+        base.learner.batch,
+        base.replay.table.limiter.samples_per_insert,
+        a.seconds
+    );
+    let r = fleet::bench::run(&base, &exe, &a.actors, a.seconds)?;
+    println!("| actors | env steps/s | updates/s | median policy lag | param latency (s) |");
+    println!("|---|---|---|---|---|");
+    for l in &r {
+        println!(
+            "| {} | {:.2} | {:.3} | {:.1} | {:.3} ({} samples) |",
+            l.actors,
+            l.env_steps_per_s,
+            l.updates_per_s,
+            l.policy_lag,
+            l.param_latency_s,
+            l.param_latency_samples
+        );
+    }
+    if let Some(path) = a.json {
+        let top = r.last().expect("at least one size");
+        let v = serde_json::json!({
+            "env_steps_per_s": top.env_steps_per_s,
+            "updates_per_s": top.updates_per_s,
+            "policy_lag": top.policy_lag,
+            "param_latency_s": top.param_latency_s,
+            "by_actors": r,
+        });
+        std::fs::write(&path, serde_json::to_string_pretty(&v)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+        println!("\nwrote {}", path.display());
+    }
     Ok(())
 }

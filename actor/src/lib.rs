@@ -195,6 +195,8 @@ pub struct ActorStatus {
     pub episodes: u64,
     /// Parameter version acted with (None before the first arrived).
     pub version: Option<u64>,
+    /// When this actor started acting with `version` (seconds since the Unix epoch).
+    pub version_since_unix_s: f64,
     /// Newest version published minus the version acted with.
     pub policy_lag: u64,
     pub epsilon: f64,
@@ -358,6 +360,7 @@ pub fn run(
             match load(&mut net, &p.blob, num_classes) {
                 Ok(()) => {
                     st.version = Some(p.version);
+                    st.version_since_unix_s = unix_now();
                     tracing::info!(version = p.version, "actor acting with new parameters");
                 }
                 Err(e) => tracing::error!(error = %e, "parameters refused"),
@@ -465,6 +468,13 @@ pub fn run(
         );
     }
     Ok(st)
+}
+
+/// Seconds since the Unix epoch (comparable across processes).
+pub fn unix_now() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
 }
 
 fn episode_id_base(seed: u64) -> u64 {

@@ -3,6 +3,8 @@
 //! (`safepicking actor`), a parameter source, a progress line, a run
 //! directory (resolved config, checkpoints, metrics CSV).
 
+pub mod bench;
+
 use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};

@@ -96,6 +96,8 @@ pub struct LearnerStatus {
     pub iteration: u64,
     /// Last published parameter version (= the iteration it was taken at).
     pub version: u64,
+    /// When `version` was published (seconds since the Unix epoch).
+    pub published_at_unix_s: f64,
     pub loss: f64,
     pub q_mean: f64,
     pub updates_per_s: f64,
@@ -149,6 +151,12 @@ impl LearnerStatus {
     }
 }
 
+fn unix_now() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
+}
+
 /// Where the learner publishes parameters (the fleet's parameter source).
 pub trait ParamSink {
     fn publish(&self, version: u64, blob: Vec<u8>);
@@ -199,6 +207,7 @@ pub fn run(
         dqn.iteration,
         qnet::blob::encode(&dqn.online, dqn.iteration),
     );
+    st.published_at_unix_s = unix_now();
     let mut c = BlockingClient::connect(replay, client)?;
     let timeout = Duration::from_secs_f64(cfg.sample_timeout_s);
     let num_actions = dqn.online.num_actions();
@@ -257,6 +266,7 @@ pub fn run(
                 dqn.iteration,
                 qnet::blob::encode(&dqn.online, dqn.iteration),
             );
+            st.published_at_unix_s = unix_now();
             st.version = dqn.iteration;
         }
         if dqn.iteration.is_multiple_of(cfg.checkpoint_every) {
