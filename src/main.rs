@@ -1090,8 +1090,10 @@ fn bench_fleet(a: BenchFleetArgs) -> Result<()> {
     let base = match &a.config {
         Some(p) => fleet::TrainConfig::load(p)?,
         None => {
-            let mut c = fleet::TrainConfig::default();
-            c.run_dir = PathBuf::from(".cache/bench-fleet");
+            let mut c = fleet::TrainConfig {
+                run_dir: PathBuf::from(".cache/bench-fleet"),
+                ..Default::default()
+            };
             c.learner.model = qnet::ModelKind::FusionLite;
             // Often enough that a short run sees parameters travel.
             c.learner.publish_every = 10;
