@@ -400,6 +400,14 @@ fn run(cli: Cli) -> Result<()> {
             params,
         } => {
             install_stop_handlers();
+            // An actor never outlives its launcher (even one killed with SIGKILL).
+            // SAFETY: prctl with PR_SET_PDEATHSIG only sets a flag of this process.
+            unsafe {
+                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+            }
+            if std::os::unix::process::parent_id() == 1 {
+                bail!("the launcher is gone");
+            }
             fleet::actor_process(&config, id, &replay, &params, &STOP)?;
             Ok(())
         }

@@ -246,3 +246,43 @@ fn an_actor_killed_with_sigkill_is_restarted_and_training_goes_on() {
         "{out}"
     );
 }
+
+#[test]
+fn a_launcher_killed_with_sigkill_takes_its_actors_along_and_resumes_from_checkpoints() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(dir.path(), 400);
+    let mut child = Command::new(env!("CARGO_BIN_EXE_safepicking"))
+        .args(["train", "--config", cfg.to_str().unwrap()])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let err = BufReader::new(child.stderr.take().unwrap());
+    let mut actor_pid = None;
+    for line in err.lines() {
+        let line = line.unwrap();
+        if let Some(rest) = line.strip_prefix("actor 0 started (pid ") {
+            actor_pid = Some(rest.trim_end_matches(')').parse::<i32>().unwrap());
+        }
+        // Past the first learner checkpoint (iteration 100): kill everything.
+        if let Some(it) = line.strip_prefix("it ").and_then(|l| l.split(' ').next()) {
+            if it.parse::<u64>().unwrap() >= 110 {
+                child.kill().unwrap();
+                break;
+            }
+        }
+    }
+    child.wait().unwrap();
+    let pid = actor_pid.expect("an actor started");
+    // The orphaned actor exits (parent-death signal), within a few seconds.
+    let t = std::time::Instant::now();
+    while unsafe { libc::kill(pid, 0) } == 0 {
+        assert!(t.elapsed() < Duration::from_secs(15), "actor {pid} outlived its launcher");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    // The next run resumes from the last learner checkpoint.
+    let (out, _) = train(&cfg, 150);
+    assert!(out.contains("it 150 "), "{out}");
+    let rows = fleet::read_metrics(&dir.path().join("run")).unwrap();
+    assert_eq!(*column(&rows, "started_at").last().unwrap(), 100.0);
+}
