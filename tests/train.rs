@@ -41,9 +41,15 @@ checkpoint_every = 100
 envs = 2
 piles = 40
 pile_dir = "{piles}"
+
+[eval]
+every = 100
+piles = 3
+pile_dir = "{eval_piles}"
 "#,
             run = dir.join("run").display(),
             piles = dir.join("piles").display(),
+            eval_piles = dir.join("eval-piles").display(),
             pid = std::process::id(),
         ),
     )
@@ -154,6 +160,14 @@ fn a_learner_and_an_actor_process_train_and_resume() {
             );
         }
     }
+    // The evaluation actor measured the greedy policy at versions 100 and 200.
+    let eval = std::fs::read_to_string(run.join("eval.csv")).unwrap();
+    let iters: Vec<&str> = eval
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').next().unwrap())
+        .collect();
+    assert!(iters.contains(&"100"), "{eval}");
     // The environment ran and the actor sent what it stepped.
     assert!(*column(&rows, "env_steps").last().unwrap() > 64.0);
 
@@ -277,7 +291,10 @@ fn a_launcher_killed_with_sigkill_takes_its_actors_along_and_resumes_from_checkp
     // The orphaned actor exits (parent-death signal), within a few seconds.
     let t = std::time::Instant::now();
     while unsafe { libc::kill(pid, 0) } == 0 {
-        assert!(t.elapsed() < Duration::from_secs(15), "actor {pid} outlived its launcher");
+        assert!(
+            t.elapsed() < Duration::from_secs(15),
+            "actor {pid} outlived its launcher"
+        );
         std::thread::sleep(Duration::from_millis(100));
     }
     // The next run resumes from the last learner checkpoint.

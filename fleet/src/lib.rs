@@ -4,6 +4,7 @@
 //! directory (resolved config, checkpoints, metrics CSV).
 
 pub mod bench;
+pub mod eval;
 
 use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
@@ -104,6 +105,7 @@ pub struct TrainConfig {
     pub replay: ServeConfig,
     pub learner: LearnerConfig,
     pub actor: ActorConfig,
+    pub eval: eval::EvalConfig,
 }
 
 impl Default for TrainConfig {
@@ -122,6 +124,7 @@ impl Default for TrainConfig {
             },
             learner: LearnerConfig::default(),
             actor: ActorConfig::default(),
+            eval: eval::EvalConfig::default(),
         }
     }
 }
@@ -180,6 +183,12 @@ impl TrainConfig {
                 self.learner.batch, self.replay.table.sample_batch
             )));
         }
+        if self.eval.first_pile < 9000 {
+            return Err(FleetError::Config(format!(
+                "eval.first_pile {} must be 9000 or more (unseen evaluation piles)",
+                self.eval.first_pile
+            )));
+        }
         self.replay.validate()?;
         self.learner.validate()?;
         self.actor.validate()?;
@@ -198,6 +207,8 @@ pub struct Progress {
     pub replay_size: usize,
     pub replay_inserts: u64,
     pub replay_ratio: f64,
+    /// The latest evaluation of the greedy policy, if any.
+    pub eval: Option<eval::EvalPoint>,
 }
 
 impl Progress {
@@ -231,8 +242,16 @@ impl Progress {
         } else {
             ret.iter().sum::<f64>() / ret.len() as f64
         };
+        let ev = self.eval.as_ref().map_or(String::new(), |e| {
+            format!(
+                " | eval@{}: translation {:.3} m, target out {:.0} %",
+                e.iteration,
+                e.translation,
+                100.0 * e.target_out_rate
+            )
+        });
         format!(
-            "it {} ({:.2} upd/s) | v{} | env {} steps ({:.1}/s) | replay {} (ratio {:.2}) | lag [{}] | return {:.3} | restarts {}",
+            "it {} ({:.2} upd/s) | v{} | env {} steps ({:.1}/s) | replay {} (ratio {:.2}) | lag [{}] | return {:.3} | restarts {}{ev}",
             self.learner.iteration,
             self.learner.updates_per_s,
             self.learner.version,
@@ -390,6 +409,20 @@ pub fn train(
             .map_err(io("spawning the learner"))?
     };
 
+    // The evaluation actor: a thread that evaluates each `eval.every`-th version.
+    let eval_thread = (cfg.eval.every > 0).then(|| {
+        let (cfg2, src, p, ls) = (
+            cfg.clone(),
+            source.clone(),
+            progress.clone(),
+            learner_stop.clone(),
+        );
+        std::thread::Builder::new()
+            .name("eval".into())
+            .spawn(move || eval_loop(&cfg2, &src, &p, &ls))
+            .expect("spawning the evaluation thread")
+    });
+
     if !cfg.metrics_listen.is_empty() {
         let l = std::net::TcpListener::bind(&cfg.metrics_listen)
             .map_err(io(format!("binding {}", cfg.metrics_listen)))?;
@@ -536,6 +569,10 @@ pub fn train(
     }
     let learner_result =
         result.map_err(|_| FleetError::Config("the learner thread panicked".into()))?;
+    // An evaluation in progress finishes (its point is kept).
+    if let Some(t) = eval_thread {
+        let _ = t.join();
+    }
     // Our own open connection would hold the replay service's graceful shutdown.
     info_client.lock().unwrap_or_else(|e| e.into_inner()).take();
     let _ = replay_stop_tx.send(());
@@ -550,6 +587,79 @@ pub fn train(
     p.elapsed_s = started.elapsed().as_secs_f64();
     let _ = writeln!(csv, "{}", csv_row(&p));
     Ok(p)
+}
+
+/// Evaluates every `eval.every`-th published version until `stop`; appends
+/// to `RUN/eval.csv` and shows the latest in the progress.
+fn eval_loop(
+    cfg: &TrainConfig,
+    source: &params::ParamSource,
+    progress: &Mutex<Progress>,
+    stop: &AtomicBool,
+) {
+    let path = cfg.run_dir.join("eval.csv");
+    let fresh = !path.exists();
+    let Ok(mut f) = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&path)
+    else {
+        tracing::error!(path = %path.display(), "cannot open the evaluation log");
+        return;
+    };
+    if fresh {
+        let _ = writeln!(
+            f,
+            "iteration,episodes,translation,velocity,target_out_rate,failures"
+        );
+    }
+    let mut done: Option<u64> = None;
+    while !stop.load(Ordering::Relaxed) {
+        std::thread::sleep(Duration::from_millis(200));
+        let Some(p) = source.latest() else { continue };
+        if !p.version.is_multiple_of(cfg.eval.every) || done == Some(p.version) {
+            continue;
+        }
+        done = Some(p.version);
+        let net = match learner::worker::net_from_blob(&p.blob) {
+            Ok(n) => n,
+            Err(e) => {
+                tracing::error!(error = %e, "evaluation: parameters refused");
+                continue;
+            }
+        };
+        let t = Instant::now();
+        match eval::evaluate(
+            &cfg.eval,
+            &cfg.actor.objects,
+            &cfg.actor.env,
+            net,
+            p.version,
+        ) {
+            Ok(point) => {
+                tracing::info!(
+                    iteration = p.version,
+                    episodes = point.episodes,
+                    translation = point.translation,
+                    target_out = point.target_out_rate,
+                    secs = t.elapsed().as_secs_f64(),
+                    "evaluation"
+                );
+                let _ = writeln!(
+                    f,
+                    "{},{},{:.5},{:.5},{:.4},{}",
+                    point.iteration,
+                    point.episodes,
+                    point.translation,
+                    point.velocity,
+                    point.target_out_rate,
+                    point.failures
+                );
+                progress.lock().unwrap_or_else(|e| e.into_inner()).eval = Some(point);
+            }
+            Err(e) => tracing::error!(error = %e, "evaluation failed"),
+        }
+    }
 }
 
 /// The actor process (`safepicking actor`): reads the run's resolved config,
