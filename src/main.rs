@@ -336,14 +336,19 @@ fn main() {
     ) {
         reexec_with_huge_pages();
     }
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                // iceoryx2 warns that it runs on its built-in defaults.
-                .unwrap_or_else(|_| "info,iceoryx2_bb_loggers=error".into()),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    // Logs: human-readable on stderr; `SAFEPICKING_LOG_FORMAT=json` for one
+    // JSON object a line (log shippers). `RUST_LOG` sets the filter.
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        // iceoryx2 warns that it runs on its built-in defaults.
+        .unwrap_or_else(|_| "info,iceoryx2_bb_loggers=error".into());
+    let fmt = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    if std::env::var("SAFEPICKING_LOG_FORMAT").is_ok_and(|v| v == "json") {
+        fmt.json().init();
+    } else {
+        fmt.init();
+    }
     if let Err(e) = run(cli) {
         eprintln!("error: {e:#}");
         std::process::exit(1);
