@@ -8,11 +8,17 @@ use std::process::{Command, Stdio};
 use std::time::Duration;
 
 fn config(dir: &Path, iterations: u64) -> std::path::PathBuf {
+    config_with(dir, iterations, "")
+}
+
+/// The tiny config with `top` added at the top level.
+fn config_with(dir: &Path, iterations: u64, top: &str) -> std::path::PathBuf {
     let p = dir.join("tiny.toml");
     std::fs::write(
         &p,
         format!(
-            r#"run_dir = "{run}"
+            r#"{top}
+run_dir = "{run}"
 actors = 1
 params_listen = "127.0.0.1:0"
 metrics_every_s = 1.0
@@ -302,4 +308,53 @@ fn a_launcher_killed_with_sigkill_takes_its_actors_along_and_resumes_from_checkp
     assert!(out.contains("it 150 "), "{out}");
     let rows = fleet::read_metrics(&dir.path().join("run")).unwrap();
     assert_eq!(*column(&rows, "started_at").last().unwrap(), 100.0);
+}
+
+#[test]
+fn a_replay_service_killed_with_sigkill_comes_back_from_its_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config_with(dir.path(), 250, "replay_process = true");
+    // Checkpoint the replay table every second.
+    let text = std::fs::read_to_string(&cfg)
+        .unwrap()
+        .replace("[replay]\n", "[replay]\ncheckpoint_every_s = 1\n");
+    std::fs::write(&cfg, text).unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_safepicking"))
+        .args(["train", "--config", cfg.to_str().unwrap()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let err = BufReader::new(child.stderr.take().unwrap());
+    let (mut pid, mut killed, mut back) = (None, false, false);
+    let mut log = Vec::new();
+    for line in err.lines() {
+        let line = line.unwrap();
+        if let Some(rest) = line.strip_prefix("replay service started (pid ") {
+            pid = Some(rest.trim_end_matches(')').parse::<i32>().unwrap());
+        }
+        back |= line.starts_with("replay service restarted");
+        if let Some(it) = line.strip_prefix("it ").and_then(|l| l.split(' ').next()) {
+            if !killed && it.parse::<u64>().unwrap() >= 120 {
+                unsafe {
+                    libc::kill(pid.unwrap(), libc::SIGKILL);
+                }
+                killed = true;
+            }
+        }
+        log.push(line);
+    }
+    let mut out = String::new();
+    child
+        .stdout
+        .take()
+        .unwrap()
+        .read_to_string(&mut out)
+        .unwrap();
+    assert!(child.wait().unwrap().success(), "{}", log.join("\n"));
+    assert!(killed && back, "{}", log.join("\n"));
+    assert!(
+        out.contains("it 250 ") && out.contains("replay restarts 1"),
+        "{out}"
+    );
 }

@@ -96,6 +96,9 @@ pub struct TrainConfig {
     pub params_listen: String,
     /// Seconds between metrics CSV rows.
     pub metrics_every_s: f64,
+    /// Run the replay service as its own process (restarted from its
+    /// checkpoint when it dies) instead of inside the launcher.
+    pub replay_process: bool,
     /// Prometheus metrics of the learner (and of the actors as the launcher
     /// sees them, labelled by actor) served by the launcher; "" = off.
     pub metrics_listen: String,
@@ -116,6 +119,7 @@ impl Default for TrainConfig {
             transport: Transport::Shm,
             params_listen: "127.0.0.1:50070".into(),
             metrics_every_s: 5.0,
+            replay_process: false,
             metrics_listen: "127.0.0.1:9100".into(),
             actor_metrics_listen: "127.0.0.1:0".into(),
             replay: ServeConfig {
@@ -204,6 +208,8 @@ pub struct Progress {
     /// Latest status of each actor (index = actor id).
     pub actors: Vec<Option<ActorStatus>>,
     pub actor_restarts: u64,
+    /// Replay service restarts (when it runs as its own process).
+    pub replay_restarts: u64,
     pub replay_size: usize,
     pub replay_inserts: u64,
     pub replay_ratio: f64,
@@ -242,6 +248,11 @@ impl Progress {
         } else {
             ret.iter().sum::<f64>() / ret.len() as f64
         };
+        let rr = if self.replay_restarts > 0 {
+            format!(" | replay restarts {}", self.replay_restarts)
+        } else {
+            String::new()
+        };
         let ev = self.eval.as_ref().map_or(String::new(), |e| {
             format!(
                 " | eval@{}: translation {:.3} m, target out {:.0} %",
@@ -251,7 +262,7 @@ impl Progress {
             )
         });
         format!(
-            "it {} ({:.2} upd/s) | v{} | env {} steps ({:.1}/s) | replay {} (ratio {:.2}) | lag [{}] | return {:.3} | restarts {}{ev}",
+            "it {} ({:.2} upd/s) | v{} | env {} steps ({:.1}/s) | replay {} (ratio {:.2}) | lag [{}] | return {:.3} | restarts {}{rr}{ev}",
             self.learner.iteration,
             self.learner.updates_per_s,
             self.learner.version,
@@ -331,40 +342,51 @@ pub fn train(
     std::fs::write(&config_path, &resolved)
         .map_err(io(format!("writing {}", config_path.display())))?;
 
-    // The replay service, in this process.
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
         .build()
         .map_err(io("tokio runtime"))?;
-    let listener = rt
-        .block_on(tokio::net::TcpListener::bind(&cfg.replay.listen))
-        .map_err(io(format!("binding {}", cfg.replay.listen)))?;
-    let replay_addr = format!(
-        "http://{}",
-        listener.local_addr().map_err(io("local address"))?
-    );
-    eprintln!("replay service on {replay_addr}");
-    let metrics = if cfg.replay.metrics_listen.is_empty() {
-        None
+    // The replay service: in this process, or as a child process that is
+    // restarted (from its checkpoint) when it dies.
+    let mut replay = if cfg.replay_process {
+        ReplayHost::Process(ReplayChild::start(exe, run, &cfg.replay)?)
     } else {
-        Some(
-            rt.block_on(tokio::net::TcpListener::bind(&cfg.replay.metrics_listen))
-                .map_err(io(format!("binding {}", cfg.replay.metrics_listen)))?,
-        )
+        let listener = rt
+            .block_on(tokio::net::TcpListener::bind(&cfg.replay.listen))
+            .map_err(io(format!("binding {}", cfg.replay.listen)))?;
+        let addr = format!(
+            "http://{}",
+            listener.local_addr().map_err(io("local address"))?
+        );
+        let metrics = if cfg.replay.metrics_listen.is_empty() {
+            None
+        } else {
+            Some(
+                rt.block_on(tokio::net::TcpListener::bind(&cfg.replay.metrics_listen))
+                    .map_err(io(format!("binding {}", cfg.replay.metrics_listen)))?,
+            )
+        };
+        if let Some(m) = metrics.as_ref().and_then(|m| m.local_addr().ok()) {
+            eprintln!("replay metrics on http://{m}/metrics");
+        }
+        let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+        let task = rt.spawn(replay::grpc::runner::run(
+            cfg.replay.clone(),
+            listener,
+            metrics,
+            async {
+                let _ = rx.await;
+            },
+        ));
+        ReplayHost::InProcess {
+            addr,
+            stop: tx,
+            task,
+        }
     };
-    if let Some(m) = metrics.as_ref().and_then(|m| m.local_addr().ok()) {
-        eprintln!("replay metrics on http://{m}/metrics");
-    }
-    let (replay_stop_tx, replay_stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let replay_task = rt.spawn(replay::grpc::runner::run(
-        cfg.replay.clone(),
-        listener,
-        metrics,
-        async {
-            let _ = replay_stop_rx.await;
-        },
-    ));
+    let replay_addr = replay.addr();
+    eprintln!("replay service on {replay_addr}");
     let info_client = Arc::new(Mutex::new(None::<replay::grpc::client::BlockingClient>));
 
     // The parameter source.
@@ -526,6 +548,13 @@ pub fn train(
                 }
             }
         }
+        if let ReplayHost::Process(c) = &mut replay {
+            if !stop.load(Ordering::Relaxed) {
+                if let Err(e) = c.restart_if_dead(exe) {
+                    tracing::error!(error = %e, "cannot restart the replay service");
+                }
+            }
+        }
         if learner.is_finished() || stop.load(Ordering::Relaxed) {
             learner_stop.store(true, Ordering::Relaxed);
             break learner.join();
@@ -548,6 +577,9 @@ pub fn train(
             let mut p = progress.lock().unwrap_or_else(|e| e.into_inner());
             p.elapsed_s = started.elapsed().as_secs_f64();
             p.actor_restarts = actors.iter().map(|a| a.restarts).sum();
+            if let ReplayHost::Process(c) = &replay {
+                p.replay_restarts = c.restarts;
+            }
             if let Some(i) = info {
                 p.replay_size = i.size as usize;
                 p.replay_inserts = i.inserts;
@@ -575,18 +607,145 @@ pub fn train(
     }
     // Our own open connection would hold the replay service's graceful shutdown.
     info_client.lock().unwrap_or_else(|e| e.into_inner()).take();
-    let _ = replay_stop_tx.send(());
-    match rt.block_on(replay_task) {
-        Ok(Ok(Some(p))) => tracing::info!(path = %p.display(), "replay checkpoint"),
-        Ok(Ok(None)) => {}
-        Ok(Err(e)) => tracing::error!(error = %e, "replay service"),
-        Err(e) => tracing::error!(error = %e, "replay task"),
-    }
+    replay.stop(&rt);
     let mut p = progress.lock().unwrap_or_else(|e| e.into_inner()).clone();
     p.learner = learner_result?;
     p.elapsed_s = started.elapsed().as_secs_f64();
     let _ = writeln!(csv, "{}", csv_row(&p));
     Ok(p)
+}
+
+/// Where the replay service runs.
+enum ReplayHost {
+    InProcess {
+        addr: String,
+        stop: tokio::sync::oneshot::Sender<()>,
+        task: tokio::task::JoinHandle<replay::Result<Option<PathBuf>>>,
+    },
+    Process(ReplayChild),
+}
+
+impl ReplayHost {
+    fn addr(&self) -> String {
+        match self {
+            ReplayHost::InProcess { addr, .. } => addr.clone(),
+            ReplayHost::Process(c) => c.addr.clone(),
+        }
+    }
+
+    /// Stops the service; it writes its final checkpoint.
+    fn stop(self, rt: &tokio::runtime::Runtime) {
+        match self {
+            ReplayHost::InProcess { stop, task, .. } => {
+                let _ = stop.send(());
+                match rt.block_on(task) {
+                    Ok(Ok(Some(p))) => tracing::info!(path = %p.display(), "replay checkpoint"),
+                    Ok(Ok(None)) => {}
+                    Ok(Err(e)) => tracing::error!(error = %e, "replay service"),
+                    Err(e) => tracing::error!(error = %e, "replay task"),
+                }
+            }
+            ReplayHost::Process(mut c) => c.terminate(),
+        }
+    }
+}
+
+/// `safepicking replay serve` as a child process, on a fixed address so
+/// that a restarted one is found again by the learner and the actors.
+struct ReplayChild {
+    child: Child,
+    addr: String,
+    config: PathBuf,
+    restarts: u64,
+}
+
+impl ReplayChild {
+    fn start(exe: &Path, run: &Path, cfg: &ServeConfig) -> Result<Self> {
+        let config = run.join("replay.toml");
+        let write = |c: &ServeConfig| -> Result<()> {
+            let text = toml::to_string_pretty(c).map_err(|e| FleetError::Config(e.to_string()))?;
+            std::fs::write(&config, text).map_err(io(format!("writing {}", config.display())))
+        };
+        write(cfg)?;
+        let (child, addr) = Self::spawn(exe, &config)?;
+        // Restarts must come back on the same port.
+        write(&ServeConfig {
+            listen: addr.trim_start_matches("http://").to_string(),
+            ..cfg.clone()
+        })?;
+        Ok(Self {
+            child,
+            addr,
+            config,
+            restarts: 0,
+        })
+    }
+
+    fn spawn(exe: &Path, config: &Path) -> Result<(Child, String)> {
+        let mut child = Command::new(exe)
+            .args(["replay", "serve", "--config"])
+            .arg(config)
+            .stdout(Stdio::piped())
+            .spawn()
+            .map_err(io("starting the replay service"))?;
+        eprintln!("replay service started (pid {})", child.id());
+        let mut out = BufReader::new(child.stdout.take().expect("piped"));
+        let mut line = String::new();
+        let addr = loop {
+            line.clear();
+            let n = out
+                .read_line(&mut line)
+                .map_err(io("reading the replay service's output"))?;
+            if n == 0 {
+                let status = child.wait().map_err(io("waiting for the replay service"))?;
+                return Err(FleetError::Config(format!(
+                    "the replay service exited at start ({status}); see its log above"
+                )));
+            }
+            if let Some(a) = line.trim().strip_prefix("replay listening on ") {
+                break format!("http://{a}");
+            }
+            if let Some(m) = line.trim().strip_prefix("metrics on ") {
+                eprintln!("replay metrics on {m}");
+            }
+        };
+        std::thread::spawn(move || {
+            let mut sink = String::new();
+            while out.read_line(&mut sink).map(|n| n > 0).unwrap_or(false) {
+                if let Some(m) = sink.trim().strip_prefix("metrics on ") {
+                    eprintln!("replay metrics on {m}");
+                }
+                sink.clear();
+            }
+        });
+        Ok((child, addr))
+    }
+
+    fn restart_if_dead(&mut self, exe: &Path) -> Result<()> {
+        if let Ok(Some(status)) = self.child.try_wait() {
+            tracing::warn!(%status, "the replay service died; restarting it from its checkpoint");
+            let (child, addr) = Self::spawn(exe, &self.config)?;
+            self.child = child;
+            self.restarts += 1;
+            eprintln!(
+                "replay service restarted on {addr} (restart {})",
+                self.restarts
+            );
+        }
+        Ok(())
+    }
+
+    fn terminate(&mut self) {
+        // SAFETY: sending a signal to our own child process.
+        unsafe {
+            libc::kill(self.child.id() as i32, libc::SIGTERM);
+        }
+        match self.child.wait() {
+            Ok(s) if s.success() => {}
+            Ok(s) => tracing::warn!(status = %s, "the replay service exited badly"),
+            Err(e) => tracing::error!(error = %e, "waiting for the replay service"),
+        }
+    }
 }
 
 /// Evaluates every `eval.every`-th published version until `stop`; appends
