@@ -168,6 +168,36 @@ impl Parameters {
         p
     }
 
+    /// Follows parameters over iceoryx2 shared memory (same host as the
+    /// learner) on a background thread that polls every 5 ms.
+    pub fn follow_shm(service: String) -> Self {
+        let p = Parameters::default();
+        let latest = p.latest.clone();
+        std::thread::Builder::new()
+            .name("actor-params-shm".into())
+            .spawn(move || {
+                let sub = loop {
+                    match params::shm::ShmParamSubscriber::new(&service) {
+                        Ok(s) => break s,
+                        Err(e) => {
+                            tracing::warn!(error = %e, "parameter subscription failed; retrying");
+                            std::thread::sleep(Duration::from_secs(1));
+                        }
+                    }
+                };
+                loop {
+                    match sub.latest() {
+                        Ok(Some(v)) => *latest.lock().unwrap_or_else(|e| e.into_inner()) = Some(v),
+                        Ok(None) => {}
+                        Err(e) => tracing::warn!(error = %e, "parameters over shared memory"),
+                    }
+                    std::thread::sleep(Duration::from_millis(5));
+                }
+            })
+            .expect("spawning the parameter follower");
+        p
+    }
+
     /// Sets the newest parameters (in-process sources and tests).
     pub fn set(&self, p: params::Published) {
         *self.latest.lock().unwrap_or_else(|e| e.into_inner()) = Some(p);

@@ -418,12 +418,18 @@ pub fn train(
         std::thread::Builder::new()
             .name("learner".into())
             .spawn(move || {
+                // Same-host actors get parameters over shared memory too.
+                let shm = match (&cfg2.transport, &cfg2.replay.shm) {
+                    (Transport::Shm, Some(s)) => Some(shm_param_thread(params_service(&s.service))),
+                    _ => None,
+                };
+                let sink = Sinks { grpc: src, shm };
                 learner::worker::run(
                     &cfg2.learner,
                     &addr,
                     replay::grpc::client::ClientConfig::default(),
                     &cfg2.run_dir.join("checkpoints"),
-                    &src,
+                    &sink,
                     &ls,
                     |s| p.lock().unwrap_or_else(|e| e.into_inner()).learner = s.clone(),
                 )
@@ -613,6 +619,61 @@ pub fn train(
     p.elapsed_s = started.elapsed().as_secs_f64();
     let _ = writeln!(csv, "{}", csv_row(&p));
     Ok(p)
+}
+
+/// The iceoryx2 service of a run's parameters.
+pub fn params_service(replay_service: &str) -> String {
+    format!("{replay_service}/params")
+}
+
+/// The learner's parameter sinks: gRPC (any host) and, for same-host
+/// actors, shared memory.
+struct Sinks {
+    grpc: params::ParamSource,
+    shm: Option<std::sync::mpsc::Sender<(u64, Vec<u8>)>>,
+}
+
+impl learner::worker::ParamSink for Sinks {
+    fn publish(&self, version: u64, blob: Vec<u8>) {
+        if let Some(s) = &self.shm {
+            let _ = s.send((version, blob.clone()));
+        }
+        self.grpc.publish(version, blob);
+    }
+}
+
+/// A thread owning the shared-memory parameter publisher (iceoryx2 handles
+/// stay on their thread): it publishes what it is sent and, every 10 ms,
+/// hands the latest version to subscribers that just joined, so a late
+/// actor never waits for the next publication. Ends when the sender is dropped.
+fn shm_param_thread(service: String) -> std::sync::mpsc::Sender<(u64, Vec<u8>)> {
+    let (tx, rx) = std::sync::mpsc::channel::<(u64, Vec<u8>)>();
+    std::thread::Builder::new()
+        .name("params-shm".into())
+        .spawn(move || {
+            let publisher = match params::shm::ShmParamPublisher::new(&service, 1 << 20) {
+                Ok(p) => p,
+                Err(e) => {
+                    tracing::error!(error = %e, "parameters over shared memory unavailable");
+                    return;
+                }
+            };
+            loop {
+                match rx.recv_timeout(Duration::from_millis(10)) {
+                    Ok((version, blob)) => {
+                        if let Err(e) = publisher.publish(version, &blob) {
+                            tracing::warn!(error = %e, version, "parameters over shared memory");
+                        }
+                    }
+                    Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
+                        publisher.serve_late_joiners()
+                    }
+                    Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => return,
+                }
+            }
+        })
+        .expect("spawning the parameter publisher");
+    tx
 }
 
 /// Where the replay service runs.
@@ -847,7 +908,10 @@ pub fn actor_process(
             replay::grpc::client::ClientConfig::default(),
         )),
     };
-    let params = actor::Parameters::follow(params_addr.to_string());
+    let params = match (cfg.transport, &cfg.replay.shm) {
+        (Transport::Shm, Some(s)) => actor::Parameters::follow_shm(params_service(&s.service)),
+        _ => actor::Parameters::follow(params_addr.to_string()),
+    };
     let latest = Arc::new(Mutex::new(ActorStatus::default()));
     if !cfg.actor_metrics_listen.is_empty() {
         let l = std::net::TcpListener::bind(&cfg.actor_metrics_listen)

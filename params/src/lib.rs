@@ -17,6 +17,8 @@ use std::pin::Pin;
 use std::sync::Arc;
 use std::time::Duration;
 
+pub mod shm;
+
 use bytes::Bytes;
 use proto::policy as pb;
 use proto::policy::parameter_source_client::ParameterSourceClient;
