@@ -166,6 +166,8 @@ fn a_learner_and_an_actor_process_train_and_resume() {
             );
         }
     }
+    // The curves are drawn.
+    assert!(run.join("plot-loss.png").is_file() && run.join("plot-eval-translation.png").is_file());
     // The evaluation actor measured the greedy policy at versions 100 and 200.
     let eval = std::fs::read_to_string(run.join("eval.csv")).unwrap();
     let iters: Vec<&str> = eval

@@ -5,6 +5,7 @@
 
 pub mod bench;
 pub mod eval;
+pub mod plot;
 
 use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
@@ -618,6 +619,11 @@ pub fn train(
     p.learner = learner_result?;
     p.elapsed_s = started.elapsed().as_secs_f64();
     let _ = writeln!(csv, "{}", csv_row(&p));
+    drop(csv);
+    match plot::plot_run(run) {
+        Ok(files) => tracing::info!(n = files.len(), "training-curve plots written"),
+        Err(e) => tracing::warn!(error = %e, "training-curve plots"),
+    }
     Ok(p)
 }
 
