@@ -45,8 +45,18 @@ enum Command {
     /// Train: the replay service and learner here, N actor processes; a
     /// progress line; Ctrl-C stops cleanly with checkpoints.
     Train(TrainArgs),
-    /// One actor process of `train` (started by it).
-    #[command(hide = true)]
+    /// The learner as its own process (deployments where the replay service
+    /// and the actors run elsewhere): learns from REPLAY, publishes
+    /// parameters on `params_listen`, checkpoints into RUN_DIR/checkpoints.
+    Learner {
+        /// Experiment config (the `[learner]` section and `params_listen`, `run_dir`).
+        #[arg(long, env = "SAFEPICKING_CONFIG")]
+        config: PathBuf,
+        /// The replay service (`http://host:port`).
+        #[arg(long, env = "SAFEPICKING_REPLAY")]
+        replay: String,
+    },
+    /// An actor process (started by `train`, or on its own in a deployment).
     Actor {
         #[arg(long)]
         config: PathBuf,
@@ -56,23 +66,32 @@ enum Command {
         replay: String,
         #[arg(long)]
         params: String,
+        /// Exit when the parent process dies (the launcher sets this).
+        #[arg(long, hide = true)]
+        die_with_parent: bool,
     },
 }
 
 #[derive(Args)]
 struct TrainArgs {
     /// Experiment config (TOML; config/train.toml documents every field).
-    #[arg(long)]
+    #[arg(long, env = "SAFEPICKING_CONFIG")]
     config: Option<PathBuf>,
     /// Override `actors`.
-    #[arg(long)]
+    #[arg(long, env = "SAFEPICKING_ACTORS")]
     actors: Option<usize>,
     /// Override `learner.iterations`.
-    #[arg(long)]
+    #[arg(long, env = "SAFEPICKING_ITERATIONS")]
     iterations: Option<u64>,
     /// Override `run_dir`.
-    #[arg(long)]
+    #[arg(long, env = "SAFEPICKING_RUN_DIR")]
     run_dir: Option<PathBuf>,
+    /// Override `transport` (`shm` or `grpc`).
+    #[arg(long, env = "SAFEPICKING_TRANSPORT")]
+    transport: Option<String>,
+    /// Override `learner.device`.
+    #[arg(long, env = "SAFEPICKING_DEVICE")]
+    device: Option<String>,
 }
 
 #[derive(Args)]
@@ -398,20 +417,29 @@ fn run(cli: Cli) -> Result<()> {
         Command::Replay(ReplayCommand::Serve(a)) => replay_serve(a),
         Command::Serve(a) => policy_serve(a),
         Command::Train(a) => train(a),
+        Command::Learner { config, replay } => {
+            install_stop_handlers();
+            let st = fleet::learner_process(&config, &replay, &STOP)?;
+            eprintln!("learner stopped at iteration {}", st.iteration);
+            Ok(())
+        }
         Command::Actor {
             config,
             id,
             replay,
             params,
+            die_with_parent,
         } => {
             install_stop_handlers();
-            // An actor never outlives its launcher (even one killed with SIGKILL).
-            // SAFETY: prctl with PR_SET_PDEATHSIG only sets a flag of this process.
-            unsafe {
-                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
-            }
-            if std::os::unix::process::parent_id() == 1 {
-                bail!("the launcher is gone");
+            if die_with_parent {
+                // An actor never outlives its launcher (even one killed with SIGKILL).
+                // SAFETY: prctl with PR_SET_PDEATHSIG only sets a flag of this process.
+                unsafe {
+                    libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                }
+                if std::os::unix::process::parent_id() == 1 {
+                    bail!("the launcher is gone");
+                }
             }
             fleet::actor_process(&config, id, &replay, &params, &STOP)?;
             Ok(())
@@ -1067,6 +1095,16 @@ fn train(a: TrainArgs) -> Result<()> {
     }
     if let Some(d) = a.run_dir {
         cfg.run_dir = d;
+    }
+    if let Some(t) = a.transport {
+        cfg.transport = match t.as_str() {
+            "shm" => fleet::Transport::Shm,
+            "grpc" => fleet::Transport::Grpc,
+            other => bail!("--transport {other:?}: expected shm or grpc"),
+        };
+    }
+    if let Some(d) = a.device {
+        cfg.learner.device = d;
     }
     let cfg = cfg.resolved();
     cfg.validate()?;

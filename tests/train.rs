@@ -360,3 +360,83 @@ fn a_replay_service_killed_with_sigkill_comes_back_from_its_checkpoint() {
         "{out}"
     );
 }
+
+#[test]
+fn replay_learner_and_actor_as_three_processes_over_grpc() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config_with(dir.path(), 30, "transport = \"grpc\"");
+    let replay_cfg = dir.path().join("replay.toml");
+    std::fs::write(
+        &replay_cfg,
+        "listen = \"127.0.0.1:0\"\nmetrics_listen = \"\"\n[table]\ncapacity = 5000\nsample_batch = 16\n\
+         [table.limiter]\nsamples_per_insert = 16.0\nmin_size_to_sample = 64\nerror_buffer = 320.0\n",
+    )
+    .unwrap();
+    let exe = env!("CARGO_BIN_EXE_safepicking");
+    let first_line = |child: &mut std::process::Child, prefix: &str| -> String {
+        let mut out = BufReader::new(child.stdout.take().unwrap());
+        let mut line = String::new();
+        loop {
+            line.clear();
+            assert!(
+                out.read_line(&mut line).unwrap() > 0,
+                "exited before {prefix:?}"
+            );
+            if let Some(rest) = line.trim().strip_prefix(prefix) {
+                let rest = rest.to_string();
+                std::thread::spawn(move || {
+                    let mut sink = String::new();
+                    while out.read_line(&mut sink).map(|n| n > 0).unwrap_or(false) {
+                        sink.clear();
+                    }
+                });
+                return rest;
+            }
+        }
+    };
+    let mut replay = Command::new(exe)
+        .args(["replay", "serve", "--config", replay_cfg.to_str().unwrap()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let replay_addr = format!("http://{}", first_line(&mut replay, "replay listening on "));
+    let mut learner = Command::new(exe)
+        .args([
+            "learner",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--replay",
+            &replay_addr,
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let params = first_line(&mut learner, "parameters on ");
+    let mut actor = Command::new(exe)
+        .args(["actor", "--config", cfg.to_str().unwrap(), "--id", "0"])
+        .args(["--replay", &replay_addr, "--params", &params])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut err = String::new();
+    learner
+        .stderr
+        .take()
+        .unwrap()
+        .read_to_string(&mut err)
+        .unwrap();
+    let status = learner.wait().unwrap();
+    let _ = actor.kill();
+    let _ = replay.kill();
+    let _ = actor.wait();
+    let _ = replay.wait();
+    assert!(status.success(), "{err}");
+    assert!(err.contains("learner stopped at iteration 30"), "{err}");
+    assert!(dir
+        .path()
+        .join("run/checkpoints/ckpt-0000000030/DONE")
+        .is_file());
+}

@@ -499,6 +499,7 @@ pub fn train(
                 &replay_addr,
                 "--params",
                 &params_addr,
+                "--die-with-parent",
             ])
             .stdout(Stdio::piped())
             .spawn()?;
@@ -886,6 +887,74 @@ fn eval_loop(
             Err(e) => tracing::error!(error = %e, "evaluation failed"),
         }
     }
+}
+
+/// The learner as its own process (`safepicking learner`, for deployments
+/// where the replay service and the actors run elsewhere): reads the
+/// experiment config, serves the parameter source on `params_listen` (and
+/// over iceoryx2 with the shm transport), learns from the replay service at
+/// `replay_addr` until `stop` or `learner.iterations`, checkpoints into
+/// `RUN/checkpoints`, serves `metrics_listen`, and prints `status {json}`
+/// lines and `parameters on ADDR` at start.
+pub fn learner_process(
+    config: &Path,
+    replay_addr: &str,
+    stop: &AtomicBool,
+) -> Result<LearnerStatus> {
+    let cfg = TrainConfig::load(config)?;
+    cfg.validate()?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .map_err(io("tokio runtime"))?;
+    let source = params::ParamSource::new();
+    let plistener = rt
+        .block_on(tokio::net::TcpListener::bind(&cfg.params_listen))
+        .map_err(io(format!("binding {}", cfg.params_listen)))?;
+    println!(
+        "parameters on http://{}",
+        plistener.local_addr().map_err(io("local address"))?
+    );
+    rt.spawn(source.clone().serve(plistener, std::future::pending()));
+    let shm = match (&cfg.transport, &cfg.replay.shm) {
+        (Transport::Shm, Some(s)) => Some(shm_param_thread(params_service(&s.service))),
+        _ => None,
+    };
+    let latest = Arc::new(Mutex::new(LearnerStatus::default()));
+    if !cfg.metrics_listen.is_empty() {
+        let l = std::net::TcpListener::bind(&cfg.metrics_listen)
+            .map_err(io(format!("binding {}", cfg.metrics_listen)))?;
+        if let Ok(a) = l.local_addr() {
+            eprintln!("learner metrics on http://{a}/metrics");
+        }
+        let l2 = latest.clone();
+        serve_metrics(l, move || {
+            l2.lock().unwrap_or_else(|e| e.into_inner()).prometheus()
+        });
+    }
+    let sink = Sinks { grpc: source, shm };
+    let out = std::io::stdout();
+    let mut last = Instant::now() - Duration::from_secs(1);
+    let st = learner::worker::run(
+        &cfg.learner,
+        replay_addr,
+        replay::grpc::client::ClientConfig::default(),
+        &cfg.run_dir.join("checkpoints"),
+        &sink,
+        stop,
+        |s| {
+            *latest.lock().unwrap_or_else(|e| e.into_inner()) = s.clone();
+            if last.elapsed() >= Duration::from_secs(1) {
+                last = Instant::now();
+                let mut o = out.lock();
+                let _ = writeln!(o, "status {}", serde_json::to_string(s).unwrap_or_default());
+                let _ = o.flush();
+            }
+        },
+    )?;
+    println!("status {}", serde_json::to_string(&st).unwrap_or_default());
+    Ok(st)
 }
 
 /// The actor process (`safepicking actor`): reads the run's resolved config,

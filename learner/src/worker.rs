@@ -100,6 +100,9 @@ pub struct LearnerStatus {
     pub published_at_unix_s: f64,
     pub loss: f64,
     pub q_mean: f64,
+    /// Mean new priority of the last batch (sqrt of the per-transition loss,
+    /// a TD-error magnitude).
+    pub priority_mean: f64,
     pub updates_per_s: f64,
     /// Iteration the run started (resumed) from.
     pub started_at: u64,
@@ -135,6 +138,12 @@ impl LearnerStatus {
                 "gauge",
                 "Mean Q of the taken actions, last batch.",
                 self.q_mean,
+            ),
+            (
+                "safepicking_learner_td_error_mean",
+                "gauge",
+                "Mean new priority of the last batch (sqrt of the per-transition Huber loss of the TD error).",
+                self.priority_mean,
             ),
             (
                 "safepicking_learner_updates_per_second",
@@ -277,6 +286,8 @@ pub fn run(
         st.iteration = dqn.iteration;
         st.loss = stats.loss;
         st.q_mean = stats.q_mean;
+        st.priority_mean = stats.priorities.iter().map(|p| *p as f64).sum::<f64>()
+            / stats.priorities.len().max(1) as f64;
         st.updates_per_s = done_here as f64 / started.elapsed().as_secs_f64().max(1e-9);
         if dqn.iteration.is_multiple_of(cfg.publish_every) {
             sink.publish(
