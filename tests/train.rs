@@ -364,7 +364,21 @@ fn a_replay_service_killed_with_sigkill_comes_back_from_its_checkpoint() {
 #[test]
 fn replay_learner_and_actor_as_three_processes_over_grpc() {
     let dir = tempfile::tempdir().unwrap();
+    // A fixed parameter port, so that a restarted learner is found again.
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
     let cfg = config_with(dir.path(), 30, "transport = \"grpc\"");
+    let text = std::fs::read_to_string(&cfg)
+        .unwrap()
+        .replace(
+            "params_listen = \"127.0.0.1:0\"",
+            &format!("params_listen = \"127.0.0.1:{port}\""),
+        )
+        .replace("checkpoint_every = 100", "checkpoint_every = 10");
+    std::fs::write(&cfg, text).unwrap();
     let replay_cfg = dir.path().join("replay.toml");
     std::fs::write(
         &replay_cfg,
@@ -401,18 +415,22 @@ fn replay_learner_and_actor_as_three_processes_over_grpc() {
         .spawn()
         .unwrap();
     let replay_addr = format!("http://{}", first_line(&mut replay, "replay listening on "));
-    let mut learner = Command::new(exe)
-        .args([
-            "learner",
-            "--config",
-            cfg.to_str().unwrap(),
-            "--replay",
-            &replay_addr,
-        ])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let spawn_learner = || {
+        Command::new(exe)
+            .args([
+                "learner",
+                "--config",
+                cfg.to_str().unwrap(),
+                "--replay",
+                &replay_addr,
+            ])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    // The first learner is killed with SIGKILL after its checkpoint at 10.
+    let mut learner = spawn_learner();
     let params = first_line(&mut learner, "parameters on ");
     let mut actor = Command::new(exe)
         .args(["actor", "--config", cfg.to_str().unwrap(), "--id", "0"])
@@ -421,6 +439,21 @@ fn replay_learner_and_actor_as_three_processes_over_grpc() {
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
+    let ckpt10 = dir.path().join("run/checkpoints/ckpt-0000000010/DONE");
+    let t = std::time::Instant::now();
+    while !ckpt10.is_file() {
+        assert!(
+            t.elapsed() < Duration::from_secs(120),
+            "no checkpoint at 10"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    learner.kill().unwrap();
+    learner.wait().unwrap();
+    // A new learner resumes from the checkpoint and finishes; the actor
+    // follows it on the same parameter address.
+    let mut learner = spawn_learner();
+    let _ = first_line(&mut learner, "parameters on ");
     let mut err = String::new();
     learner
         .stderr
@@ -434,7 +467,10 @@ fn replay_learner_and_actor_as_three_processes_over_grpc() {
     let _ = actor.wait();
     let _ = replay.wait();
     assert!(status.success(), "{err}");
-    assert!(err.contains("learner stopped at iteration 30"), "{err}");
+    assert!(
+        err.contains("learner resumed") && err.contains("learner stopped at iteration 30"),
+        "{err}"
+    );
     assert!(dir
         .path()
         .join("run/checkpoints/ckpt-0000000030/DONE")
