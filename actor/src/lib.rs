@@ -423,7 +423,9 @@ pub fn run(
                         slot.episode = next_episode;
                         next_episode += 1;
                     }
-                    Err(sim::SimError::NoGrasp { .. } | sim::SimError::NoTarget { .. }) => continue,
+                    // A pile without an episode (no target, no reachable
+                    // grasp, a motion that timed out): the next pile.
+                    Err(e) if sim::eval::failure_reason(&e).is_some() => continue,
                     Err(e) => return Err(e.into()),
                 }
             }
@@ -435,7 +437,16 @@ pub fn run(
                 // No feasible action: the episode ends here without a step.
                 continue;
             };
-            let out = slot.env.step(choice.action())?;
+            let out = match slot.env.step(choice.action()) {
+                Ok(o) => o,
+                // A motion that timed out ends this episode, not the actor
+                // (its steps so far are whole transitions).
+                Err(e) if sim::eval::failure_reason(&e).is_some() => {
+                    tracing::warn!(error = %e, "episode abandoned");
+                    continue;
+                }
+                Err(e) => return Err(e.into()),
+            };
             st.env_steps += 1;
             buffer.push_back(InsertStep {
                 episode: slot.episode,
