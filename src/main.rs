@@ -351,6 +351,7 @@ fn main() {
     if matches!(
         cli.command,
         Command::Replay(ReplayCommand::Serve(_))
+            | Command::Train(_)
             | Command::Bench(BenchCommand::Replay(_) | BenchCommand::ReplayWriter { .. })
     ) {
         reexec_with_huge_pages();
