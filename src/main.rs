@@ -1131,7 +1131,7 @@ fn train(a: TrainArgs) -> Result<()> {
     }
     println!("{}", p.line());
     println!(
-        "run directory {}: config.toml, checkpoints/ (iteration {}), replay/, metrics.csv",
+        "run directory {}: config.toml, checkpoints/ (iteration {}), replay/, metrics.csv, eval.csv, plot-*.png",
         cfg.run_dir.display(),
         p.learner.iteration
     );
