@@ -24,7 +24,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use qnet::policy::{select_action, EpsilonSchedule};
-use qnet::{NetConfig, QNet};
+use qnet::QNet;
 use rand::SeedableRng;
 use replay::table::InsertStep;
 use replay::PackedObservation;
@@ -538,20 +538,14 @@ fn load(net: &mut Option<QNet>, blob: &[u8], num_classes: usize) -> Result<()> {
             info.num_classes
         )));
     }
-    let same = net.as_ref().is_some_and(|n| {
-        let c = n.config();
-        c.kind.name() == info.model && c.action_set.to_string() == info.action_set
-    });
-    if !same {
-        let cfg = NetConfig {
-            kind: info.model.parse()?,
-            action_set: info.action_set.parse()?,
-            num_classes,
-            dropout: 0.0,
-        };
-        *net = Some(QNet::new(cfg, tch::Device::Cpu));
+    // Same network: load in place; another one: build it from the blob.
+    let cfg = qnet::blob::config(blob)?;
+    match net.as_mut() {
+        Some(n) if n.config().kind == cfg.kind && n.config().action_set == cfg.action_set => {
+            qnet::blob::load_into(n, blob)?;
+        }
+        _ => *net = Some(qnet::blob::build(blob, tch::Device::Cpu)?.0),
     }
-    qnet::blob::load_into(net.as_mut().expect("built"), blob)?;
     Ok(())
 }
 

@@ -848,8 +848,8 @@ fn eval_loop(
             continue;
         }
         done = Some(p.version);
-        let net = match learner::worker::net_from_blob(&p.blob) {
-            Ok(n) => n,
+        let net = match qnet::blob::build(&p.blob, tch::Device::Cpu) {
+            Ok((n, _)) => n,
             Err(e) => {
                 tracing::error!(error = %e, "evaluation: parameters refused");
                 continue;

@@ -160,23 +160,6 @@ impl LearnerStatus {
     }
 }
 
-/// A network (evaluation mode) holding a parameter blob, built from its header.
-pub fn net_from_blob(blob: &[u8]) -> Result<qnet::QNet> {
-    let info = qnet::blob::info(blob)?;
-    let cfg = NetConfig {
-        kind: info.model.parse()?,
-        action_set: info
-            .action_set
-            .parse()
-            .map_err(|e: sim::SimError| LearnerError::Config(e.to_string()))?,
-        num_classes: info.num_classes,
-        dropout: 0.0,
-    };
-    let mut net = qnet::QNet::new(cfg, Device::Cpu);
-    qnet::blob::load_into(&mut net, blob)?;
-    Ok(net)
-}
-
 fn unix_now() -> f64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)

@@ -6,8 +6,7 @@ use std::path::Path;
 use std::sync::mpsc;
 use std::sync::{Arc, RwLock};
 
-use qnet::{blob, ModelKind, NetConfig, QNet};
-use sim::actions::ActionSetKind;
+use qnet::{blob, NetConfig, QNet};
 use sim::Observation;
 use tch::Device;
 
@@ -47,28 +46,6 @@ pub fn load_checkpoint(path: &Path, device: Device) -> Result<(QNet, u64)> {
 
 fn ckptdir_is_checkpoint(path: &Path) -> bool {
     path.join("state.json").is_file()
-}
-
-/// A network built from a parameter blob (its header says which network).
-pub fn net_from_blob(bytes: &[u8], device: Device) -> Result<(QNet, u64)> {
-    let info = blob::info(bytes).map_err(|e| PolicyError::Load(e.to_string()))?;
-    let kind: ModelKind = info
-        .model
-        .parse()
-        .map_err(|e: qnet::QnetError| PolicyError::Load(e.to_string()))?;
-    let action_set: ActionSetKind = info
-        .action_set
-        .parse()
-        .map_err(|e: sim::SimError| PolicyError::Load(e.to_string()))?;
-    let cfg = NetConfig {
-        kind,
-        action_set,
-        num_classes: info.num_classes,
-        dropout: 0.0,
-    };
-    let mut net = QNet::new(cfg, device);
-    let version = blob::load_into(&mut net, bytes).map_err(|e| PolicyError::Load(e.to_string()))?;
-    Ok((net, version))
 }
 
 /// One query for the worker: an observation (already checked) and where the
@@ -245,7 +222,9 @@ fn swap(
         Some(n) if same_network(n, bytes) => blob::load_into(n, bytes)
             .map(|v| (None, v))
             .map_err(|e| PolicyError::Load(e.to_string())),
-        _ => net_from_blob(bytes, device).map(|(n, v)| (Some(n), v)),
+        _ => blob::build(bytes, device)
+            .map(|(n, v)| (Some(n), v))
+            .map_err(|e| PolicyError::Load(e.to_string())),
     };
     match loaded {
         Ok((new, version)) => {
@@ -268,13 +247,11 @@ fn swap(
 }
 
 fn same_network(net: &QNet, bytes: &[u8]) -> bool {
-    let Ok(b) = blob::info(bytes) else {
+    let Ok(b) = blob::config(bytes) else {
         return false;
     };
     let c = net.config();
-    b.model == c.kind.name()
-        && b.action_set == c.action_set.to_string()
-        && b.num_classes == c.num_classes
+    (b.kind, b.action_set, b.num_classes) == (c.kind, c.action_set, c.num_classes)
 }
 
 fn answer(

@@ -125,6 +125,28 @@ pub fn info(bytes: &[u8]) -> Result<BlobInfo> {
     })
 }
 
+/// The network configuration a blob was made for (dropout 0: evaluation).
+pub fn config(bytes: &[u8]) -> Result<NetConfig> {
+    let info = info(bytes)?;
+    Ok(NetConfig {
+        kind: info.model.parse()?,
+        action_set: info
+            .action_set
+            .parse()
+            .map_err(|e: sim::SimError| QnetError::Config(e.to_string()))?,
+        num_classes: info.num_classes,
+        dropout: 0.0,
+    })
+}
+
+/// A new network on `device` holding the blob (built from its header);
+/// returns it with the blob's version.
+pub fn build(bytes: &[u8], device: Device) -> Result<(QNet, u64)> {
+    let mut net = QNet::new(config(bytes)?, device);
+    let version = load_into(&mut net, bytes)?;
+    Ok((net, version))
+}
+
 /// Loads a blob into `net`, replacing its parameters, and returns the blob's
 /// version. Refused (and `net` unchanged) when the blob is corrupt or was made
 /// for a different network.
