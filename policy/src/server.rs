@@ -2,7 +2,7 @@
 //! rolled in the simulator from given poses) and Info.
 
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use proto::policy as pb;
 use proto::policy::policy_server::{Policy, PolicyServer};
@@ -378,52 +378,15 @@ pub async fn serve(
                 .identity(tonic::transport::Identity::from_pem(t.cert_pem, t.key_pem)),
         )?;
     }
-    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
     builder
         .add_service(health_service)
         .add_service(reflection)
         .add_service(policy)
-        .serve_with_incoming_shutdown(nodelay(incoming), shutdown)
+        .serve_with_incoming_shutdown(replay::grpc::server::incoming(listener), shutdown)
         .await
-}
-
-fn nodelay(
-    s: tokio_stream::wrappers::TcpListenerStream,
-) -> impl tokio_stream::Stream<Item = std::io::Result<tokio::net::TcpStream>> {
-    use tokio_stream::StreamExt;
-    s.map(|c| {
-        let c = c?;
-        c.set_nodelay(true)?;
-        Ok(c)
-    })
 }
 
 /// Serves Prometheus metrics of `worker` at `/metrics` on `listener` (runs forever).
 pub async fn serve_metrics(listener: TcpListener, worker: Worker) {
-    use tokio::io::{AsyncReadExt, AsyncWriteExt};
-    loop {
-        let Ok((mut sock, _)) = listener.accept().await else {
-            continue;
-        };
-        let w = worker.clone();
-        tokio::spawn(async move {
-            let mut buf = vec![0u8; 4096];
-            let n = tokio::time::timeout(Duration::from_secs(5), sock.read(&mut buf))
-                .await
-                .ok()
-                .and_then(|r| r.ok())
-                .unwrap_or(0);
-            let req = String::from_utf8_lossy(&buf[..n]);
-            let (status, body) = if req.starts_with("GET /metrics") {
-                ("200 OK", w.metrics().render())
-            } else {
-                ("404 Not Found", "try /metrics\n".to_string())
-            };
-            let resp = format!(
-                "HTTP/1.1 {status}\r\nContent-Type: text/plain; version=0.0.4\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
-                body.len()
-            );
-            let _ = sock.write_all(resp.as_bytes()).await;
-        });
-    }
+    replay::grpc::runner::serve_text_metrics(listener, move || worker.metrics().render()).await
 }

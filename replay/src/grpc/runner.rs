@@ -231,12 +231,18 @@ pub fn render_metrics(i: &TableInfo, shm: Option<&ShmStats>) -> String {
     s
 }
 
-async fn serve_metrics(listener: TcpListener, table: Arc<Table>, shm: Option<Arc<ShmStats>>) {
+/// Serves `render()` as Prometheus text at `GET /metrics` on `listener`
+/// (one short HTTP/1.1 exchange a connection; runs until dropped). Shared by
+/// the project's async services.
+pub async fn serve_text_metrics(
+    listener: TcpListener,
+    render: impl Fn() -> String + Clone + Send + Sync + 'static,
+) {
     loop {
         let Ok((mut sock, _)) = listener.accept().await else {
             continue;
         };
-        let (table, shm) = (table.clone(), shm.clone());
+        let render = render.clone();
         tokio::spawn(async move {
             let mut buf = vec![0u8; 4096];
             let n = tokio::time::timeout(Duration::from_secs(5), sock.read(&mut buf))
@@ -246,7 +252,7 @@ async fn serve_metrics(listener: TcpListener, table: Arc<Table>, shm: Option<Arc
                 .unwrap_or(0);
             let req = String::from_utf8_lossy(&buf[..n]);
             let (status, body) = if req.starts_with("GET /metrics") {
-                ("200 OK", render_metrics(&table.info(), shm.as_deref()))
+                ("200 OK", render())
             } else {
                 ("404 Not Found", "try /metrics\n".to_string())
             };
@@ -301,7 +307,10 @@ pub async fn run(
     };
     if let Some(l) = metrics {
         let stats = ingest.as_ref().map(|i| i.stats());
-        tokio::spawn(serve_metrics(l, table.clone(), stats));
+        let table = table.clone();
+        tokio::spawn(serve_text_metrics(l, move || {
+            render_metrics(&table.info(), stats.as_deref())
+        }));
     }
     if let (Some(d), true) = (dir.clone(), cfg.checkpoint_every_s > 0) {
         let (table, keep, every) = (table.clone(), cfg.keep_checkpoints, cfg.checkpoint_every_s);

@@ -322,8 +322,11 @@ pub async fn serve(
 }
 
 /// Accepted connections with Nagle's algorithm off: acks are small writes
-/// that must not wait for the peer's delayed TCP acknowledgement.
-fn incoming(listener: TcpListener) -> impl Stream<Item = std::io::Result<tokio::net::TcpStream>> {
+/// that must not wait for the peer's delayed TCP acknowledgement. Shared by
+/// the gRPC servers of the project.
+pub fn incoming(
+    listener: TcpListener,
+) -> impl Stream<Item = std::io::Result<tokio::net::TcpStream>> {
     TcpListenerStream::new(listener).map(|conn| {
         let conn = conn?;
         conn.set_nodelay(true)?;
