@@ -11,7 +11,7 @@ BIN := target/debug/safepicking
 DEMO_PILES := .cache/demo-piles
 DEMO_RANGE := 9000..9100
 
-.PHONY: all setup python-setup build demo test fmt lint unit bench clean
+.PHONY: all setup python-setup deploy-tools build images demo test fmt lint unit bench clean
 
 all: build
 
@@ -24,8 +24,17 @@ setup:
 python-setup:
 	@bash scripts/setup-python.sh
 
+# promtool (Debian's prometheus package) for the deploy/ tests (once).
+deploy-tools:
+	@bash deploy/scripts/tools.sh
+
 build: setup
 	$(CARGO) build --bin safepicking
+
+# The deployment images (deploy/README.md): the locally made Debian base,
+# safepicking-runtime and safepicking-prometheus. Needs Docker.
+images: build deploy-tools
+	bash deploy/scripts/images.sh $(BIN)
 
 demo: build
 	rm -rf runs/demo
@@ -42,7 +51,7 @@ lint: setup
 # One libtorch thread per test process: the runner already runs tests in
 # parallel, and OpenMP threads spinning on an oversubscribed machine made the
 # suite 14x slower (measured: 257 s against 18 s).
-unit: setup python-setup
+unit: setup python-setup deploy-tools
 	OMP_NUM_THREADS=1 $(CARGO) test --workspace --doc
 	@if $(CARGO) nextest --version >/dev/null 2>&1; then \
 		OMP_NUM_THREADS=1 $(CARGO) nextest run --workspace --no-fail-fast; \

@@ -1,16 +1,16 @@
 #!/usr/bin/env bash
 # The Python client's environment: a project-local virtualenv .venv-py with
-# grpcio, grpcio-tools, numpy and pytest, and the gRPC stubs generated from
+# grpcio, grpcio-tools, numpy and kubernetes-validate (deploy/tests), and the gRPC stubs generated from
 # proto/*.proto into python/safepicking_client/_proto (not committed, so they
 # always match the .proto files). Idempotent.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=.venv-py
-PKGS=(grpcio==1.68.1 grpcio-tools==1.68.1 "numpy>=1.26,<3")
+PKGS=(grpcio==1.68.1 grpcio-tools==1.68.1 "numpy>=1.26,<3" kubernetes-validate==1.37.0)
 if [ ! -x "$VENV/bin/python" ]; then
     python3 -m venv "$VENV"
 fi
-if ! "$VENV/bin/python" -c 'import grpc, grpc_tools, numpy' 2>/dev/null ||
+if ! "$VENV/bin/python" -c 'import grpc, grpc_tools, numpy, kubernetes_validate' 2>/dev/null ||
    [ "$("$VENV/bin/python" -c 'import grpc; print(grpc.__version__)')" != "1.68.1" ]; then
     echo "installing the Python client's packages into $VENV (once)" >&2
     "$VENV/bin/pip" install --quiet --disable-pip-version-check "${PKGS[@]}"

@@ -49,37 +49,69 @@ enum Command {
     /// and the actors run elsewhere): learns from REPLAY, publishes
     /// parameters on `params_listen`, checkpoints into RUN_DIR/checkpoints.
     Learner {
-        /// Experiment config (the `[learner]` section and `params_listen`, `run_dir`).
-        #[arg(long, env = "SAFEPICKING_CONFIG")]
-        config: PathBuf,
+        #[command(flatten)]
+        experiment: ExperimentArgs,
         /// The replay service (`http://host:port`).
         #[arg(long, env = "SAFEPICKING_REPLAY")]
         replay: String,
+        /// Override `params_listen` (the parameter source's address).
+        #[arg(long, env = "SAFEPICKING_PARAMS_LISTEN")]
+        params_listen: Option<String>,
+        /// Override `metrics_listen` ("" turns metrics off).
+        #[arg(long, env = "SAFEPICKING_METRICS_LISTEN")]
+        metrics_listen: Option<String>,
     },
     /// An actor process (started by `train`, or on its own in a deployment).
     Actor {
-        #[arg(long)]
-        config: PathBuf,
-        #[arg(long)]
-        id: u64,
-        #[arg(long)]
+        #[command(flatten)]
+        experiment: ExperimentArgs,
+        /// Actor number (seeds its exploration); `auto` derives one from the
+        /// host name, for replicas that share one command line.
+        #[arg(long, env = "SAFEPICKING_ACTOR_ID")]
+        id: String,
+        /// The replay service (`http://host:port`; unused with the shm transport).
+        #[arg(long, env = "SAFEPICKING_REPLAY")]
         replay: String,
-        #[arg(long)]
+        /// The learner's parameter source (`http://host:port`).
+        #[arg(long, env = "SAFEPICKING_PARAMS")]
         params: String,
+        /// Override `actor_metrics_listen` ("" turns metrics off).
+        #[arg(long, env = "SAFEPICKING_ACTOR_METRICS_LISTEN")]
+        metrics_listen: Option<String>,
         /// Exit when the parent process dies (the launcher sets this).
         #[arg(long, hide = true)]
         die_with_parent: bool,
     },
+    /// The evaluation actor as its own process (deployments): follows the
+    /// learner's parameters, evaluates every `eval.every`-th version on the
+    /// unseen piles into RUN_DIR/eval.csv, serves `safepicking_eval_*` metrics.
+    Evaluator {
+        #[command(flatten)]
+        experiment: ExperimentArgs,
+        /// The learner's parameter source (`http://host:port`).
+        #[arg(long, env = "SAFEPICKING_PARAMS")]
+        params: String,
+        /// Prometheus metrics address ("" to turn off).
+        #[arg(
+            long,
+            env = "SAFEPICKING_EVAL_METRICS_LISTEN",
+            default_value = "127.0.0.1:9103"
+        )]
+        metrics_listen: String,
+    },
+    /// Exit 0 when URL answers an HTTP GET with 200 within 3 s (container
+    /// health checks; the images carry no curl).
+    #[command(hide = true)]
+    Probe { url: String },
 }
 
-#[derive(Args)]
-struct TrainArgs {
+/// The experiment config and the overrides every fleet command takes (flags
+/// or environment variables).
+#[derive(Args, Clone)]
+struct ExperimentArgs {
     /// Experiment config (TOML; config/train.toml documents every field).
     #[arg(long, env = "SAFEPICKING_CONFIG")]
     config: Option<PathBuf>,
-    /// Override `actors`.
-    #[arg(long, env = "SAFEPICKING_ACTORS")]
-    actors: Option<usize>,
     /// Override `learner.iterations`.
     #[arg(long, env = "SAFEPICKING_ITERATIONS")]
     iterations: Option<u64>,
@@ -92,6 +124,42 @@ struct TrainArgs {
     /// Override `learner.device`.
     #[arg(long, env = "SAFEPICKING_DEVICE")]
     device: Option<String>,
+}
+
+impl ExperimentArgs {
+    /// The config file (or the defaults) with the overrides applied and resolved.
+    fn load(&self) -> Result<fleet::TrainConfig> {
+        let mut cfg = match &self.config {
+            Some(p) => fleet::TrainConfig::load(p)?,
+            None => fleet::TrainConfig::default(),
+        };
+        if let Some(i) = self.iterations {
+            cfg.learner.iterations = i;
+        }
+        if let Some(d) = &self.run_dir {
+            cfg.run_dir = d.clone();
+        }
+        if let Some(t) = &self.transport {
+            cfg.transport = match t.as_str() {
+                "shm" => fleet::Transport::Shm,
+                "grpc" => fleet::Transport::Grpc,
+                other => bail!("--transport {other:?}: expected shm or grpc"),
+            };
+        }
+        if let Some(d) = &self.device {
+            cfg.learner.device = d.clone();
+        }
+        Ok(cfg.resolved())
+    }
+}
+
+#[derive(Args)]
+struct TrainArgs {
+    #[command(flatten)]
+    experiment: ExperimentArgs,
+    /// Override `actors`.
+    #[arg(long, env = "SAFEPICKING_ACTORS")]
+    actors: Option<usize>,
 }
 
 #[derive(Args)]
@@ -137,6 +205,14 @@ struct ReplayServeArgs {
     /// TOML configuration (see `--print-config` for every field and its default).
     #[arg(long)]
     config: Option<PathBuf>,
+    /// Take the configuration from an experiment config's `[replay]`
+    /// section instead (what `train` runs; checkpoints default to RUN_DIR/replay).
+    #[arg(long, conflicts_with = "config")]
+    experiment: Option<PathBuf>,
+    /// With `--experiment` (ignored otherwise): override its `transport` (`grpc` turns the
+    /// iceoryx2 ingest off, `shm` on).
+    #[arg(long, env = "SAFEPICKING_TRANSPORT")]
+    transport: Option<String>,
     /// Override the gRPC address (`listen`).
     #[arg(long)]
     listen: Option<String>,
@@ -418,19 +494,38 @@ fn run(cli: Cli) -> Result<()> {
         Command::Replay(ReplayCommand::Serve(a)) => replay_serve(a),
         Command::Serve(a) => policy_serve(a),
         Command::Train(a) => train(a),
-        Command::Learner { config, replay } => {
+        Command::Learner {
+            experiment,
+            replay,
+            params_listen,
+            metrics_listen,
+        } => {
+            let mut cfg = experiment.load()?;
+            if let Some(l) = params_listen {
+                cfg.params_listen = l;
+            }
+            if let Some(l) = metrics_listen {
+                cfg.metrics_listen = l;
+            }
             install_stop_handlers();
-            let st = fleet::learner_process(&config, &replay, &STOP)?;
+            let st = fleet::learner_process(&cfg, &replay, &STOP)?;
             eprintln!("learner stopped at iteration {}", st.iteration);
             Ok(())
         }
         Command::Actor {
-            config,
+            experiment,
             id,
             replay,
             params,
+            metrics_listen,
             die_with_parent,
         } => {
+            let mut cfg = experiment.load()?;
+            if let Some(l) = metrics_listen {
+                cfg.actor_metrics_listen = l;
+            }
+            cfg.validate()?;
+            let id = actor_id(&id)?;
             install_stop_handlers();
             if die_with_parent {
                 // An actor never outlives its launcher (even one killed with SIGKILL).
@@ -442,9 +537,21 @@ fn run(cli: Cli) -> Result<()> {
                     bail!("the launcher is gone");
                 }
             }
-            fleet::actor_process(&config, id, &replay, &params, &STOP)?;
+            fleet::actor_process(&cfg, id, &replay, &params, &STOP)?;
             Ok(())
         }
+        Command::Evaluator {
+            experiment,
+            params,
+            metrics_listen,
+        } => {
+            let cfg = experiment.load()?;
+            cfg.validate()?;
+            install_stop_handlers();
+            fleet::evaluator_process(&cfg, &params, &metrics_listen, &STOP)?;
+            Ok(())
+        }
+        Command::Probe { url } => probe(&url),
         Command::Bench(BenchCommand::Serve(a)) => bench_serve(a),
         Command::Bench(BenchCommand::Fleet(a)) => bench_fleet(a),
         Command::Bench(BenchCommand::Replay(a)) => bench_replay(a),
@@ -690,14 +797,30 @@ fn bench_learner(a: BenchLearnerArgs) -> Result<()> {
 
 fn replay_serve(a: ReplayServeArgs) -> Result<()> {
     use replay::grpc::runner::{run, ServeConfig};
-    let mut cfg: ServeConfig = match &a.config {
-        Some(p) => {
+    let mut cfg: ServeConfig = match (&a.config, &a.experiment) {
+        (_, Some(p)) => {
+            let e = ExperimentArgs {
+                config: Some(p.clone()),
+                iterations: None,
+                run_dir: None,
+                transport: a.transport.clone(),
+                device: None,
+            }
+            .load()?;
+            e.validate()?;
+            let mut r = e.replay;
+            if r.checkpoint_dir.is_empty() {
+                r.checkpoint_dir = e.run_dir.join("replay").display().to_string();
+            }
+            r
+        }
+        (Some(p), None) => {
             let text =
                 std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
             toml::from_str(&text)
                 .with_context(|| format!("invalid configuration {}", p.display()))?
         }
-        None => ServeConfig::default(),
+        (None, None) => ServeConfig::default(),
     };
     if let Some(v) = a.listen {
         cfg.listen = v;
@@ -1083,31 +1206,58 @@ fn install_stop_handlers() {
     }
 }
 
+/// `--id`: a number, or `auto` (a hash of the host name: container replicas
+/// get distinct ids from one command line).
+fn actor_id(id: &str) -> Result<u64> {
+    if id != "auto" {
+        return id
+            .parse()
+            .with_context(|| format!("--id {id:?}: expected a number or auto"));
+    }
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .context("reading the host name for --id auto")?;
+    // FNV-1a, kept small so that seeds stay readable.
+    let h = host.trim().bytes().fold(0xcbf29ce484222325u64, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x100000001b3)
+    });
+    let id = h % 1_000_000;
+    eprintln!("actor id {id} (from host name {:?})", host.trim());
+    Ok(id)
+}
+
+/// `probe URL`: an HTTP/1.0 GET of a plain `http://host:port/path`; Ok when
+/// the status is 200 within 3 s.
+fn probe(url: &str) -> Result<()> {
+    use std::io::{Read, Write};
+    let rest = url
+        .strip_prefix("http://")
+        .with_context(|| format!("{url}: expected http://host:port/path"))?;
+    let (host, path) = rest.split_once('/').unwrap_or((rest, ""));
+    let addr = std::net::ToSocketAddrs::to_socket_addrs(host)
+        .with_context(|| format!("resolving {host}"))?
+        .next()
+        .with_context(|| format!("{host} has no address"))?;
+    let timeout = Duration::from_secs(3);
+    let mut s = std::net::TcpStream::connect_timeout(&addr, timeout)
+        .with_context(|| format!("connecting to {host}"))?;
+    s.set_read_timeout(Some(timeout))?;
+    s.set_write_timeout(Some(timeout))?;
+    write!(s, "GET /{path} HTTP/1.0\r\nHost: {host}\r\n\r\n")?;
+    let mut head = [0u8; 12];
+    s.read_exact(&mut head)
+        .with_context(|| format!("reading the answer of {url}"))?;
+    let line = String::from_utf8_lossy(&head);
+    if !line.starts_with("HTTP/1.") || &line[9..12] != "200" {
+        bail!("{url} answered {line:?}");
+    }
+    Ok(())
+}
+
 fn train(a: TrainArgs) -> Result<()> {
-    let mut cfg = match &a.config {
-        Some(p) => fleet::TrainConfig::load(p)?,
-        None => fleet::TrainConfig::default(),
-    };
+    let mut cfg = a.experiment.load()?;
     if let Some(n) = a.actors {
         cfg.actors = n;
     }
-    if let Some(i) = a.iterations {
-        cfg.learner.iterations = i;
-    }
-    if let Some(d) = a.run_dir {
-        cfg.run_dir = d;
-    }
-    if let Some(t) = a.transport {
-        cfg.transport = match t.as_str() {
-            "shm" => fleet::Transport::Shm,
-            "grpc" => fleet::Transport::Grpc,
-            other => bail!("--transport {other:?}: expected shm or grpc"),
-        };
-    }
-    if let Some(d) = a.device {
-        cfg.learner.device = d;
-    }
-    let cfg = cfg.resolved();
     cfg.validate()?;
     install_stop_handlers();
     let exe = std::env::current_exe()?;

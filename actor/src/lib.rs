@@ -208,6 +208,14 @@ impl Parameters {
         g.as_ref().filter(|p| Some(p.version) != version).cloned()
     }
 
+    /// The newest parameters seen, if any.
+    pub fn latest(&self) -> Option<params::Published> {
+        self.latest
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
+    }
+
     /// The newest version seen, if any.
     pub fn latest_version(&self) -> Option<u64> {
         self.latest

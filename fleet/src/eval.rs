@@ -44,6 +44,50 @@ pub struct EvalPoint {
     pub failures: usize,
 }
 
+impl EvalPoint {
+    /// Prometheus text exposition (`safepicking_eval_*` gauges of this point).
+    pub fn prometheus(&self) -> String {
+        let mut s = String::new();
+        for (name, help, v) in [
+            (
+                "safepicking_eval_iteration",
+                "Learner iteration (parameter version) of the latest evaluation.",
+                self.iteration as f64,
+            ),
+            (
+                "safepicking_eval_episodes",
+                "Episodes in the latest evaluation.",
+                self.episodes as f64,
+            ),
+            (
+                "safepicking_eval_translation_meters",
+                "Mean translation of the other objects, latest evaluation.",
+                self.translation,
+            ),
+            (
+                "safepicking_eval_velocity_meters_per_second",
+                "Mean velocity of the other objects, latest evaluation.",
+                self.velocity,
+            ),
+            (
+                "safepicking_eval_target_out_ratio",
+                "Share of episodes that took the target out, latest evaluation.",
+                self.target_out_rate,
+            ),
+            (
+                "safepicking_eval_failures",
+                "Failed episodes in the latest evaluation.",
+                self.failures as f64,
+            ),
+        ] {
+            s.push_str(&format!(
+                "# HELP {name} {help}\n# TYPE {name} gauge\n{name} {v}\n"
+            ));
+        }
+        s
+    }
+}
+
 /// The greedy policy `net` (first action by Q with an IK solution; the
 /// episode ends the usual way when none has one) on the configured piles.
 pub fn evaluate(

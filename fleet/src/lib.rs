@@ -448,7 +448,11 @@ pub fn train(
         );
         std::thread::Builder::new()
             .name("eval".into())
-            .spawn(move || eval_loop(&cfg2, &src, &p, &ls))
+            .spawn(move || {
+                eval_loop(&cfg2, &|| src.latest(), &ls, |point| {
+                    p.lock().unwrap_or_else(|e| e.into_inner()).eval = Some(point)
+                })
+            })
             .expect("spawning the evaluation thread")
     });
 
@@ -476,6 +480,9 @@ pub fn train(
                     ));
                 }
             }
+            if let Some(e) = &g.eval {
+                s.push_str(&e.prometheus());
+            }
             s
         });
     }
@@ -501,6 +508,9 @@ pub fn train(
                 &params_addr,
                 "--die-with-parent",
             ])
+            // The resolved config already holds every override; an address
+            // meant for one deployed actor would clash between these.
+            .env_remove("SAFEPICKING_ACTOR_METRICS_LISTEN")
             .stdout(Stdio::piped())
             .spawn()?;
         let out = child.stdout.take().expect("piped");
@@ -816,15 +826,20 @@ impl ReplayChild {
     }
 }
 
-/// Evaluates every `eval.every`-th published version until `stop`; appends
-/// to `RUN/eval.csv` and shows the latest in the progress.
+/// Evaluates every `eval.every`-th version that `latest` returns until
+/// `stop`; appends each point to `RUN/eval.csv` and hands it to `on_point`.
+/// Errors of one evaluation are logged and the loop goes on.
 fn eval_loop(
     cfg: &TrainConfig,
-    source: &params::ParamSource,
-    progress: &Mutex<Progress>,
+    latest: &dyn Fn() -> Option<params::Published>,
     stop: &AtomicBool,
+    mut on_point: impl FnMut(eval::EvalPoint),
 ) {
     let path = cfg.run_dir.join("eval.csv");
+    if let Err(e) = std::fs::create_dir_all(&cfg.run_dir) {
+        tracing::error!(path = %cfg.run_dir.display(), error = %e, "cannot make the run directory");
+        return;
+    }
     let fresh = !path.exists();
     let Ok(mut f) = std::fs::OpenOptions::new()
         .create(true)
@@ -843,7 +858,7 @@ fn eval_loop(
     let mut done: Option<u64> = None;
     while !stop.load(Ordering::Relaxed) {
         std::thread::sleep(Duration::from_millis(200));
-        let Some(p) = source.latest() else { continue };
+        let Some(p) = latest() else { continue };
         if !p.version.is_multiple_of(cfg.eval.every) || done == Some(p.version) {
             continue;
         }
@@ -882,26 +897,73 @@ fn eval_loop(
                     point.target_out_rate,
                     point.failures
                 );
-                progress.lock().unwrap_or_else(|e| e.into_inner()).eval = Some(point);
+                on_point(point);
             }
             Err(e) => tracing::error!(error = %e, "evaluation failed"),
         }
     }
 }
 
+/// The evaluation actor as its own process (`safepicking evaluator`, for
+/// deployments): follows the parameter source at `params_addr` over gRPC,
+/// evaluates every `eval.every`-th version on the unseen piles, appends to
+/// `RUN/eval.csv`, serves `safepicking_eval_*` on `metrics_listen` ("" for
+/// none) and prints `eval {json}` lines. Blocks until `stop`.
+pub fn evaluator_process(
+    cfg: &TrainConfig,
+    params_addr: &str,
+    metrics_listen: &str,
+    stop: &AtomicBool,
+) -> Result<()> {
+    if cfg.eval.every == 0 {
+        return Err(FleetError::Config(
+            "eval.every is 0: the evaluator has nothing to do".into(),
+        ));
+    }
+    let latest_point: Arc<Mutex<Option<eval::EvalPoint>>> = Arc::default();
+    if !metrics_listen.is_empty() {
+        let l = std::net::TcpListener::bind(metrics_listen)
+            .map_err(io(format!("binding {metrics_listen}")))?;
+        if let Ok(a) = l.local_addr() {
+            eprintln!("evaluator metrics on http://{a}/metrics");
+        }
+        let lp = latest_point.clone();
+        serve_metrics(l, move || {
+            let g = lp.lock().unwrap_or_else(|e| e.into_inner());
+            let mut s = String::from(
+                "# HELP safepicking_eval_up The evaluator is running.\n# TYPE safepicking_eval_up gauge\nsafepicking_eval_up 1\n",
+            );
+            if let Some(p) = g.as_ref() {
+                s.push_str(&p.prometheus());
+            }
+            s
+        });
+    }
+    // One libtorch thread: the evaluator shares cores with the fleet.
+    tch::set_num_threads(1);
+    let params = actor::Parameters::follow(params_addr.to_string());
+    let out = std::io::stdout();
+    eval_loop(cfg, &|| params.latest(), stop, |p| {
+        let mut o = out.lock();
+        let _ = writeln!(o, "eval {}", serde_json::to_string(&p).unwrap_or_default());
+        let _ = o.flush();
+        *latest_point.lock().unwrap_or_else(|e| e.into_inner()) = Some(p);
+    });
+    Ok(())
+}
+
 /// The learner as its own process (`safepicking learner`, for deployments
-/// where the replay service and the actors run elsewhere): reads the
-/// experiment config, serves the parameter source on `params_listen` (and
+/// where the replay service and the actors run elsewhere) with experiment
+/// config `cfg`: serves the parameter source on `params_listen` (and
 /// over iceoryx2 with the shm transport), learns from the replay service at
 /// `replay_addr` until `stop` or `learner.iterations`, checkpoints into
 /// `RUN/checkpoints`, serves `metrics_listen`, and prints `status {json}`
 /// lines and `parameters on ADDR` at start.
 pub fn learner_process(
-    config: &Path,
+    cfg: &TrainConfig,
     replay_addr: &str,
     stop: &AtomicBool,
 ) -> Result<LearnerStatus> {
-    let cfg = TrainConfig::load(config)?;
     cfg.validate()?;
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
@@ -957,17 +1019,16 @@ pub fn learner_process(
     Ok(st)
 }
 
-/// The actor process (`safepicking actor`): reads the run's resolved config,
+/// The actor process (`safepicking actor`) with experiment config `cfg`:
 /// sends over the configured transport, follows the parameter source, and
 /// prints `status {json}` lines about once a second.
 pub fn actor_process(
-    config: &Path,
+    cfg: &TrainConfig,
     id: u64,
     replay_addr: &str,
     params_addr: &str,
     stop: &AtomicBool,
 ) -> Result<()> {
-    let cfg = TrainConfig::load(config)?;
     // One libtorch thread per actor: the cores are shared with the learner
     // and the other actors.
     tch::set_num_threads(1);

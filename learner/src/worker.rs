@@ -151,6 +151,12 @@ impl LearnerStatus {
                 "Updates per second since start.",
                 self.updates_per_s,
             ),
+            (
+                "safepicking_learner_started_at_iteration",
+                "gauge",
+                "Iteration this process started (resumed) from.",
+                self.started_at as f64,
+            ),
         ] {
             s.push_str(&format!(
                 "# HELP {name} {help}\n# TYPE {name} {kind}\n{name} {v}\n"
