@@ -1,7 +1,8 @@
 //! deploy/: the Prometheus config and rules (promtool), the Grafana
 //! dashboard, the Kubernetes manifests (validated offline), and a real
 //! docker-compose fleet: 2 actors train, Prometheus scrapes every service, a
-//! crashed actor comes back, and `down` / `up` resumes from checkpoints.
+//! crashed actor comes back, `down` / `up` resumes from checkpoints, and the
+//! iceoryx2 overlay carries both actors' steps through shared memory.
 
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
@@ -201,14 +202,18 @@ fn free_port() -> u16 {
 struct Fleet {
     project: String,
     env: Vec<(String, String)>,
+    /// Compose files after docker-compose.yml (overlays).
+    overlays: Vec<&'static str>,
 }
 
 impl Fleet {
     fn compose(&self) -> Command {
         let mut c = Command::new("docker-compose");
-        c.args(["-f"])
-            .arg(root().join("deploy/docker-compose.yml"))
-            .args(["-p", &self.project])
+        c.args(["-f"]).arg(root().join("deploy/docker-compose.yml"));
+        for o in &self.overlays {
+            c.arg("-f").arg(root().join("deploy").join(o));
+        }
+        c.args(["-p", &self.project])
             .current_dir(root().join("deploy"));
         for (k, v) in &self.env {
             c.env(k, v);
@@ -358,6 +363,7 @@ fn a_compose_fleet_trains_is_scraped_survives_an_actor_crash_and_resumes() {
             ("SAFEPICKING_PROMETHEUS_PORT".into(), prom.to_string()),
             ("SAFEPICKING_POLICY_PORT".into(), free_port().to_string()),
         ],
+        overlays: vec![],
     };
     run(fleet.compose().args(["up", "-d", "--scale", "actor=2"]));
 

@@ -4,7 +4,7 @@
 
 use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};
-use std::sync::atomic::Ordering::Relaxed;
+use std::sync::atomic::Ordering::{self, Relaxed};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -211,4 +211,77 @@ fn a_killed_service_never_blocks_its_writer_and_a_restarted_one_is_found() {
         Duration::from_secs(10),
         || c.info().unwrap().size == 4,
     );
+}
+
+/// While the rate limiter holds the ingest back, every writer gets its turn:
+/// iceoryx2 hands out the first connected writer's steps first, which used
+/// to starve a second writer completely (its sends timed out).
+#[test]
+fn a_rate_limited_ingest_serves_every_writer_in_turn() {
+    let cfg = ShmConfig {
+        service: service("fair"),
+        send_timeout_s: 10.0,
+        ..ShmConfig::default()
+    };
+    let table = Arc::new(
+        Table::new(TableConfig {
+            capacity: 5000,
+            sample_batch: 16,
+            limiter: replay::limiter::RateLimiterConfig {
+                samples_per_insert: 16.0,
+                min_size_to_sample: 32,
+                error_buffer: 320.0,
+            },
+            ..TableConfig::default()
+        })
+        .unwrap(),
+    );
+    let ingest = ShmIngest::start(table.clone(), cfg.clone()).unwrap();
+    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    // Two writers as fast as they can, each counting the steps it delivered.
+    let writers: Vec<_> = (0..2u64)
+        .map(|w| {
+            let (cfg, stop) = (cfg.clone(), stop.clone());
+            std::thread::spawn(move || -> Result<u64, ReplayError> {
+                let mut writer = ShmWriter::connect(&cfg)?;
+                let mut sent = 0u64;
+                for e in 0.. {
+                    for s in episode(w * 1_000_000 + e, 5) {
+                        if stop.load(Ordering::Relaxed) {
+                            return Ok(sent);
+                        }
+                        writer.insert(&s)?;
+                        sent += 1;
+                    }
+                }
+                Ok(sent)
+            })
+        })
+        .collect();
+    // A slow learner: one batch of 16 every 50 ms admits 20 inserts a second.
+    let t = Instant::now();
+    while t.elapsed() < Duration::from_secs(8) {
+        let _ = table.try_sample(16);
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    stop.store(true, Ordering::Relaxed);
+    // Let blocked sends finish: the learner keeps sampling until they do.
+    while !writers.iter().all(|w| w.is_finished()) {
+        let _ = table.try_sample(16);
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let sent: Vec<u64> = writers
+        .into_iter()
+        .map(|w| w.join().unwrap().expect("a writer's send failed"))
+        .collect();
+    let stored = ingest.stats().stored.load(Relaxed);
+    ingest.stop();
+    // 8 s at about 20 a second, plus what fits in the queues and the band.
+    assert!(stored >= 120, "stored {stored}");
+    for (w, n) in sent.iter().enumerate() {
+        assert!(
+            *n as f64 >= 0.3 * stored as f64,
+            "writer {w} delivered {n} of {stored} stored steps ({sent:?})"
+        );
+    }
 }

@@ -49,7 +49,7 @@ pub enum ReplayError {
     Shm(String),
     /// No subscriber drained the shared-memory queue in time (the replay
     /// service is gone or overloaded); the step was not delivered.
-    #[error("shared-memory transport: no subscriber took the step within {0:?}")]
+    #[error("shared-memory transport: the replay service took no step within {0:?} (not running, or its queue stayed full)")]
     ShmUndelivered(Duration),
     /// I/O with the path it happened on.
     #[error("I/O error on {path}: {source}")]

@@ -25,11 +25,13 @@
 //! handles are not `Send`: a [`ShmWriter`] lives on the thread that made it,
 //! and [`ShmIngest`] runs its subscriber on a thread of its own.
 
+use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+use iceoryx2::identifiers::UniquePublisherId;
 use iceoryx2::node::Node;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::{BackpressureAction, BackpressureInfo, SendError};
@@ -380,6 +382,15 @@ fn ingest(
     let interval = Duration::from_secs_f64(cfg.cleanup_interval_s);
     let mut last_cleanup = Instant::now();
     let mut idle = 0u32;
+    // Steps taken from the queues in the current round, by writer. While
+    // the rate limiter holds the ingest back, iceoryx2's `receive` always
+    // serves the first connected writer that has data, which starved the
+    // others (seen with 2 actors in containers: one stuck for minutes). So a
+    // round takes everything queued now and stores it one step per writer
+    // in turn; meanwhile the writers' queues fill and block them as before.
+    // At most `queue` x `max_publishers` steps are held here.
+    let mut round: Vec<(UniquePublisherId, VecDeque<InsertStep>)> = Vec::new();
+    let max_round = cfg.queue * cfg.max_publishers;
     while !stop.load(Ordering::Relaxed) {
         if last_cleanup.elapsed() >= interval {
             let c = node.try_cleanup_dead_nodes();
@@ -401,9 +412,38 @@ fn ingest(
             );
             last_cleanup = Instant::now();
         }
-        let sample = match subscriber.receive() {
-            Ok(Some(s)) => s,
-            Ok(None) => {
+        if round.is_empty() {
+            // A new round: everything the writers have queued now (each
+            // writer's queue holds at most `queue` steps).
+            let mut got = 0usize;
+            while got < max_round {
+                let sample = match subscriber.receive() {
+                    Ok(Some(s)) => s,
+                    Ok(None) => break,
+                    Err(e) => {
+                        tracing::warn!("shm: receive failed: {e:?}");
+                        std::thread::sleep(Duration::from_millis(10));
+                        break;
+                    }
+                };
+                got += 1;
+                stats.received.fetch_add(1, Ordering::Relaxed);
+                let writer = sample.header().publisher_id();
+                let decoded = decode_step(sample.payload());
+                drop(sample);
+                match decoded {
+                    Ok(step) => match round.iter_mut().find(|(w, _)| *w == writer) {
+                        Some((_, q)) => q.push_back(step),
+                        None => round.push((writer, VecDeque::from([step]))),
+                    },
+                    Err(e) => {
+                        stats.rejected.fetch_add(1, Ordering::Relaxed);
+                        table.count_rejected();
+                        tracing::warn!("shm: refused a step: {e}");
+                    }
+                }
+            }
+            if got == 0 {
                 // Spin briefly for the next step of a burst, then sleep.
                 idle = idle.saturating_add(1);
                 if idle < 64 {
@@ -413,36 +453,23 @@ fn ingest(
                 }
                 continue;
             }
-            Err(e) => {
-                tracing::warn!("shm: receive failed: {e:?}");
-                std::thread::sleep(Duration::from_millis(10));
-                continue;
-            }
-        };
-        idle = 0;
-        stats.received.fetch_add(1, Ordering::Relaxed);
-        let decoded = decode_step(sample.payload());
-        drop(sample);
-        let step = match decoded {
-            Ok(s) => s,
-            Err(e) => {
-                stats.rejected.fetch_add(1, Ordering::Relaxed);
-                table.count_rejected();
-                tracing::warn!("shm: refused a step: {e}");
-                continue;
-            }
-        };
-        match store(&table, step, &stop) {
-            Some(Ok(_)) => {
-                stats.stored.fetch_add(1, Ordering::Relaxed);
-            }
-            Some(Err(ReplayError::Closed)) => break,
-            Some(Err(e)) => {
-                stats.rejected.fetch_add(1, Ordering::Relaxed);
-                tracing::warn!("shm: the table refused a step: {e}");
-            }
-            None => break,
+            idle = 0;
         }
+        // One step of each writer in turn.
+        for (_, q) in round.iter_mut() {
+            let Some(step) = q.pop_front() else { continue };
+            match store(&table, step, &stop) {
+                Some(Ok(_)) => {
+                    stats.stored.fetch_add(1, Ordering::Relaxed);
+                }
+                Some(Err(ReplayError::Closed)) | None => return,
+                Some(Err(e)) => {
+                    stats.rejected.fetch_add(1, Ordering::Relaxed);
+                    tracing::warn!("shm: the table refused a step: {e}");
+                }
+            }
+        }
+        round.retain(|(_, q)| !q.is_empty());
     }
 }
 
