@@ -1,6 +1,8 @@
 //! Same-host ingest over iceoryx2 publish-subscribe shared memory: actors
-//! on the replay service's host publish steps ([`ShmWriter`]); the service
-//! subscribes ([`ShmIngest`]) and stores them in its table.
+//! on the replay service's host publish steps ([`ShmWriter`]), each on an
+//! iceoryx2 service of its own (`{service}/w/{random id}`); the service
+//! finds the writers' services, subscribes to each ([`ShmIngest`]) and
+//! stores their steps in its table, one step of each writer in turn.
 //!
 //! Promises:
 //! - Nothing is dropped silently. The service's queue never overwrites
@@ -16,6 +18,10 @@
 //!   reports the step undelivered. The service removes dead nodes (crashed
 //!   writers) at start and every cleanup interval, and a crashed writer's
 //!   half-sent episode leaves only whole, valid transitions in the table.
+//! - Writers are served fairly: while the rate limiter holds the ingest
+//!   back, each waiting writer gets one step stored in turn (one shared
+//!   service with many publishers would always hand out the first writer's
+//!   steps first and starve the rest).
 //! - Steps of one writer arrive in order. Steps the table refuses (bad
 //!   values, unknown episodes) are counted and logged; a step the rate
 //!   limiter holds back stays in hand (and the queue fills, which is the
@@ -25,15 +31,15 @@
 //! handles are not `Send`: a [`ShmWriter`] lives on the thread that made it,
 //! and [`ShmIngest`] runs its subscriber on a thread of its own.
 
-use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use iceoryx2::identifiers::UniquePublisherId;
+use iceoryx2::config::Config;
 use iceoryx2::node::Node;
 use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::{BackpressureAction, BackpressureInfo, SendError};
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
@@ -47,9 +53,10 @@ use crate::table::{InsertStep, Table};
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ShmConfig {
-    /// iceoryx2 service name, one per replay table on a host.
+    /// iceoryx2 service name prefix, one per replay table on a host (each
+    /// writer publishes on `{service}/w/{random id}`).
     pub service: String,
-    /// Writers that may be connected at once.
+    /// Writers the ingest serves at once (more are logged and wait).
     pub max_publishers: usize,
     /// Steps the service's queue holds per writer before writers wait.
     pub queue: usize,
@@ -140,28 +147,36 @@ fn node() -> Result<Node<ipc::Service>> {
         .map_err(|e| shm_err("creating an iceoryx2 node", e))
 }
 
+/// The prefix of the writers' services: writer `k` publishes on
+/// `{service}/w/{random id}`, a service of its own, so that the ingest can
+/// take one step from each writer in turn (one service with many publishers
+/// would always hand out the first writer's steps first).
+fn writer_prefix(service: &str) -> String {
+    format!("{service}/w/")
+}
+
+/// Opens (or creates) one writer's service `name`.
 fn open_service(
     node: &Node<ipc::Service>,
+    name: &str,
     cfg: &ShmConfig,
 ) -> Result<PubSubFactory<ipc::Service, [u8], ()>> {
-    let name: ServiceName =
-        cfg.service.as_str().try_into().map_err(|e| {
-            ReplayError::Config(format!("shm service name {:?}: {e:?}", cfg.service))
-        })?;
-    node.service_builder(&name)
+    let sname: ServiceName = name
+        .try_into()
+        .map_err(|e| ReplayError::Config(format!("shm service name {name:?}: {e:?}")))?;
+    node.service_builder(&sname)
         .publish_subscribe::<[u8]>()
         .enable_safe_overflow(false)
         .history_size(0)
         .subscriber_max_buffer_size(cfg.queue)
-        .max_publishers(cfg.max_publishers)
+        .max_publishers(1)
         .max_subscribers(2)
-        .max_nodes(cfg.max_publishers + 4)
+        .max_nodes(4)
         .open_or_create()
         .map_err(|e| {
             shm_err(
                 &format!(
-                    "opening service {:?} (do writer and service use the same shm settings?)",
-                    cfg.service
+                    "opening service {name:?} (do writer and service use the same shm settings?)"
                 ),
                 e,
             )
@@ -182,7 +197,12 @@ impl ShmWriter {
     pub fn connect(cfg: &ShmConfig) -> Result<Self> {
         cfg.validate()?;
         let node = node()?;
-        let service = open_service(&node, cfg)?;
+        let name = format!(
+            "{}{:016x}",
+            writer_prefix(&cfg.service),
+            rand::random::<u64>()
+        );
+        let service = open_service(&node, &name, cfg)?;
         let timeout = cfg.send_timeout();
         let publisher = service
             .publisher_builder()
@@ -278,7 +298,7 @@ pub struct ShmStats {
     /// Dead nodes whose resources this service removed (other processes
     /// remove dead nodes too, when they create theirs).
     pub dead_nodes_removed: AtomicU64,
-    /// Writers connected at the last cleanup check.
+    /// Writers served (their services subscribed), as of the last discovery.
     pub publishers: AtomicU64,
 }
 
@@ -346,6 +366,29 @@ impl Drop for ShmIngest {
     }
 }
 
+/// One writer's service, subscribed.
+struct Source {
+    name: String,
+    service: PubSubFactory<ipc::Service, [u8], ()>,
+    subscriber: Subscriber<ipc::Service, [u8], ()>,
+}
+
+/// Names of the writers' services now present (iceoryx2's service list).
+fn writer_services(prefix: &str) -> Vec<String> {
+    let mut names = Vec::new();
+    let listed = ipc::Service::list(Config::global_config(), |d| {
+        let n = d.static_details.name().as_str();
+        if n.starts_with(prefix) {
+            names.push(n.to_string());
+        }
+        CallbackProgression::Continue
+    });
+    if let Err(e) = listed {
+        tracing::warn!("shm: listing services failed: {e:?}");
+    }
+    names
+}
+
 fn ingest(
     table: Arc<Table>,
     cfg: ShmConfig,
@@ -353,26 +396,17 @@ fn ingest(
     stats: Arc<ShmStats>,
     ready: std::sync::mpsc::Sender<Result<()>>,
 ) {
-    let setup = (|| {
-        let node = node()?;
-        // Stale queues of a crashed earlier service would otherwise keep
-        // absorbing steps that nobody reads.
-        let cleaned = node.try_cleanup_dead_nodes();
-        stats
-            .dead_nodes_removed
-            .fetch_add(cleaned.cleanups, Ordering::Relaxed);
-        let service = open_service(&node, &cfg)?;
-        let subscriber = service
-            .subscriber_builder()
-            .buffer_size(cfg.queue)
-            .create()
-            .map_err(|e| shm_err("creating a subscriber", e))?;
-        Ok((node, service, subscriber))
-    })();
-    let (node, service, subscriber) = match setup {
-        Ok(v) => {
+    let prefix = writer_prefix(&cfg.service);
+    let node = match node() {
+        Ok(n) => {
+            // Stale queues of a crashed earlier service would otherwise keep
+            // absorbing steps that nobody reads.
+            let cleaned = n.try_cleanup_dead_nodes();
+            stats
+                .dead_nodes_removed
+                .fetch_add(cleaned.cleanups, Ordering::Relaxed);
             let _ = ready.send(Ok(()));
-            v
+            n
         }
         Err(e) => {
             let _ = ready.send(Err(e));
@@ -380,17 +414,11 @@ fn ingest(
         }
     };
     let interval = Duration::from_secs_f64(cfg.cleanup_interval_s);
+    let discover_every = Duration::from_millis(50).min(interval);
     let mut last_cleanup = Instant::now();
+    let mut last_discovery: Option<Instant> = None;
+    let mut sources: Vec<Source> = Vec::new();
     let mut idle = 0u32;
-    // Steps taken from the queues in the current round, by writer. While
-    // the rate limiter holds the ingest back, iceoryx2's `receive` always
-    // serves the first connected writer that has data, which starved the
-    // others (seen with 2 actors in containers: one stuck for minutes). So a
-    // round takes everything queued now and stores it one step per writer
-    // in turn; meanwhile the writers' queues fill and block them as before.
-    // At most `queue` x `max_publishers` steps are held here.
-    let mut round: Vec<(UniquePublisherId, VecDeque<InsertStep>)> = Vec::new();
-    let max_round = cfg.queue * cfg.max_publishers;
     while !stop.load(Ordering::Relaxed) {
         if last_cleanup.elapsed() >= interval {
             let c = node.try_cleanup_dead_nodes();
@@ -406,58 +434,72 @@ fn ingest(
             stats
                 .dead_nodes_removed
                 .fetch_add(c.cleanups, Ordering::Relaxed);
-            stats.publishers.store(
-                service.dynamic_config().number_of_publishers() as u64,
-                Ordering::Relaxed,
-            );
             last_cleanup = Instant::now();
         }
-        if round.is_empty() {
-            // A new round: everything the writers have queued now (each
-            // writer's queue holds at most `queue` steps).
-            let mut got = 0usize;
-            while got < max_round {
-                let sample = match subscriber.receive() {
-                    Ok(Some(s)) => s,
-                    Ok(None) => break,
-                    Err(e) => {
-                        tracing::warn!("shm: receive failed: {e:?}");
-                        std::thread::sleep(Duration::from_millis(10));
-                        break;
-                    }
-                };
-                got += 1;
-                stats.received.fetch_add(1, Ordering::Relaxed);
-                let writer = sample.header().publisher_id();
-                let decoded = decode_step(sample.payload());
-                drop(sample);
-                match decoded {
-                    Ok(step) => match round.iter_mut().find(|(w, _)| *w == writer) {
-                        Some((_, q)) => q.push_back(step),
-                        None => round.push((writer, VecDeque::from([step]))),
-                    },
-                    Err(e) => {
-                        stats.rejected.fetch_add(1, Ordering::Relaxed);
-                        table.count_rejected();
-                        tracing::warn!("shm: refused a step: {e}");
-                    }
+        if last_discovery.is_none_or(|t| t.elapsed() >= discover_every) {
+            for name in writer_services(&prefix) {
+                if sources.iter().any(|s| s.name == name) {
+                    continue;
+                }
+                if sources.len() >= cfg.max_publishers {
+                    tracing::warn!(
+                        "shm: {} writers already (max_publishers); {name} is not served",
+                        sources.len()
+                    );
+                    break;
+                }
+                let opened = open_service(&node, &name, &cfg).and_then(|service| {
+                    let subscriber = service
+                        .subscriber_builder()
+                        .buffer_size(cfg.queue)
+                        .create()
+                        .map_err(|e| shm_err("creating a subscriber", e))?;
+                    Ok(Source {
+                        name: name.clone(),
+                        service,
+                        subscriber,
+                    })
+                });
+                match opened {
+                    Ok(src) => sources.push(src),
+                    Err(e) => tracing::warn!("shm: cannot subscribe to {name}: {e}"),
                 }
             }
-            if got == 0 {
-                // Spin briefly for the next step of a burst, then sleep.
-                idle = idle.saturating_add(1);
-                if idle < 64 {
-                    std::thread::yield_now();
-                } else {
-                    std::thread::sleep(Duration::from_micros(200));
-                }
-                continue;
-            }
-            idle = 0;
+            // A writer that is gone (dead nodes removed) and whose queue is
+            // empty: let its service go.
+            sources.retain(|s| {
+                s.service.dynamic_config().number_of_publishers() > 0
+                    || s.subscriber.has_samples().unwrap_or(false)
+            });
+            stats
+                .publishers
+                .store(sources.len() as u64, Ordering::Relaxed);
+            last_discovery = Some(Instant::now());
         }
         // One step of each writer in turn.
-        for (_, q) in round.iter_mut() {
-            let Some(step) = q.pop_front() else { continue };
+        let mut got = false;
+        for src in &sources {
+            let sample = match src.subscriber.receive() {
+                Ok(Some(s)) => s,
+                Ok(None) => continue,
+                Err(e) => {
+                    tracing::warn!("shm: receive from {} failed: {e:?}", src.name);
+                    continue;
+                }
+            };
+            got = true;
+            stats.received.fetch_add(1, Ordering::Relaxed);
+            let decoded = decode_step(sample.payload());
+            drop(sample);
+            let step = match decoded {
+                Ok(s) => s,
+                Err(e) => {
+                    stats.rejected.fetch_add(1, Ordering::Relaxed);
+                    table.count_rejected();
+                    tracing::warn!("shm: refused a step: {e}");
+                    continue;
+                }
+            };
             match store(&table, step, &stop) {
                 Some(Ok(_)) => {
                     stats.stored.fetch_add(1, Ordering::Relaxed);
@@ -469,7 +511,17 @@ fn ingest(
                 }
             }
         }
-        round.retain(|(_, q)| !q.is_empty());
+        if got {
+            idle = 0;
+        } else {
+            // Spin briefly for the next step of a burst, then sleep.
+            idle = idle.saturating_add(1);
+            if idle < 64 {
+                std::thread::yield_now();
+            } else {
+                std::thread::sleep(Duration::from_micros(200));
+            }
+        }
     }
 }
 
