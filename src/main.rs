@@ -379,12 +379,20 @@ struct GenerateArgs {
 
 #[derive(Args)]
 struct EvalArgs {
-    /// Methods, comma-separated: naive, heuristic.
+    /// Methods, comma-separated: naive, heuristic, rrt-connect, learned.
     #[arg(long, default_value = "naive,heuristic")]
     method: String,
+    /// For `learned`: checkpoints, comma-separated (a `ckpt-*` directory or
+    /// a folder of them, such as the shipped policies/fusion-lite); one row each.
+    #[arg(long, value_delimiter = ',', default_value = "policies/fusion-lite")]
+    checkpoint: Vec<PathBuf>,
     /// Pile seeds as START..END (end exclusive).
     #[arg(long, default_value = "9000..9600")]
     piles: String,
+    /// Instead: the first N valid piles (a target and a reachable grasp)
+    /// from the start of `--piles` on; the same set for every method.
+    #[arg(long)]
+    valid: Option<usize>,
     #[command(flatten)]
     objects: ObjectsArg,
     /// Pile cache directory (default: .cache/piles/<pile fingerprint>).
@@ -399,6 +407,9 @@ struct EvalArgs {
     /// Write the summaries (with every episode) as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Write a bar chart (translation and velocity, mean +- 95 % interval) here (PNG).
+    #[arg(long)]
+    png: Option<PathBuf>,
     /// Worker threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
@@ -662,14 +673,41 @@ fn piles_generate(a: GenerateArgs) -> Result<()> {
     Ok(())
 }
 
+/// One row of `eval`.
+enum EvalMethod {
+    Baseline(Baseline),
+    Learned {
+        label: String,
+        net: std::sync::Mutex<qnet::QNet>,
+    },
+}
+
 fn eval(a: EvalArgs) -> Result<()> {
     let set = a.objects.load()?;
-    let seeds = parse_range(&a.piles)?;
-    let methods: Vec<Baseline> = a
-        .method
-        .split(',')
-        .map(|m| m.trim().parse::<Baseline>())
-        .collect::<Result<_, _>>()?;
+    let range = parse_range(&a.piles)?;
+    let mut methods: Vec<EvalMethod> = Vec::new();
+    for m in a.method.split(',').map(str::trim) {
+        if m == "learned" {
+            for dir in &a.checkpoint {
+                let (net, iteration) = policy::model::load_checkpoint(dir, tch::Device::Cpu)
+                    .with_context(|| format!("--checkpoint {}", dir.display()))?;
+                let name = dir.file_name().map_or_else(
+                    || dir.display().to_string(),
+                    |n| n.to_string_lossy().into_owned(),
+                );
+                methods.push(EvalMethod::Learned {
+                    label: format!("learned:{name}@{iteration}"),
+                    net: std::sync::Mutex::new(net),
+                });
+            }
+        } else {
+            methods.push(EvalMethod::Baseline(m.parse::<Baseline>().with_context(
+                || format!("--method {m}: expected naive, heuristic, rrt-connect or learned"),
+            )?));
+        }
+    }
+    // One libtorch thread per evaluation thread.
+    tch::set_num_threads(1);
     let dir = a.piles_dir.clone().unwrap_or_else(|| default_cache(&set));
     let cache = PileCache::new(&dir, set, PileConfig::default())?;
     let source = PileSource::Cache(cache);
@@ -679,32 +717,58 @@ fn eval(a: EvalArgs) -> Result<()> {
         ..EnvConfig::default()
     };
     let pool = thread_pool(a.threads)?;
+    let seeds = match a.valid {
+        Some(n) => {
+            let first = *range.first().context("--piles is empty")?;
+            let pb = progress_bar(n as u64, "valid piles");
+            let s =
+                pool.install(|| sim::eval::valid_seeds(&source, &cfg, first, n, &|| pb.inc(1)))?;
+            pb.finish_and_clear();
+            eprintln!(
+                "evaluation set: the first {n} valid piles from {first} ({}..={})",
+                s[0],
+                s[s.len() - 1]
+            );
+            s
+        }
+        None => range,
+    };
     let mut summaries: Vec<EvalSummary> = Vec::new();
-    for m in methods {
-        let pb = progress_bar(seeds.len() as u64, &format!("{m:>9}"));
-        let t = Instant::now();
+    for m in &methods {
+        let name = match m {
+            EvalMethod::Baseline(b) => b.to_string(),
+            EvalMethod::Learned { label, .. } => label.clone(),
+        };
+        let pb = progress_bar(seeds.len() as u64, &format!("{name:>11}"));
         let s = pool.install(|| {
             evaluate(
-                &m.to_string(),
+                &name,
                 &source,
                 &cfg,
                 &seeds,
-                |env, seed| m.run(env, seed),
+                |env, seed| match m {
+                    EvalMethod::Baseline(b) => b.run(env, seed),
+                    EvalMethod::Learned { net, .. } => fleet::eval::greedy_episode(env, seed, net),
+                },
                 &|| pb.inc(1),
             )
         })?;
         pb.finish_and_clear();
         eprintln!(
-            "{m}: {} piles in {:.1} s",
+            "{name}: {} piles in {:.1} s ({:.3} s per episode)",
             seeds.len(),
-            t.elapsed().as_secs_f64()
+            s.seconds,
+            s.seconds_per_episode
         );
         summaries.push(s);
     }
     println!(
         "Object set {}, piles {} ({}), action set {}, noise {}\n",
         source.object_set().name(),
-        a.piles,
+        match a.valid {
+            Some(n) => format!("first {n} valid from {}", seeds[0]),
+            None => a.piles.clone(),
+        },
         seeds.len(),
         a.actions,
         if a.noise { "on" } else { "off" }
@@ -714,6 +778,30 @@ fn eval(a: EvalArgs) -> Result<()> {
         std::fs::write(&path, serde_json::to_string_pretty(&summaries)?)
             .with_context(|| format!("writing {}", path.display()))?;
         println!("\nwrote {}", path.display());
+    }
+    if let Some(path) = a.png {
+        let panel = |f: &dyn Fn(&EvalSummary) -> (f64, f64)| summaries.iter().map(f).collect();
+        fleet::plot::bar_chart(
+            &path,
+            &[
+                panel(&|s| (s.translation.mean, s.translation.ci95)),
+                panel(&|s| (s.velocity.mean, s.velocity.ci95)),
+            ],
+        )
+        .with_context(|| format!("writing {}", path.display()))?;
+        let legend: Vec<String> = summaries
+            .iter()
+            .enumerate()
+            .map(|(i, s)| {
+                let [r, g, b] = fleet::plot::PALETTE[i % fleet::plot::PALETTE.len()];
+                format!("{} #{r:02x}{g:02x}{b:02x}", s.method)
+            })
+            .collect();
+        println!(
+            "wrote {} (left: translation (m), right: velocity (m/s); bars: {})",
+            path.display(),
+            legend.join(", ")
+        );
     }
     Ok(())
 }

@@ -88,8 +88,36 @@ impl EvalPoint {
     }
 }
 
-/// The greedy policy `net` (first action by Q with an IK solution; the
-/// episode ends the usual way when none has one) on the configured piles.
+/// One episode of the greedy policy `net` on pile `seed`: the action with
+/// the highest Q among those with an IK solution each step; the episode ends
+/// the usual way (lift, then home) when none has one. Deterministic per seed.
+/// `net` is shared by the evaluation's threads.
+pub fn greedy_episode(
+    env: &mut PickingEnv,
+    seed: u64,
+    net: &Mutex<QNet>,
+) -> Result<sim::EpisodeInfo, SimError> {
+    let mut obs = env.reset(seed)?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    loop {
+        let q = net
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .q_values_one(&obs)
+            .map_err(|e| SimError::Config(e.to_string()))?;
+        let choice = select_action(&q, 0.0, &mut rng, |a| env.action_valid(a))?;
+        let Some(c) = choice else {
+            return env.finish(Finish::LiftThenHome);
+        };
+        let out = env.step(c.action())?;
+        if out.done {
+            return Ok(env.episode_info().expect("episode running"));
+        }
+        obs = out.observation;
+    }
+}
+
+/// The greedy policy `net` (see [`greedy_episode`]) on the configured piles.
 pub fn evaluate(
     cfg: &EvalConfig,
     objects: &str,
@@ -110,26 +138,7 @@ pub fn evaluate(
         &PileSource::Cache(cache),
         &env_cfg,
         &seeds,
-        |env: &mut PickingEnv, seed| {
-            let mut obs = env.reset(seed)?;
-            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-            loop {
-                let q = net
-                    .lock()
-                    .unwrap_or_else(|e| e.into_inner())
-                    .q_values_one(&obs)
-                    .map_err(|e| SimError::Config(e.to_string()))?;
-                let choice = select_action(&q, 0.0, &mut rng, |a| env.action_valid(a))?;
-                let Some(c) = choice else {
-                    return env.finish(Finish::LiftThenHome);
-                };
-                let out = env.step(c.action())?;
-                if out.done {
-                    return Ok(env.episode_info().expect("episode running"));
-                }
-                obs = out.observation;
-            }
-        },
+        |env: &mut PickingEnv, seed| greedy_episode(env, seed, &net),
         &|| {},
     )?;
     Ok(EvalPoint {

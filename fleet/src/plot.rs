@@ -147,6 +147,62 @@ pub fn line_chart(path: &Path, points: &[(f64, f64)]) -> std::io::Result<()> {
     std::fs::write(path, encode_png(&c.px))
 }
 
+/// Bar colours, one per method in order (the legend is the caller's list).
+pub const PALETTE: [[u8; 3]; 8] = [
+    [31, 119, 180],
+    [255, 127, 14],
+    [44, 160, 44],
+    [214, 39, 40],
+    [148, 103, 189],
+    [140, 86, 75],
+    [227, 119, 194],
+    [127, 127, 127],
+];
+
+/// Draws grouped bars into `path` (PNG): one panel per metric side by
+/// side, in each one bar per method (colour `PALETTE[i]`, in order) of
+/// height `mean` with a whisker of +-`ci`, and the mean written above it.
+/// Each panel's axis starts at 0 and ends at its largest mean + ci.
+pub fn bar_chart(path: &Path, panels: &[Vec<(f64, f64)>]) -> std::io::Result<()> {
+    let mut c = Canvas::new();
+    let n = panels.len().max(1) as i64;
+    let (y0, y1) = ((H - BOTTOM) as i64, (TOP + 20) as i64);
+    let span = (W - LEFT / 2 - RIGHT) as i64 / n;
+    for (k, bars) in panels.iter().enumerate() {
+        let x0 = (LEFT / 2) as i64 + k as i64 * span;
+        let x1 = x0 + span - 20;
+        c.line((x0, y0), (x1, y0), [0, 0, 0]);
+        c.line((x0, y0), (x0, y1), [0, 0, 0]);
+        let top = bars
+            .iter()
+            .map(|(m, ci)| m + ci)
+            .filter(|v| v.is_finite())
+            .fold(1e-9f64, f64::max);
+        c.text(x0 + 4, y1 - 14, &label(top));
+        let slot = (x1 - x0) / bars.len().max(1) as i64;
+        let map = |v: f64| y0 - ((v / top).clamp(0.0, 1.0) * (y0 - y1) as f64).round() as i64;
+        for (i, (m, ci)) in bars.iter().enumerate() {
+            if !m.is_finite() {
+                continue;
+            }
+            let colour = PALETTE[i % PALETTE.len()];
+            let (bx0, bx1) = (x0 + i as i64 * slot + 6, x0 + (i as i64 + 1) * slot - 6);
+            let yt = map(*m);
+            for y in yt..y0 {
+                c.line((bx0, y), (bx1, y), colour);
+            }
+            let mid = (bx0 + bx1) / 2;
+            let (lo, hi) = (map(m - ci), map(m + ci));
+            c.line((mid, lo), (mid, hi), [0, 0, 0]);
+            c.line((mid - 4, hi), (mid + 4, hi), [0, 0, 0]);
+            c.line((mid - 4, lo), (mid + 4, lo), [0, 0, 0]);
+            let text = format!("{m:.3}");
+            c.text(mid - 4 * text.len() as i64, y0 + 10, &text);
+        }
+    }
+    std::fs::write(path, encode_png(&c.px))
+}
+
 fn chunk(out: &mut Vec<u8>, kind: &[u8; 4], data: &[u8]) {
     out.extend_from_slice(&(data.len() as u32).to_be_bytes());
     let mut h = crc32fast::Hasher::new();

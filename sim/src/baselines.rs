@@ -2,16 +2,21 @@
 
 use crate::env::{EpisodeInfo, Finish, PickingEnv};
 use crate::error::{Result, SimError};
+use crate::panda::HOME;
+use crate::rrt::{plan, EstimatedScene, RrtConfig};
 use crate::Environment;
 
 /// A baseline.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
+#[serde(rename_all = "kebab-case")]
 pub enum Baseline {
     /// Joint interpolation from the grasp configuration straight to home.
     Naive,
     /// `episode_steps` motions of +0.05 m in z, then the usual lift and home.
     Heuristic,
+    /// A joint-space path home planned around the estimated poses
+    /// ([`crate::rrt`]); Naive's motion when no path is found.
+    RrtConnect,
 }
 
 impl std::str::FromStr for Baseline {
@@ -20,8 +25,9 @@ impl std::str::FromStr for Baseline {
         match s {
             "naive" => Ok(Self::Naive),
             "heuristic" => Ok(Self::Heuristic),
+            "rrt-connect" => Ok(Self::RrtConnect),
             _ => Err(SimError::Config(format!(
-                "unknown method {s:?}: expected `naive` or `heuristic`"
+                "unknown method {s:?}: expected naive, heuristic or rrt-connect"
             ))),
         }
     }
@@ -32,6 +38,7 @@ impl std::fmt::Display for Baseline {
         f.write_str(match self {
             Self::Naive => "naive",
             Self::Heuristic => "heuristic",
+            Self::RrtConnect => "rrt-connect",
         })
     }
 }
@@ -58,6 +65,21 @@ impl Baseline {
                     }
                 }
                 Ok(env.episode_info().expect("episode running"))
+            }
+            Baseline::RrtConnect => {
+                let obs = env.observation().expect("episode running").clone();
+                let q = env.joints().expect("episode running");
+                let scene =
+                    EstimatedScene::from_observation(&obs, env.object_set(), env.panda(), &q);
+                let p = plan(env.panda(), &scene, &q, &HOME, &RrtConfig::default(), seed);
+                match p.path {
+                    Some(path) => env.finish_path(&path),
+                    None => {
+                        let mut info = env.finish(Finish::DirectHome)?;
+                        info.planner_fallback = true;
+                        Ok(info)
+                    }
+                }
             }
         }
     }

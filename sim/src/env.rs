@@ -102,6 +102,9 @@ pub struct EpisodeInfo {
     pub episode_return: f32,
     /// Physics steps since the grasp was attached.
     pub physics_steps: u64,
+    /// A planner found no path and the episode fell back to the straight
+    /// motion home (RRT-Connect).
+    pub planner_fallback: bool,
 }
 
 /// How the episode's end motion is made.
@@ -378,6 +381,34 @@ impl PickingEnv {
         }
         let before = ep.non_target_path();
         ep.finish(&panda, &ik, &cfg, how)?;
+        ep.episode_return -= ep.non_target_path() - before;
+        ep.refresh_observation(&cfg);
+        Ok(ep.info())
+    }
+
+    /// Ends the episode by driving the arm through the joint waypoints
+    /// `path` in order (joint interpolation at `joint_step` between them),
+    /// then home if the path does not end there (used by RRT-Connect).
+    /// Errors: no episode, or a segment longer than the motion timeout.
+    pub fn finish_path(&mut self, path: &[Joints]) -> Result<EpisodeInfo> {
+        let cfg = self.cfg.clone();
+        let panda = self.panda.clone();
+        let ep = self
+            .episode
+            .as_mut()
+            .ok_or(SimError::EpisodeState("finish before reset"))?;
+        if ep.done {
+            return Err(SimError::EpisodeState(
+                "episode already finished; call reset",
+            ));
+        }
+        let before = ep.non_target_path();
+        for q in path {
+            ep.move_joints(&panda, q, &cfg)?;
+        }
+        ep.move_joints(&panda, &HOME, &cfg)?;
+        ep.target_out = ep.suction.is_some() && ep.target_clear(0.0);
+        ep.done = true;
         ep.episode_return -= ep.non_target_path() - before;
         ep.refresh_observation(&cfg);
         Ok(ep.info())
@@ -761,6 +792,7 @@ impl Episode {
             suction_lost: self.suction_lost,
             episode_return: self.episode_return,
             physics_steps: self.world.steps - self.start_steps,
+            planner_fallback: false,
         }
     }
 

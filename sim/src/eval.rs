@@ -7,6 +7,7 @@ use rayon::prelude::*;
 
 use crate::env::{EnvConfig, EpisodeInfo, PickingEnv, PileSource};
 use crate::error::{Result, SimError};
+use crate::Environment;
 
 /// Mean and half-width of the normal-approximation 95 % confidence interval.
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
@@ -54,6 +55,11 @@ pub struct EvalSummary {
     pub velocity: Stat,
     /// Fraction of episodes that ended with the target out of the pile.
     pub target_out_rate: f64,
+    /// Fraction of episodes where a planner found no path (RRT-Connect).
+    pub fallback_rate: f64,
+    /// Wall time of the run (s) and per episode (s).
+    pub seconds: f64,
+    pub seconds_per_episode: f64,
     /// Piles that gave no episode, by reason.
     pub failures: BTreeMap<String, usize>,
     /// Every finished episode, by seed.
@@ -90,6 +96,7 @@ where
     for s in seeds {
         crate::pile::check_seed(*s)?;
     }
+    let t0 = std::time::Instant::now();
     let outcomes: Vec<Result<std::result::Result<EpisodeInfo, &'static str>>> = seeds
         .par_iter()
         .map_init(
@@ -123,6 +130,15 @@ where
     let tr: Vec<f64> = results.iter().map(|r| r.translation as f64).collect();
     let ve: Vec<f64> = results.iter().map(|r| r.velocity as f64).collect();
     let out = results.iter().filter(|r| r.target_out).count();
+    let fell_back = results.iter().filter(|r| r.planner_fallback).count();
+    let seconds = t0.elapsed().as_secs_f64();
+    let rate = |n: usize| {
+        if results.is_empty() {
+            0.0
+        } else {
+            n as f64 / results.len() as f64
+        }
+    };
     Ok(EvalSummary {
         method: method.to_string(),
         object_set: source.object_set().name().to_string(),
@@ -130,21 +146,67 @@ where
         episodes: results.len(),
         translation: Stat::of(&tr),
         velocity: Stat::of(&ve),
-        target_out_rate: if results.is_empty() {
-            0.0
-        } else {
-            out as f64 / results.len() as f64
-        },
+        target_out_rate: rate(out),
+        fallback_rate: rate(fell_back),
+        seconds,
+        seconds_per_episode: seconds / seeds.len().max(1) as f64,
         failures,
         results,
     })
 }
 
+/// The first `count` seeds from `first` on whose pile gives an episode (a
+/// target in the visibility range and a reachable grasp under `cfg`): the
+/// evaluation set, the same for every method with the same `cfg` (noise
+/// changes the draws, so it has its own set). Checks seeds in parallel, in
+/// order-preserving chunks; `progress` is called per valid seed found.
+pub fn valid_seeds(
+    source: &PileSource,
+    cfg: &EnvConfig,
+    first: u64,
+    count: usize,
+    progress: &(dyn Fn() + Sync),
+) -> Result<Vec<u64>> {
+    let mut out = Vec::with_capacity(count);
+    let mut next = first;
+    while out.len() < count {
+        let want = count - out.len();
+        let chunk: Vec<u64> = (next..next + (want + want / 4 + 8) as u64).collect();
+        next += chunk.len() as u64;
+        for s in &chunk {
+            crate::pile::check_seed(*s)?;
+        }
+        let ok: Vec<Result<bool>> = chunk
+            .par_iter()
+            .map_init(
+                || PickingEnv::new(source.clone(), cfg.clone()),
+                |env, seed| {
+                    let env = env.as_mut().map_err(|e| SimError::Config(e.to_string()))?;
+                    match env.reset(*seed) {
+                        Ok(_) => {
+                            progress();
+                            Ok(true)
+                        }
+                        Err(e) if failure_reason(&e).is_some() => Ok(false),
+                        Err(e) => Err(e),
+                    }
+                },
+            )
+            .collect();
+        for (seed, v) in chunk.iter().zip(ok) {
+            if v? && out.len() < count {
+                out.push(*seed);
+            }
+        }
+    }
+    Ok(out)
+}
+
 /// A markdown table in the layout of the paper's Table I, one row per summary.
 pub fn markdown_table(summaries: &[EvalSummary]) -> String {
     let mut s = String::from(
-        "| method | episodes | translation (m) | velocity (m/s) | target out | failures |\n\
-         |---|---|---|---|---|---|\n",
+        "| method | episodes | translation (m) | velocity (m/s) | target out | planner fallback | failures |\n\
+         |---|---|---|---|---|---|---|\n",
     );
     for e in summaries {
         let failed: usize = e.failures.values().sum();
@@ -155,12 +217,17 @@ pub fn markdown_table(summaries: &[EvalSummary]) -> String {
             .collect::<Vec<_>>()
             .join("; ");
         s.push_str(&format!(
-            "| {} | {} | {} | {} | {:.1} % | {}{} |\n",
+            "| {} | {} | {} | {} | {:.1} % | {} | {}{} |\n",
             e.method,
             e.episodes,
             e.translation,
             e.velocity,
             100.0 * e.target_out_rate,
+            if e.method == "rrt-connect" {
+                format!("{:.1} %", 100.0 * e.fallback_rate)
+            } else {
+                "-".to_string()
+            },
             failed,
             if why.is_empty() {
                 String::new()

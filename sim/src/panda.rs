@@ -279,6 +279,63 @@ fn link_segments(i: usize) -> Vec<(Point<f32>, Point<f32>)> {
     }
 }
 
+/// The arm's collision shapes at `q` in the world frame, as [`ArmBodies`]
+/// builds them: `(body index, pose, shape)` with body 0 the fixed base,
+/// 1..=7 the links, and the suction tool last (on body 7, `is_tool`).
+/// For planners that check configurations without a physics world.
+pub fn arm_shapes(panda: &Panda, q: &Joints) -> Vec<ArmShape> {
+    let frames = panda.frames(q);
+    let mut out = Vec::new();
+    for i in 0..=DOF {
+        // As in ArmBodies::spawn: the base at the origin, link i at frames[i - 1].
+        let pose = if i == 0 {
+            Isometry::identity()
+        } else {
+            to_f32(&frames[i - 1])
+        };
+        for (a, b) in link_segments(i) {
+            let shape = if (b - a).norm() < 1e-6 {
+                SharedShape::ball(LINK_RADII[i])
+            } else {
+                SharedShape::capsule(a, b, LINK_RADII[i])
+            };
+            let pose = if (b - a).norm() < 1e-6 {
+                pose * Isometry::translation(a.x, a.y, a.z)
+            } else {
+                pose
+            };
+            out.push(ArmShape {
+                body: i,
+                pose,
+                shape,
+                is_tool: false,
+            });
+        }
+    }
+    let r = TOOL_RADIUS;
+    out.push(ArmShape {
+        body: DOF,
+        pose: to_f32(&frames[DOF - 1]),
+        shape: SharedShape::capsule(
+            Point::new(0.0, 0.0, 0.107 + r),
+            Point::new(0.0, 0.0, 0.107 + TOOL_LENGTH as f32 - r),
+            r,
+        ),
+        is_tool: true,
+    });
+    out
+}
+
+/// One collision shape of the arm (see [`arm_shapes`]).
+#[derive(Clone)]
+pub struct ArmShape {
+    /// 0 = the fixed base, 1..=7 the links.
+    pub body: usize,
+    pub pose: Isometry<f32>,
+    pub shape: SharedShape,
+    pub is_tool: bool,
+}
+
 impl ArmBodies {
     /// Adds the arm at configuration `q`.
     pub fn spawn(world: &mut PhysicsWorld, panda: &Panda, q: &Joints) -> Self {
@@ -358,6 +415,23 @@ impl ArmBodies {
 mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn arm_shapes_match_the_bodies_in_a_world() {
+        let p = Panda::default();
+        let q = [0.3, -0.2, 0.1, -2.2, 0.4, 1.9, 0.2];
+        let mut world = PhysicsWorld::new();
+        let arm = ArmBodies::spawn(&mut world, &p, &q);
+        let shapes = arm_shapes(&p, &q);
+        assert_eq!(shapes.len(), arm.colliders.len());
+        for (s, h) in shapes.iter().zip(&arm.colliders) {
+            let co = &world.colliders[*h];
+            let a = s.shape.compute_aabb(&s.pose);
+            let b = co.compute_aabb();
+            assert!((a.mins - b.mins).norm() < 1e-4 && (a.maxs - b.maxs).norm() < 1e-4);
+            assert_eq!(s.is_tool, *h == arm.tool);
+        }
+    }
 
     #[test]
     fn limits_are_shrunk_to_96_percent() {
