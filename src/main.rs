@@ -164,8 +164,9 @@ struct TrainArgs {
 
 #[derive(Args)]
 struct PolicyServeArgs {
-    /// A learner checkpoint directory, or a directory of `ckpt-*` (the newest complete one).
-    #[arg(long, required_unless_present = "follow", conflicts_with = "follow")]
+    /// A learner checkpoint directory, or a directory of `ckpt-*` (the newest
+    /// complete one); without it and `--follow`, the shipped policies/fusion-lite.
+    #[arg(long, conflicts_with = "follow")]
     checkpoint: Option<PathBuf>,
     /// Follow a learner's parameter source instead (`http://host:port`).
     #[arg(long)]
@@ -678,7 +679,7 @@ enum EvalMethod {
     Baseline(Baseline),
     Learned {
         label: String,
-        net: std::sync::Mutex<qnet::QNet>,
+        net: Box<std::sync::Mutex<qnet::QNet>>,
     },
 }
 
@@ -697,7 +698,7 @@ fn eval(a: EvalArgs) -> Result<()> {
                 );
                 methods.push(EvalMethod::Learned {
                     label: format!("learned:{name}@{iteration}"),
-                    net: std::sync::Mutex::new(net),
+                    net: Box::new(std::sync::Mutex::new(net)),
                 });
             }
         } else {
@@ -1132,7 +1133,7 @@ fn policy_serve(a: PolicyServeArgs) -> Result<()> {
     let source = match (a.checkpoint, a.follow) {
         (Some(p), _) => policy::run::Source::Checkpoint(p),
         (None, Some(addr)) => policy::run::Source::Follow(addr),
-        (None, None) => bail!("--checkpoint or --follow is required"),
+        (None, None) => policy::run::Source::Checkpoint(PathBuf::from("policies/fusion-lite")),
     };
     let opts = policy::run::ServeOptions {
         source,

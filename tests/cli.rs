@@ -201,3 +201,77 @@ fn bench_learner_writes_the_documented_keys() {
     let (ok, _, stderr) = run(&["bench", "learner", "--device", "tpu"]);
     assert!(!ok && stderr.contains("unknown device"), "{stderr}");
 }
+
+/// Every method on the same evaluation set (the first valid piles), the
+/// shipped fusion-lite policy among them; the table, the JSON and the bar
+/// chart say the same.
+#[test]
+fn every_method_evaluates_on_the_same_valid_piles_and_table_and_json_agree() {
+    let dir = tempfile::tempdir().unwrap();
+    let piles = dir.path().join("piles");
+    let json = dir.path().join("eval.json");
+    let png = dir.path().join("eval.png");
+    let shipped = concat!(env!("CARGO_MANIFEST_DIR"), "/policies/fusion-lite");
+    let (ok, stdout, stderr) = run(&[
+        "eval",
+        "--method",
+        "naive,heuristic,rrt-connect,learned",
+        "--checkpoint",
+        shipped,
+        "--valid",
+        "4",
+        "--piles-dir",
+        piles.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+        "--png",
+        png.to_str().unwrap(),
+        "--threads",
+        "2",
+    ]);
+    assert!(ok, "{stderr}");
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let rows = v.as_array().unwrap();
+    assert_eq!(rows.len(), 4);
+    let seeds = |r: &serde_json::Value| -> Vec<u64> {
+        r["results"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|e| e["seed"].as_u64().unwrap())
+            .collect()
+    };
+    let first = seeds(&rows[0]);
+    assert_eq!(first.len(), 4, "4 valid piles, all evaluated");
+    for r in rows {
+        assert_eq!(seeds(r), first, "{} saw other piles", r["method"]);
+        assert_eq!(r["episodes"].as_u64(), Some(4));
+        // The table's row carries the JSON's numbers.
+        let method = r["method"].as_str().unwrap();
+        let stat = |k: &str| {
+            format!(
+                "{:.3} ± {:.3}",
+                r[k]["mean"].as_f64().unwrap(),
+                r[k]["ci95"].as_f64().unwrap()
+            )
+        };
+        let line = stdout
+            .lines()
+            .find(|l| l.starts_with(&format!("| {method} |")))
+            .unwrap_or_else(|| panic!("no row for {method}:\n{stdout}"));
+        assert!(
+            line.contains(&stat("translation")) && line.contains(&stat("velocity")),
+            "{line} against {r}"
+        );
+        let out = format!("{:.1} %", 100.0 * r["target_out_rate"].as_f64().unwrap());
+        assert!(line.contains(&out), "{line}");
+    }
+    assert!(rows[3]["method"]
+        .as_str()
+        .unwrap()
+        .starts_with("learned:fusion-lite@"));
+    let fallback = rows[2]["fallback_rate"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&fallback));
+    let bytes = std::fs::read(&png).unwrap();
+    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+}
