@@ -1,6 +1,7 @@
 # SafePicking-rs: the two entry points of the README, plus helpers.
 #   make demo   a short training run (config/demo.toml), then evaluation piles and
-#               the baselines' evaluation (prints the table)
+#               the evaluation of the baselines, RRT-Connect, the shipped policy
+#               and the one just trained (prints the table)
 #   make test   formatting, lints and the whole test suite
 # Every step is idempotent; nothing needs to be installed by hand on a machine
 # with the Rust toolchain and Python 3 (cargo-nextest is used when present);
@@ -40,7 +41,8 @@ demo: build
 	rm -rf runs/demo
 	$(BIN) train --config config/demo.toml
 	$(BIN) piles generate --first 9000 --count 100 --out $(DEMO_PILES)
-	$(BIN) eval --method naive,heuristic --piles $(DEMO_RANGE) --piles-dir $(DEMO_PILES) --json .cache/demo-eval.json
+	$(BIN) eval --method naive,heuristic,rrt-connect,learned --checkpoint policies/fusion-lite,runs/demo/checkpoints \
+		--piles $(DEMO_RANGE) --piles-dir $(DEMO_PILES) --json .cache/demo-eval.json --png .cache/demo-eval.png
 
 fmt:
 	$(CARGO) fmt --all -- --check

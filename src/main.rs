@@ -692,7 +692,13 @@ fn eval(a: EvalArgs) -> Result<()> {
             for dir in &a.checkpoint {
                 let (net, iteration) = policy::model::load_checkpoint(dir, tch::Device::Cpu)
                     .with_context(|| format!("--checkpoint {}", dir.display()))?;
-                let name = dir.file_name().map_or_else(
+                // policies/NAME, or RUN/checkpoints: the run's name.
+                let named = if dir.file_name().is_some_and(|n| n == "checkpoints") {
+                    dir.parent().unwrap_or(dir)
+                } else {
+                    dir.as_path()
+                };
+                let name = named.file_name().map_or_else(
                     || dir.display().to_string(),
                     |n| n.to_string_lossy().into_owned(),
                 );

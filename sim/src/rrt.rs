@@ -8,8 +8,10 @@
 //! `rrt` crate's leaves the junction of its two trees unchecked, up to two
 //! steps wide, and smooths with an unseeded random generator) gets a fixed
 //! budget of collision checks, so that a plan depends only on the pile seed
-//! (the budget is what about one second of planning costs on this machine;
-//! `eval` reports the time per episode). Attempts go from clearance 0 down to
+//! (the default, 20 000 checks, is about 0.12 s of checking on this
+//! machine, below the reference's 1 s: a search that succeeds stops long
+//! before it, and 0.3 % of the 600 evaluation piles fall back; `eval`
+//! reports the time per episode). Attempts go from clearance 0 down to
 //! -0.05 m for the attached object (it may sink that far into an estimated
 //! neighbour: the grasped target starts in contact with its pile), the path
 //! is shortcut-smoothed, and when every attempt fails the episode falls back
@@ -45,6 +47,9 @@ impl Default for RrtConfig {
     fn default() -> Self {
         Self {
             clearances: vec![0.0, -0.01, -0.02, -0.03, -0.04, -0.05],
+            // 20 000 random configurations near a pile are checked in about
+            // 0.12 s here (dev build); the nearest-node search is linear, so
+            // larger budgets cost quadratically more time on failures.
             max_checks: 20_000,
             extend: 0.05,
             smooth_tries: 100,
