@@ -84,6 +84,24 @@ pub fn serve_metrics(
         .expect("spawning the metrics thread");
 }
 
+/// Binds `listen` and serves `render()` there (see [`serve_metrics`]),
+/// printing `{what} metrics on http://ADDR/metrics`; "" serves nothing.
+fn serve_metrics_at(
+    listen: &str,
+    what: &str,
+    render: impl Fn() -> String + Send + 'static,
+) -> Result<()> {
+    if listen.is_empty() {
+        return Ok(());
+    }
+    let l = std::net::TcpListener::bind(listen).map_err(io(format!("binding {listen}")))?;
+    if let Ok(a) = l.local_addr() {
+        eprintln!("{what} metrics on http://{a}/metrics");
+    }
+    serve_metrics(l, render);
+    Ok(())
+}
+
 /// The experiment config (`config/train.toml` documents every field).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -456,14 +474,9 @@ pub fn train(
             .expect("spawning the evaluation thread")
     });
 
-    if !cfg.metrics_listen.is_empty() {
-        let l = std::net::TcpListener::bind(&cfg.metrics_listen)
-            .map_err(io(format!("binding {}", cfg.metrics_listen)))?;
-        if let Ok(a) = l.local_addr() {
-            eprintln!("learner metrics on http://{a}/metrics");
-        }
+    {
         let p = progress.clone();
-        serve_metrics(l, move || {
+        serve_metrics_at(&cfg.metrics_listen, "learner", move || {
             let g = p.lock().unwrap_or_else(|e| e.into_inner());
             let mut s = g.learner.prometheus();
             s.push_str("# HELP safepicking_fleet_actor_restarts_total Actor processes restarted.\n# TYPE safepicking_fleet_actor_restarts_total counter\n");
@@ -484,7 +497,7 @@ pub fn train(
                 s.push_str(&e.prometheus());
             }
             s
-        });
+        })?;
     }
 
     // The actors, as processes (restarted when they die).
@@ -921,14 +934,9 @@ pub fn evaluator_process(
         ));
     }
     let latest_point: Arc<Mutex<Option<eval::EvalPoint>>> = Arc::default();
-    if !metrics_listen.is_empty() {
-        let l = std::net::TcpListener::bind(metrics_listen)
-            .map_err(io(format!("binding {metrics_listen}")))?;
-        if let Ok(a) = l.local_addr() {
-            eprintln!("evaluator metrics on http://{a}/metrics");
-        }
+    {
         let lp = latest_point.clone();
-        serve_metrics(l, move || {
+        serve_metrics_at(metrics_listen, "evaluator", move || {
             let g = lp.lock().unwrap_or_else(|e| e.into_inner());
             let mut s = String::from(
                 "# HELP safepicking_eval_up The evaluator is running.\n# TYPE safepicking_eval_up gauge\nsafepicking_eval_up 1\n",
@@ -937,7 +945,7 @@ pub fn evaluator_process(
                 s.push_str(&p.prometheus());
             }
             s
-        });
+        })?;
     }
     // One libtorch thread: the evaluator shares cores with the fleet.
     tch::set_num_threads(1);
@@ -984,17 +992,10 @@ pub fn learner_process(
         _ => None,
     };
     let latest = Arc::new(Mutex::new(LearnerStatus::default()));
-    if !cfg.metrics_listen.is_empty() {
-        let l = std::net::TcpListener::bind(&cfg.metrics_listen)
-            .map_err(io(format!("binding {}", cfg.metrics_listen)))?;
-        if let Ok(a) = l.local_addr() {
-            eprintln!("learner metrics on http://{a}/metrics");
-        }
-        let l2 = latest.clone();
-        serve_metrics(l, move || {
-            l2.lock().unwrap_or_else(|e| e.into_inner()).prometheus()
-        });
-    }
+    let l2 = latest.clone();
+    serve_metrics_at(&cfg.metrics_listen, "learner", move || {
+        l2.lock().unwrap_or_else(|e| e.into_inner()).prometheus()
+    })?;
     let sink = Sinks { grpc: source, shm };
     let out = std::io::stdout();
     let mut last = Instant::now() - Duration::from_secs(1);
@@ -1049,17 +1050,12 @@ pub fn actor_process(
         _ => actor::Parameters::follow(params_addr.to_string()),
     };
     let latest = Arc::new(Mutex::new(ActorStatus::default()));
-    if !cfg.actor_metrics_listen.is_empty() {
-        let l = std::net::TcpListener::bind(&cfg.actor_metrics_listen)
-            .map_err(io(format!("binding {}", cfg.actor_metrics_listen)))?;
-        if let Ok(a) = l.local_addr() {
-            eprintln!("actor {id} metrics on http://{a}/metrics");
-        }
-        let l2 = latest.clone();
-        serve_metrics(l, move || {
-            l2.lock().unwrap_or_else(|e| e.into_inner()).prometheus()
-        });
-    }
+    let l2 = latest.clone();
+    serve_metrics_at(
+        &cfg.actor_metrics_listen,
+        &format!("actor {id}"),
+        move || l2.lock().unwrap_or_else(|e| e.into_inner()).prometheus(),
+    )?;
     let out = std::io::stdout();
     actor::run(&acfg, writer, &params, stop, |s| {
         *latest.lock().unwrap_or_else(|e| e.into_inner()) = s.clone();

@@ -367,23 +367,8 @@ impl PickingEnv {
 
     /// Ends the episode now with the given end motion (used by the baselines).
     pub fn finish(&mut self, how: Finish) -> Result<EpisodeInfo> {
-        let cfg = self.cfg.clone();
-        let panda = self.panda.clone();
         let ik = self.ik;
-        let ep = self
-            .episode
-            .as_mut()
-            .ok_or(SimError::EpisodeState("finish before reset"))?;
-        if ep.done {
-            return Err(SimError::EpisodeState(
-                "episode already finished; call reset",
-            ));
-        }
-        let before = ep.non_target_path();
-        ep.finish(&panda, &ik, &cfg, how)?;
-        ep.episode_return -= ep.non_target_path() - before;
-        ep.refresh_observation(&cfg);
-        Ok(ep.info())
+        self.end_episode(|ep, panda, cfg| ep.finish(panda, &ik, cfg, how))
     }
 
     /// Ends the episode by driving the arm through the joint waypoints
@@ -391,6 +376,21 @@ impl PickingEnv {
     /// then home if the path does not end there (used by RRT-Connect).
     /// Errors: no episode, or a segment longer than the motion timeout.
     pub fn finish_path(&mut self, path: &[Joints]) -> Result<EpisodeInfo> {
+        self.end_episode(|ep, panda, cfg| {
+            for q in path {
+                ep.move_joints(panda, q, cfg)?;
+            }
+            ep.end_at_home(panda, cfg)
+        })
+    }
+
+    /// Runs the end motion `motion` of the running episode, charges the
+    /// other objects' movement during it to the return, and returns the
+    /// episode's metrics.
+    fn end_episode(
+        &mut self,
+        motion: impl FnOnce(&mut Episode, &Panda, &EnvConfig) -> Result<()>,
+    ) -> Result<EpisodeInfo> {
         let cfg = self.cfg.clone();
         let panda = self.panda.clone();
         let ep = self
@@ -403,12 +403,7 @@ impl PickingEnv {
             ));
         }
         let before = ep.non_target_path();
-        for q in path {
-            ep.move_joints(&panda, q, &cfg)?;
-        }
-        ep.move_joints(&panda, &HOME, &cfg)?;
-        ep.target_out = ep.suction.is_some() && ep.target_clear(0.0);
-        ep.done = true;
+        motion(ep, &panda, &cfg)?;
         ep.episode_return -= ep.non_target_path() - before;
         ep.refresh_observation(&cfg);
         Ok(ep.info())
@@ -876,6 +871,11 @@ impl Episode {
                 }
             }
         }
+        self.end_at_home(panda, cfg)
+    }
+
+    /// The last motion of every episode: home, then whether the target is out.
+    fn end_at_home(&mut self, panda: &Panda, cfg: &EnvConfig) -> Result<()> {
         self.move_joints(panda, &HOME, cfg)?;
         self.target_out = self.suction.is_some() && self.target_clear(0.0);
         self.done = true;
