@@ -54,6 +54,7 @@ data:
     iterations = 0                  # 0: until Ctrl-C
     sample_timeout_s = 10.0
     device = "cpu"                  # cpu, cuda, cuda:N, auto
+    seed = 0                        # network initialisation (a fresh run)
 
     [learner.dqn]
     gamma = 0.9

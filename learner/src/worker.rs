@@ -36,6 +36,8 @@ pub struct LearnerConfig {
     pub sample_timeout_s: f64,
     /// `cpu`, `cuda`, `cuda:N` or `auto`.
     pub device: String,
+    /// Seeds libtorch before a fresh network is initialised (not on resume).
+    pub seed: u64,
     pub dqn: DqnConfig,
 }
 
@@ -53,6 +55,7 @@ impl Default for LearnerConfig {
             iterations: 0,
             sample_timeout_s: 10.0,
             device: "cpu".into(),
+            seed: 0,
             dqn: DqnConfig::default(),
         }
     }
@@ -210,7 +213,11 @@ pub fn run(
             tracing::info!(path = %p.display(), iteration = d.iteration, "learner resumed");
             d
         }
-        None => Dqn::new(cfg.net(), cfg.dqn, device)?,
+        None => {
+            // i64::MAX keeps every u64 seed a valid libtorch seed.
+            tch::manual_seed((cfg.seed % i64::MAX as u64) as i64);
+            Dqn::new(cfg.net(), cfg.dqn, device)?
+        }
     };
     let mut st = LearnerStatus {
         iteration: dqn.iteration,
