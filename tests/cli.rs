@@ -275,3 +275,71 @@ fn every_method_evaluates_on_the_same_valid_piles_and_table_and_json_agree() {
     let bytes = std::fs::read(&png).unwrap();
     assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
 }
+
+/// Every shipped policy (`policies/*`, the four network variants among
+/// them) loads and evaluates greedily on the same few valid piles.
+#[test]
+fn every_shipped_policy_loads_and_evaluates() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("policies");
+    let mut shipped: Vec<std::path::PathBuf> = std::fs::read_dir(&root)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.is_dir())
+        .collect();
+    shipped.sort();
+    let mut kinds = std::collections::BTreeSet::new();
+    for dir in &shipped {
+        let newest = std::fs::read_dir(dir)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.join("DONE").is_file())
+            .max()
+            .unwrap_or_else(|| panic!("{} holds no complete checkpoint", dir.display()));
+        let state: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(newest.join("state.json")).unwrap()).unwrap();
+        kinds.insert(state["net"]["kind"].as_str().unwrap().to_string());
+    }
+    for kind in ["conv", "fusion", "fusion-lite", "pose"] {
+        assert!(kinds.contains(kind), "no shipped {kind} policy: {kinds:?}");
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("eval.json");
+    let list = shipped
+        .iter()
+        .map(|p| p.to_str().unwrap())
+        .collect::<Vec<_>>()
+        .join(",");
+    let (ok, _, stderr) = run(&[
+        "eval",
+        "--method",
+        "learned",
+        "--checkpoint",
+        &list,
+        "--valid",
+        "2",
+        "--piles-dir",
+        dir.path().join("piles").to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+        "--threads",
+        "2",
+    ]);
+    assert!(ok, "{stderr}");
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let rows = v.as_array().unwrap();
+    assert_eq!(rows.len(), shipped.len());
+    let mut seeds = None;
+    for (row, dir) in rows.iter().zip(&shipped) {
+        let name = dir.file_name().unwrap().to_str().unwrap();
+        let method = row["method"].as_str().unwrap();
+        assert!(method.starts_with(&format!("learned:{name}@")), "{method}");
+        assert_eq!(row["episodes"].as_u64(), Some(2), "{method}");
+        let s: Vec<u64> = row["results"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|e| e["seed"].as_u64().unwrap())
+            .collect();
+        assert_eq!(seeds.get_or_insert_with(|| s.clone()), &s, "{method}");
+    }
+}
