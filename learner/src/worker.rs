@@ -186,6 +186,15 @@ impl ParamSink for params::ParamSource {
     }
 }
 
+/// A new learner for a fresh run, initialised from `cfg.seed`: the same
+/// seed gives the same network. Seeds libtorch's global generator, so it
+/// is not for threads that draw from it concurrently.
+pub fn fresh(cfg: &LearnerConfig, device: Device) -> Result<Dqn> {
+    // i64::MAX keeps every u64 seed a valid libtorch seed.
+    tch::manual_seed((cfg.seed % i64::MAX as u64) as i64);
+    Dqn::new(cfg.net(), cfg.dqn, device)
+}
+
 /// Runs until `stop` is set or `cfg.iterations` is reached; checkpoints at
 /// the end either way. `replay` is the replay service's address.
 pub fn run(
@@ -213,11 +222,7 @@ pub fn run(
             tracing::info!(path = %p.display(), iteration = d.iteration, "learner resumed");
             d
         }
-        None => {
-            // i64::MAX keeps every u64 seed a valid libtorch seed.
-            tch::manual_seed((cfg.seed % i64::MAX as u64) as i64);
-            Dqn::new(cfg.net(), cfg.dqn, device)?
-        }
+        None => fresh(cfg, device)?,
     };
     let mut st = LearnerStatus {
         iteration: dqn.iteration,

@@ -282,3 +282,24 @@ fn hard_target_copies_every_k_updates() {
     )
     .is_err());
 }
+
+/// `learner.seed` fixes a fresh run's initial network; another seed gives
+/// another one.
+#[test]
+fn the_learner_seed_fixes_the_initial_network() {
+    let params = |seed| {
+        let cfg = learner::worker::LearnerConfig {
+            model: ModelKind::FusionLite,
+            seed,
+            ..Default::default()
+        };
+        let d = learner::worker::fresh(&cfg, Device::Cpu).unwrap();
+        d.online
+            .named_parameters()
+            .into_iter()
+            .map(|(n, t)| (n, Vec::<f32>::try_from(t.flatten(0, -1)).unwrap()))
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(params(7), params(7));
+    assert_ne!(params(7), params(8));
+}
