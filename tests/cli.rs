@@ -15,6 +15,16 @@ fn run(args: &[&str]) -> (bool, String, String) {
     )
 }
 
+/// The pile seeds of one `eval --json` row, in episode order.
+fn result_seeds(row: &serde_json::Value) -> Vec<u64> {
+    row["results"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["seed"].as_u64().unwrap())
+        .collect()
+}
+
 #[test]
 fn piles_generate_resumes_and_repairs() {
     let dir = tempfile::tempdir().unwrap();
@@ -233,18 +243,10 @@ fn every_method_evaluates_on_the_same_valid_piles_and_table_and_json_agree() {
     let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
     let rows = v.as_array().unwrap();
     assert_eq!(rows.len(), 4);
-    let seeds = |r: &serde_json::Value| -> Vec<u64> {
-        r["results"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|e| e["seed"].as_u64().unwrap())
-            .collect()
-    };
-    let first = seeds(&rows[0]);
+    let first = result_seeds(&rows[0]);
     assert_eq!(first.len(), 4, "4 valid piles, all evaluated");
     for r in rows {
-        assert_eq!(seeds(r), first, "{} saw other piles", r["method"]);
+        assert_eq!(result_seeds(r), first, "{} saw other piles", r["method"]);
         assert_eq!(r["episodes"].as_u64(), Some(4));
         // The table's row carries the JSON's numbers.
         let method = r["method"].as_str().unwrap();
@@ -334,12 +336,7 @@ fn every_shipped_policy_loads_and_evaluates() {
         let method = row["method"].as_str().unwrap();
         assert!(method.starts_with(&format!("learned:{name}@")), "{method}");
         assert_eq!(row["episodes"].as_u64(), Some(2), "{method}");
-        let s: Vec<u64> = row["results"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|e| e["seed"].as_u64().unwrap())
-            .collect();
+        let s = result_seeds(row);
         assert_eq!(seeds.get_or_insert_with(|| s.clone()), &s, "{method}");
     }
 }
