@@ -65,7 +65,11 @@ test: fmt lint unit
 
 bench: build
 	$(BIN) bench sim --json .cache/bench-sim-ycb7.json
-	@if [ -d ../shared/ycb ]; then $(BIN) bench sim --objects ../shared/ycb --json .cache/bench-sim-meshes.json; fi
+	@if [ -d ../shared/ycb ]; then \
+		$(BIN) bench sim --objects ../shared/ycb --json .cache/bench-sim-meshes.json; \
+		$(BIN) bench sim --objects ../shared/ycb:YcbCrackerBox,YcbMustardBottle,YcbPowerDrill,YcbMasterChefCan,YcbChipsCan,YcbGelatinBox,YcbPottedMeatCan \
+			--json .cache/bench-sim-stand-ins.json; \
+	fi
 
 clean:
 	$(CARGO) clean

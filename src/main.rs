@@ -724,57 +724,92 @@ fn eval(a: EvalArgs) -> Result<()> {
         ..EnvConfig::default()
     };
     let pool = thread_pool(a.threads)?;
-    let seeds = match a.valid {
-        Some(n) => {
-            let first = *range.first().context("--piles is empty")?;
-            let pb = progress_bar(n as u64, "valid piles");
-            let s =
-                pool.install(|| sim::eval::valid_seeds(&source, &cfg, first, n, &|| pb.inc(1)))?;
+    let first = *range.first().context("--piles is empty")?;
+    let find_valid = |from: u64, n: usize| -> Result<Vec<u64>> {
+        let pb = progress_bar(n as u64, "valid piles");
+        let s = pool.install(|| sim::eval::valid_seeds(&source, &cfg, from, n, &|| pb.inc(1)))?;
+        pb.finish_and_clear();
+        Ok(s)
+    };
+    let mut batch = match a.valid {
+        Some(n) => find_valid(first, n)?,
+        None => range.clone(),
+    };
+    // Every method runs on the same piles; a pile on which one of them gives
+    // no episode (a motion timeout, say) is left out of every method's
+    // means, and with --valid more piles are drawn until N are common.
+    let mut summaries: Vec<EvalSummary> = Vec::new();
+    let mut tried = 0usize;
+    loop {
+        for (i, m) in methods.iter().enumerate() {
+            let name = match m {
+                EvalMethod::Baseline(b) => b.to_string(),
+                EvalMethod::Learned { label, .. } => label.clone(),
+            };
+            let pb = progress_bar(batch.len() as u64, &format!("{name:>11}"));
+            let s = pool.install(|| {
+                evaluate(
+                    &name,
+                    &source,
+                    &cfg,
+                    &batch,
+                    |env, seed| match m {
+                        EvalMethod::Baseline(b) => b.run(env, seed),
+                        EvalMethod::Learned { net, .. } => {
+                            fleet::eval::greedy_episode(env, seed, net)
+                        }
+                    },
+                    &|| pb.inc(1),
+                )
+            })?;
             pb.finish_and_clear();
             eprintln!(
-                "evaluation set: the first {n} valid piles from {first} ({}..={})",
-                s[0],
-                s[s.len() - 1]
+                "{name}: {} piles in {:.1} s ({:.3} s per episode)",
+                batch.len(),
+                s.seconds,
+                s.seconds_per_episode
             );
-            s
+            if i < summaries.len() {
+                let prev = summaries.remove(i);
+                summaries.insert(i, prev.merge(s));
+            } else {
+                summaries.push(s);
+            }
         }
-        None => range,
-    };
-    let mut summaries: Vec<EvalSummary> = Vec::new();
-    for m in &methods {
-        let name = match m {
-            EvalMethod::Baseline(b) => b.to_string(),
-            EvalMethod::Learned { label, .. } => label.clone(),
-        };
-        let pb = progress_bar(seeds.len() as u64, &format!("{name:>11}"));
-        let s = pool.install(|| {
-            evaluate(
-                &name,
-                &source,
-                &cfg,
-                &seeds,
-                |env, seed| match m {
-                    EvalMethod::Baseline(b) => b.run(env, seed),
-                    EvalMethod::Learned { net, .. } => fleet::eval::greedy_episode(env, seed, net),
-                },
-                &|| pb.inc(1),
-            )
-        })?;
-        pb.finish_and_clear();
-        eprintln!(
-            "{name}: {} piles in {:.1} s ({:.3} s per episode)",
-            seeds.len(),
-            s.seconds,
-            s.seconds_per_episode
-        );
-        summaries.push(s);
+        tried += batch.len();
+        let common = sim::eval::common_seeds(&summaries).len();
+        let Some(n) = a.valid else { break };
+        if common >= n || tried > 4 * n + 100 {
+            break;
+        }
+        let last = *batch.last().expect("non-empty batch");
+        eprintln!("{common} of {n} piles common to every method; evaluating more");
+        batch = find_valid(last + 1, n - common)?;
     }
+    let seeds = sim::eval::restrict_to_common(&mut summaries, a.valid);
+    if seeds.is_empty() {
+        anyhow::bail!("no pile gave an episode for every method");
+    }
+    if let Some(n) = a.valid {
+        if seeds.len() < n {
+            eprintln!(
+                "warning: only {} piles are common to every method (asked for {n})",
+                seeds.len()
+            );
+        }
+    }
+    eprintln!(
+        "evaluation set: {} piles common to every method ({}..={})",
+        seeds.len(),
+        seeds[0],
+        seeds[seeds.len() - 1]
+    );
     println!(
         "Object set {}, piles {} ({}), action set {}, noise {}\n",
         source.object_set().name(),
         match a.valid {
-            Some(n) => format!("first {n} valid from {}", seeds[0]),
-            None => a.piles.clone(),
+            Some(_) => format!("first {} common valid from {first}", seeds.len()),
+            None => format!("{} common to every method", a.piles),
         },
         seeds.len(),
         a.actions,

@@ -360,3 +360,164 @@ fn a_scene_given_by_poses_starts_like_its_pile_seed() {
         .reset_scene(&pile.objects, pile.objects.len(), None)
         .is_err());
 }
+
+/// The first of `seeds` whose Naive motion breaks a suction limited to
+/// 300 N (the earlier default), with that episode's metrics.
+fn naive_breaks_suction(dir: &std::path::Path, seeds: std::ops::Range<u64>) -> Option<u64> {
+    let breaking = EnvConfig {
+        suction_max_force: Some(300.0),
+        ..EnvConfig::default()
+    };
+    let mut env = env_in(dir, breaking);
+    seeds.into_iter().find(|s| {
+        Baseline::Naive
+            .run(&mut env, *s)
+            .is_ok_and(|i| i.suction_lost)
+    })
+}
+
+#[test]
+fn the_grasp_holds_by_default_where_a_breaking_suction_drops_the_target() {
+    let dir = tempfile::tempdir().unwrap();
+    let seed = naive_breaks_suction(dir.path(), 9000..9060)
+        .expect("a pile among 60 where Naive breaks a 300 N suction");
+    let mut env = env_in(dir.path(), EnvConfig::default());
+    let info = Baseline::Naive.run(&mut env, seed).unwrap();
+    assert!(!info.suction_lost, "{info:?}");
+    // Held at home, high above the bin (whatever came along with it).
+    let (poses, target) = env.object_poses().unwrap();
+    let z = poses[target].translation.z;
+    assert!(
+        z > 0.45,
+        "the target is at z = {z:.3} m, not in the tool: {info:?}"
+    );
+}
+
+#[test]
+fn with_a_breaking_suction_a_drop_ends_the_episode_with_the_penalty() {
+    let dir = tempfile::tempdir().unwrap();
+    // Weaker than the target's weight: it drops in the first step.
+    let weak = EnvConfig {
+        suction_max_force: Some(0.5),
+        ..EnvConfig::default()
+    };
+    let mut env = env_in(dir.path(), weak.clone());
+    let seed = (9000..9020).find(|s| env.reset(*s).is_ok()).unwrap();
+    env.reset(seed).unwrap();
+    let up = env
+        .action_set()
+        .index_of([0, 0, 1, 0, 0, 0], false)
+        .unwrap();
+    let out = env.step(up).unwrap();
+    assert!(out.valid && out.done, "a drop ends the episode");
+    let info = env.episode_info().unwrap();
+    assert!(info.suction_lost && !info.target_out, "{info:?}");
+    assert_eq!(info.steps, 1);
+    assert!(
+        (out.reward - (-info.translation - weak.drop_penalty)).abs() < 1e-5,
+        "reward {} = -translation {} - penalty",
+        out.reward,
+        info.translation
+    );
+    assert!((info.episode_return - out.reward).abs() < 1e-6);
+    assert!(env.step(up).is_err(), "the episode is over");
+    // The evaluation counts it as a failed extraction.
+    let s = evaluate(
+        "heuristic",
+        &PileSource::Cache(PileCache::new(dir.path(), ycb7(), PileConfig::default()).unwrap()),
+        &weak,
+        &[seed],
+        |e, s| Baseline::Heuristic.run(e, s),
+        &|| {},
+    )
+    .unwrap();
+    assert_eq!((s.target_out_rate, s.suction_lost_rate), (0.0, 1.0));
+}
+
+#[test]
+fn pose_rows_are_estimated_once_per_episode() {
+    let dir = tempfile::tempdir().unwrap();
+    let noisy = EnvConfig {
+        noise: Some(sim::observation::NoiseConfig {
+            scale: [1.0, 1.0],
+            miss_threshold: [0.0, 0.0],
+        }),
+        ..EnvConfig::default()
+    };
+    let mut exact = env_in(dir.path(), EnvConfig::default());
+    let mut env = env_in(dir.path(), noisy);
+    let seed = (9000..9020).find(|s| env.reset(*s).is_ok()).unwrap();
+    let first = env.reset(seed).unwrap();
+    let truth = exact.reset(seed).unwrap();
+    assert_eq!(first.object_mask, truth.object_mask);
+    assert_ne!(first.objects, truth.objects, "noise was drawn");
+    let push = env
+        .action_set()
+        .index_of([1, 0, 0, 0, 0, 0], false)
+        .unwrap();
+    let up = env
+        .action_set()
+        .index_of([0, 0, 1, 0, 0, 0], false)
+        .unwrap();
+    let mut histories = vec![first.ee_history.clone()];
+    for a in [push, up, up, up, up] {
+        if !env.action_valid(a).unwrap() {
+            continue;
+        }
+        let out = env.step(a).unwrap();
+        let e = exact.step(a).unwrap();
+        // Open loop: the same rows at every step, with and without noise,
+        // though the objects have moved.
+        assert_eq!(out.observation.objects, first.objects);
+        assert_eq!(out.observation.object_mask, first.object_mask);
+        assert_eq!(e.observation.objects, truth.objects);
+        assert_eq!(out.observation.heightmap, first.heightmap);
+        histories.push(out.observation.ee_history.clone());
+        if out.done {
+            break;
+        }
+    }
+    // Only the tool history changes.
+    assert!(histories.windows(2).all(|w| w[0] != w[1]));
+    // The same seed draws the same noise again.
+    assert_eq!(env.reset(seed).unwrap(), first);
+}
+
+#[test]
+fn the_target_row_can_be_missed_under_noise() {
+    let dir = tempfile::tempdir().unwrap();
+    // Every object is below a miss threshold of 1: no row at all.
+    let blind = EnvConfig {
+        noise: Some(sim::observation::NoiseConfig {
+            scale: [0.0, 0.0],
+            miss_threshold: [1.0, 1.0],
+        }),
+        ..EnvConfig::default()
+    };
+    let (mut env, seed) = push_scene(dir.path());
+    let obs = env.reset(seed).unwrap();
+    assert!(obs.object_mask[0] && obs.objects[0] == 1.0);
+    let mut env = PickingEnv::new(
+        PileSource::Cache(PileCache::new(dir.path(), ycb7(), PileConfig::default()).unwrap()),
+        blind,
+    )
+    .unwrap();
+    let obs = env.reset(seed).unwrap();
+    // The target (visibility 0.5) is missed too; the wood block (1.0) is not.
+    assert_eq!(obs.object_mask.iter().filter(|m| **m).count(), 1);
+    assert!(obs.objects.iter().step_by(15).all(|flag| *flag == 0.0));
+}
+
+#[test]
+fn heuristic_is_five_raises_then_home_and_extracts() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut env = env_in(dir.path(), EnvConfig::default());
+    let seed = (9000..9020).find(|s| env.reset(*s).is_ok()).unwrap();
+    let info = Baseline::Heuristic.run(&mut env, seed).unwrap();
+    assert!(
+        info.done && info.target_out && !info.suction_lost,
+        "{info:?}"
+    );
+    assert_eq!(info.steps, 0, "no policy steps: the end motion only");
+    assert!((info.episode_return + info.translation).abs() < 1e-5);
+}

@@ -85,6 +85,8 @@ data:
     [actor.env]                     # the environment (sim::EnvConfig)
     action_set = "paper"            # must equal learner.action_set
     episode_steps = 5               # actions per episode (N)
+    # suction_max_force = 300.0     # a breaking suction (N); absent: the grasp holds, as
+    #                               # in the reference; a drop ends the episode with -1
 
     [eval]                          # the evaluation actor: the greedy policy on unseen piles
     every = 1000                    # iterations between evaluations (0: never) -> RUN/eval.csv

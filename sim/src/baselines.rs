@@ -12,7 +12,8 @@ use crate::Environment;
 pub enum Baseline {
     /// Joint interpolation from the grasp configuration straight to home.
     Naive,
-    /// `episode_steps` motions of +0.05 m in z, then the usual lift and home.
+    /// The reference's: five +0.05 m raises in z, then home
+    /// ([`Finish::StraightUpThenHome`]).
     Heuristic,
     /// A joint-space path home planned around the estimated poses
     /// ([`crate::rrt`]); Naive's motion when no path is found.
@@ -49,23 +50,7 @@ impl Baseline {
         env.reset(seed)?;
         match self {
             Baseline::Naive => env.finish(Finish::DirectHome),
-            Baseline::Heuristic => {
-                let up = env
-                    .action_set()
-                    .index_of([0, 0, 1, 0, 0, 0], false)
-                    .expect("+z is in every action set");
-                loop {
-                    let out = env.step(up)?;
-                    if out.done {
-                        break;
-                    }
-                    if !out.valid {
-                        // Nowhere higher to go: end the episode the usual way.
-                        return env.finish(Finish::LiftThenHome);
-                    }
-                }
-                Ok(env.episode_info().expect("episode running"))
-            }
+            Baseline::Heuristic => env.finish(Finish::StraightUpThenHome),
             Baseline::RrtConnect => {
                 let obs = env.observation().expect("episode running").clone();
                 let q = env.joints().expect("episode running");

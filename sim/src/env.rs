@@ -94,9 +94,12 @@ pub struct EpisodeInfo {
     pub translation: f32,
     /// Sum over non-target objects of their maximum linear speed (m/s).
     pub velocity: f32,
-    /// The target is still held and above every other object at the end.
+    /// The target is still held and above every other object at the end:
+    /// the extraction succeeded. A method is only safer if it also does this.
     pub target_out: bool,
-    /// The suction let go because its force limit was exceeded.
+    /// The suction let go because its force limit
+    /// ([`EnvConfig::suction_max_force`], off by default) was exceeded; the
+    /// episode ended there and counts as a failed extraction.
     pub suction_lost: bool,
     /// Sum of rewards.
     pub episode_return: f32,
@@ -107,15 +110,26 @@ pub struct EpisodeInfo {
     pub planner_fallback: bool,
 }
 
-/// How the episode's end motion is made.
+/// How the episode's end motion is made. Every motion of it counts in the
+/// metrics and the return.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Finish {
-    /// Lift straight up until the target clears the pile, then joint
-    /// interpolation home (every method but Naive).
+    /// The reference's end of an episode: the tool target is raised by
+    /// [`EnvConfig::lift_step`] up to [`EnvConfig::lift_moves`] times, each
+    /// waypoint kept when it has an IK solution, stopping once the target
+    /// is above [`EnvConfig::lift_height`]; the arm moves through the
+    /// waypoints, then by joint interpolation home (learned policies,
+    /// RRT-Connect's fallback).
     LiftThenHome,
     /// Joint interpolation straight home from where the tool is (Naive).
     DirectHome,
+    /// The reference's Heuristic: five raises of [`EnvConfig::lift_step`]
+    /// (waypoints without an IK solution skipped), then home.
+    StraightUpThenHome,
 }
+
+/// Raises of the Heuristic baseline ([`Finish::StraightUpThenHome`]).
+pub const HEURISTIC_RAISES: usize = 5;
 
 /// Environment settings; the defaults are the specification.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -135,15 +149,26 @@ pub struct EnvConfig {
     pub joint_step: f64,
     /// Most physics steps one joint motion may take.
     pub motion_timeout_steps: usize,
-    /// Suction lets go above this force (N).
-    pub suction_max_force: f32,
+    /// A breaking suction for robustness studies: the grasp lets go above
+    /// this force (N). `None` (the default, as the reference's
+    /// `suction_max_force=None`): the grasp is a fixed joint that holds
+    /// through the whole episode. When it breaks, the motion stops there,
+    /// the episode ends with [`EnvConfig::drop_penalty`] and counts as a
+    /// failed extraction.
+    pub suction_max_force: Option<f32>,
+    /// Subtracted from the reward of the step in which the target dropped.
+    pub drop_penalty: f32,
     /// Pre-grasp distance along the surface normal (m).
     pub approach_distance: f32,
-    /// Lift ends when the target's bottom is this far above every other object (m).
-    pub lift_clearance: f32,
-    /// Longest lift (m).
-    pub max_lift: f32,
-    /// Reward for a terminate with the target out (reference action set).
+    /// One raise of the end-of-episode lift and of the Heuristic (m).
+    pub lift_step: f32,
+    /// Most raises of the end-of-episode lift.
+    pub lift_moves: usize,
+    /// The lift stops once the tool tip is above this height (m).
+    pub lift_height: f32,
+    /// Reward of the step that ends a valid episode (reference action set;
+    /// the reference pays it on terminate and forces terminate at the last
+    /// step, so every valid episode gets it).
     pub terminate_bonus: f32,
 }
 
@@ -157,10 +182,12 @@ impl Default for EnvConfig {
             grasp_candidates: 10,
             joint_step: 0.005,
             motion_timeout_steps: 4000,
-            suction_max_force: 300.0,
+            suction_max_force: None,
+            drop_penalty: 1.0,
             approach_distance: 0.02,
-            lift_clearance: 0.02,
-            max_lift: 0.5,
+            lift_step: 0.05,
+            lift_moves: 10,
+            lift_height: 0.5,
             terminate_bonus: 1.0,
         }
     }
@@ -202,10 +229,18 @@ impl EnvConfig {
                 ));
             }
         }
-        if self.suction_max_force <= 0.0 || self.approach_distance <= 0.0 || self.max_lift <= 0.0 {
-            return bad(
-                "suction_max_force, approach_distance and max_lift must be positive".into(),
-            );
+        if let Some(f) = self.suction_max_force {
+            if !(f > 0.0) {
+                return bad(format!(
+                    "suction_max_force {f} must be positive (or absent)"
+                ));
+            }
+        }
+        if !(self.approach_distance > 0.0 && self.lift_step > 0.0 && self.lift_height > 0.0) {
+            return bad("approach_distance, lift_step and lift_height must be positive".into());
+        }
+        if !self.drop_penalty.is_finite() || !self.terminate_bonus.is_finite() {
+            return bad("drop_penalty and terminate_bonus must be finite".into());
         }
         Ok(())
     }
@@ -267,8 +302,9 @@ struct Episode {
     target_out: bool,
     episode_return: f32,
     start_steps: u64,
-    rng: ChaCha8Rng,
-    noise: Option<EpisodeNoise>,
+    /// The pose rows and mask, estimated once after the grasp (open loop,
+    /// as the reference's `object_poses_init`).
+    pose_rows: (Vec<f32>, Vec<bool>),
     obs: Observation,
 }
 
@@ -378,7 +414,9 @@ impl PickingEnv {
     pub fn finish_path(&mut self, path: &[Joints]) -> Result<EpisodeInfo> {
         self.end_episode(|ep, panda, cfg| {
             for q in path {
-                ep.move_joints(panda, q, cfg)?;
+                if !ep.move_joints(panda, q, cfg)? {
+                    return ep.end_dropped();
+                }
             }
             ep.end_at_home(panda, cfg)
         })
@@ -405,7 +443,10 @@ impl PickingEnv {
         let before = ep.non_target_path();
         motion(ep, &panda, &cfg)?;
         ep.episode_return -= ep.non_target_path() - before;
-        ep.refresh_observation(&cfg);
+        if ep.suction_lost {
+            ep.episode_return -= cfg.drop_penalty;
+        }
+        ep.refresh_observation();
         Ok(ep.info())
     }
 
@@ -547,8 +588,7 @@ impl PickingEnv {
             target_out: false,
             episode_return: 0.0,
             start_steps: 0,
-            rng,
-            noise,
+            pose_rows: (Vec::new(), Vec::new()),
             obs: Observation {
                 heightmap: Arc::from(Vec::new()),
                 objects: Vec::new(),
@@ -668,7 +708,10 @@ impl PickingEnv {
             &to_f32(&self.panda.tool_pose(&ep.q)),
             ep.grasp_xy,
         ));
-        ep.refresh_observation(&self.cfg);
+        // The pose observation, estimated once with the target grasped;
+        // noise and misses are drawn here and nowhere else.
+        ep.pose_rows = ep.estimate_poses(noise, &mut rng);
+        ep.refresh_observation();
         Ok(ep)
     }
 }
@@ -724,21 +767,25 @@ impl Environment for PickingEnv {
             });
         };
         let before = ep.non_target_path();
-        ep.move_joints(&panda, &q, &cfg)?;
+        let held = ep.move_joints(&panda, &q, &cfg)?;
         ep.t += 1;
         let row = ee_pose_row(&to_f32(&panda.tool_pose(&ep.q)), ep.grasp_xy);
         ep.history.pop_front();
         ep.history.push_back(row);
         let mut bonus = 0.0;
-        if a.terminate || ep.t >= cfg.episode_steps {
+        if !held {
+            ep.end_dropped()?;
+        } else if a.terminate || ep.t >= cfg.episode_steps {
             ep.finish(&panda, &ik, &cfg, Finish::LiftThenHome)?;
-            if a.terminate && ep.target_out {
-                bonus = cfg.terminate_bonus;
-            }
+        }
+        if ep.suction_lost {
+            bonus = -cfg.drop_penalty;
+        } else if ep.done && cfg.action_set == ActionSetKind::Reference {
+            bonus = cfg.terminate_bonus;
         }
         let reward = -(ep.non_target_path() - before) + bonus;
         ep.episode_return += reward;
-        ep.refresh_observation(&cfg);
+        ep.refresh_observation();
         Ok(StepOutcome {
             valid: true,
             reward,
@@ -800,13 +847,13 @@ impl Episode {
             self.prev[i] = p;
             self.max_speed[i] = self.max_speed[i].max(b.linvel().norm());
         }
-        if let Some(j) = self.suction {
+        if let (Some(j), Some(limit)) = (self.suction, cfg.suction_max_force) {
             let force = self
                 .world
                 .impulse_joints
                 .get(j)
                 .map_or(0.0, |j| j.impulses.fixed_rows::<3>(0).norm() / DT);
-            if force > cfg.suction_max_force {
+            if force > limit {
                 self.world.impulse_joints.remove(j, true);
                 self.suction = None;
                 self.suction_lost = true;
@@ -815,7 +862,10 @@ impl Episode {
     }
 
     /// Joint interpolation to `q` at `cfg.joint_step` rad per physics step.
-    fn move_joints(&mut self, panda: &Panda, q: &Joints, cfg: &EnvConfig) -> Result<()> {
+    /// Returns false when the (breaking) suction let go on the way: the
+    /// motion stops at that physics step. Errors: the motion needs more
+    /// than `cfg.motion_timeout_steps` physics steps (nothing moved).
+    fn move_joints(&mut self, panda: &Panda, q: &Joints, cfg: &EnvConfig) -> Result<bool> {
         let delta: Vec<f64> = q.iter().zip(&self.q).map(|(a, b)| a - b).collect();
         let max = delta.iter().fold(0.0f64, |m, d| m.max(d.abs()));
         let n = (max / cfg.joint_step).ceil() as usize;
@@ -835,15 +885,17 @@ impl Episode {
             self.arm.set_joints(&mut self.world, panda, &qk, false);
             self.world.step();
             self.track(cfg);
+            if self.suction_lost {
+                self.q = qk;
+                return Ok(false);
+            }
         }
         self.q = *q;
-        Ok(())
+        Ok(true)
     }
 
+    /// Whether the target's bottom is more than `margin` above every other object's top.
     fn target_clear(&self, margin: f32) -> bool {
-        if self.suction.is_none() {
-            return true;
-        }
         let bottom = self.world.colliders[self.colliders[self.target]]
             .compute_aabb()
             .mins
@@ -858,17 +910,18 @@ impl Episode {
         bottom > top + margin
     }
 
+    /// The end motion `how` (see [`Finish`]), then the outcome.
     fn finish(&mut self, panda: &Panda, ik: &IkParams, cfg: &EnvConfig, how: Finish) -> Result<()> {
-        if how == Finish::LiftThenHome {
-            let mut pose = panda.tool_pose(&self.q);
-            let mut lifted = 0.0;
-            while lifted < cfg.max_lift && !self.target_clear(cfg.lift_clearance) {
-                pose.translation.vector.z += 0.02;
-                lifted += 0.02;
-                match panda.ik(&pose, &self.q, ik) {
-                    Some(q) => self.move_joints(panda, &q, cfg)?,
-                    None => break,
-                }
+        let raises = match how {
+            Finish::DirectHome => Vec::new(),
+            Finish::LiftThenHome => lift_waypoints(panda, ik, &self.q, cfg, cfg.lift_moves, true),
+            Finish::StraightUpThenHome => {
+                lift_waypoints(panda, ik, &self.q, cfg, HEURISTIC_RAISES, false)
+            }
+        };
+        for q in &raises {
+            if !self.move_joints(panda, q, cfg)? {
+                return self.end_dropped();
             }
         }
         self.end_at_home(panda, cfg)
@@ -876,8 +929,17 @@ impl Episode {
 
     /// The last motion of every episode: home, then whether the target is out.
     fn end_at_home(&mut self, panda: &Panda, cfg: &EnvConfig) -> Result<()> {
-        self.move_joints(panda, &HOME, cfg)?;
+        if !self.move_joints(panda, &HOME, cfg)? {
+            return self.end_dropped();
+        }
         self.target_out = self.suction.is_some() && self.target_clear(0.0);
+        self.done = true;
+        Ok(())
+    }
+
+    /// Ends the episode where the target dropped: a failed extraction.
+    fn end_dropped(&mut self) -> Result<()> {
+        self.target_out = false;
         self.done = true;
         Ok(())
     }
@@ -936,7 +998,13 @@ impl Episode {
         false
     }
 
-    fn refresh_observation(&mut self, cfg: &EnvConfig) {
+    /// The pose rows and mask of the objects as they are now, through the
+    /// episode's noise (misses, then Gaussian noise drawn from `rng`).
+    fn estimate_poses(
+        &self,
+        noise: Option<EpisodeNoise>,
+        rng: &mut ChaCha8Rng,
+    ) -> (Vec<f32>, Vec<bool>) {
         let states: Vec<ObjectState> = self
             .objects
             .iter()
@@ -946,31 +1014,128 @@ impl Episode {
                 visibility: o.visibility,
             })
             .collect();
-        let num_classes = self.obs.num_classes;
-        let noise = self.noise.filter(|_| cfg.noise.is_some());
-        let (objects, object_mask) = match noise {
-            Some(n) => pose_observation(
-                &states,
-                self.target,
-                self.grasp_xy,
-                num_classes,
-                Some((n, &mut self.rng)),
-            ),
-            None => pose_observation::<ChaCha8Rng>(
-                &states,
-                self.target,
-                self.grasp_xy,
-                num_classes,
-                None,
-            ),
-        };
+        pose_observation(
+            &states,
+            self.target,
+            self.grasp_xy,
+            self.obs.num_classes,
+            noise.map(|n| (n, rng)),
+        )
+    }
+
+    /// The observation: reset heightmap and pose rows, current tool history.
+    fn refresh_observation(&mut self) {
         self.obs = Observation {
             heightmap: self.heightmap.clone(),
-            objects,
-            object_mask,
+            objects: self.pose_rows.0.clone(),
+            object_mask: self.pose_rows.1.clone(),
             ee_history: self.history.iter().flatten().copied().collect(),
-            num_classes,
+            num_classes: self.obs.num_classes,
             grasp_xy: self.grasp_xy,
         };
+    }
+}
+
+/// Joint waypoints that raise the tool from `q` by `cfg.lift_step` up to
+/// `moves` times (the target pose keeps rising when a raise has no IK
+/// solution; that waypoint is skipped, as in the reference); with `until_high`,
+/// it stops after the first raise that brings the tool above `cfg.lift_height`.
+fn lift_waypoints(
+    panda: &Panda,
+    ik: &IkParams,
+    q: &Joints,
+    cfg: &EnvConfig,
+    moves: usize,
+    until_high: bool,
+) -> Vec<Joints> {
+    let mut pose = panda.tool_pose(q);
+    let mut from = *q;
+    let mut out = Vec::new();
+    for _ in 0..moves {
+        pose.translation.vector.z += cfg.lift_step as f64;
+        if let Some(qk) = panda.ik(&pose, &from, ik) {
+            out.push(qk);
+            from = qk;
+        }
+        if until_high && pose.translation.vector.z > cfg.lift_height as f64 {
+            break;
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::objects::ObjectSetSpec;
+
+    #[test]
+    fn the_lift_rises_above_half_a_metre_in_at_most_ten_raises() {
+        let set = ObjectSetSpec::Ycb7.load().unwrap();
+        let source = PileSource::Generate(set, PileConfig::default());
+        let mut env = PickingEnv::new(source, EnvConfig::default()).unwrap();
+        let cfg = env.config().clone();
+        let (mut episodes, mut high) = (0, 0);
+        for seed in 9000..9016 {
+            if env.reset(seed).is_err() {
+                continue;
+            }
+            episodes += 1;
+            let q = env.joints().unwrap();
+            let start = env.tool_pose().unwrap();
+            let lift = lift_waypoints(&env.panda, &env.ik, &q, &cfg, cfg.lift_moves, true);
+            assert!(!lift.is_empty() && lift.len() <= 10, "seed {seed}");
+            // Each waypoint is a whole number of 5 cm raises above the start,
+            // in the start's orientation.
+            for w in &lift {
+                let p = env.panda.tool_pose(w);
+                let k = (p.translation.z - start.translation.z) / 0.05;
+                assert!(
+                    (k - k.round()).abs() < 0.01 && k.round() >= 1.0,
+                    "seed {seed}: {k}"
+                );
+                assert!(p.rotation.angle_to(&start.rotation) < 2e-3);
+                assert!((p.translation.x - start.translation.x).abs() < 2e-4);
+            }
+            let top = env.panda.tool_pose(lift.last().unwrap()).translation.z;
+            if top > 0.5 {
+                high += 1;
+            } else {
+                // Only where the grasp's tilt puts the raised pose out of reach.
+                let mut above = start;
+                above.translation.vector.z = top + 0.05;
+                assert!(
+                    env.panda
+                        .ik_with_restarts(&above, lift.last().unwrap(), &env.ik)
+                        .is_none(),
+                    "seed {seed}: stopped at {top:.3} m though higher is reachable"
+                );
+            }
+        }
+        assert!(
+            episodes >= 10 && high * 10 >= episodes * 8,
+            "{high} of {episodes} above 0.5 m"
+        );
+        // The Heuristic's five raises, without the height stop.
+        env.reset(9005).unwrap();
+        let q = env.joints().unwrap();
+        let five = lift_waypoints(&env.panda, &env.ik, &q, &cfg, HEURISTIC_RAISES, false);
+        assert_eq!(five.len(), 5);
+    }
+
+    #[test]
+    fn a_missing_suction_limit_is_the_default_and_a_bad_one_is_refused() {
+        assert_eq!(EnvConfig::default().suction_max_force, None);
+        let bad = EnvConfig {
+            suction_max_force: Some(-1.0),
+            ..EnvConfig::default()
+        };
+        assert!(bad
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("suction_max_force"));
+        let cfg: EnvConfig = serde_json::from_str(r#"{"suction_max_force": 300.0}"#).unwrap();
+        assert_eq!(cfg.suction_max_force, Some(300.0));
     }
 }

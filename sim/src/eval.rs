@@ -1,7 +1,7 @@
 //! Parallel evaluation of an extraction method over many piles, with the
 //! statistics of the paper's tables (mean and 95 % interval).
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 
 use rayon::prelude::*;
 
@@ -53,8 +53,15 @@ pub struct EvalSummary {
     pub translation: Stat,
     /// Sum of non-target peak speeds (m/s).
     pub velocity: Stat,
-    /// Fraction of episodes that ended with the target out of the pile.
+    /// Fraction of episodes that ended with the target out of the pile
+    /// (the extraction rate).
     pub target_out_rate: f64,
+    /// Fraction of episodes in which the (breaking) suction let the target drop.
+    pub suction_lost_rate: f64,
+    /// Whether this method extracted the target less often than Heuristic on
+    /// the same piles (set by [`restrict_to_common`] when Heuristic is among
+    /// the methods): its lower disturbance is then not evidence of safety.
+    pub extracts_less_than_heuristic: Option<bool>,
     /// Fraction of episodes where a planner found no path (RRT-Connect).
     pub fallback_rate: f64,
     /// Wall time of the run (s) and per episode (s).
@@ -126,33 +133,127 @@ where
             Err(reason) => *failures.entry(reason.to_string()).or_insert(0) += 1,
         }
     }
-    results.sort_by_key(|r| r.seed);
-    let tr: Vec<f64> = results.iter().map(|r| r.translation as f64).collect();
-    let ve: Vec<f64> = results.iter().map(|r| r.velocity as f64).collect();
-    let out = results.iter().filter(|r| r.target_out).count();
-    let fell_back = results.iter().filter(|r| r.planner_fallback).count();
-    let seconds = t0.elapsed().as_secs_f64();
-    let rate = |n: usize| {
-        if results.is_empty() {
-            0.0
-        } else {
-            n as f64 / results.len() as f64
-        }
-    };
-    Ok(EvalSummary {
-        method: method.to_string(),
-        object_set: source.object_set().name().to_string(),
-        piles_requested: seeds.len(),
-        episodes: results.len(),
-        translation: Stat::of(&tr),
-        velocity: Stat::of(&ve),
-        target_out_rate: rate(out),
-        fallback_rate: rate(fell_back),
-        seconds,
-        seconds_per_episode: seconds / seeds.len().max(1) as f64,
-        failures,
+    Ok(EvalSummary::from_results(
+        method,
+        source.object_set().name(),
+        seeds.len(),
         results,
-    })
+        failures,
+        t0.elapsed().as_secs_f64(),
+    ))
+}
+
+impl EvalSummary {
+    /// The summary of finished episodes `results` (any order) out of
+    /// `piles_requested` piles, `failures` counting the piles without one.
+    pub fn from_results(
+        method: &str,
+        object_set: &str,
+        piles_requested: usize,
+        mut results: Vec<EpisodeInfo>,
+        failures: BTreeMap<String, usize>,
+        seconds: f64,
+    ) -> Self {
+        results.sort_by_key(|r| r.seed);
+        let tr: Vec<f64> = results.iter().map(|r| r.translation as f64).collect();
+        let ve: Vec<f64> = results.iter().map(|r| r.velocity as f64).collect();
+        let rate = |f: fn(&EpisodeInfo) -> bool| {
+            if results.is_empty() {
+                0.0
+            } else {
+                results.iter().filter(|r| f(r)).count() as f64 / results.len() as f64
+            }
+        };
+        Self {
+            method: method.to_string(),
+            object_set: object_set.to_string(),
+            piles_requested,
+            episodes: results.len(),
+            translation: Stat::of(&tr),
+            velocity: Stat::of(&ve),
+            target_out_rate: rate(|r| r.target_out),
+            suction_lost_rate: rate(|r| r.suction_lost),
+            extracts_less_than_heuristic: None,
+            fallback_rate: rate(|r| r.planner_fallback),
+            seconds,
+            seconds_per_episode: seconds / piles_requested.max(1) as f64,
+            failures,
+            results,
+        }
+    }
+
+    /// This summary and `more` (the same method on other piles) as one.
+    pub fn merge(self, more: EvalSummary) -> Self {
+        let mut failures = self.failures;
+        for (k, v) in more.failures {
+            *failures.entry(k).or_insert(0) += v;
+        }
+        let mut results = self.results;
+        results.extend(more.results);
+        Self::from_results(
+            &self.method,
+            &self.object_set,
+            self.piles_requested + more.piles_requested,
+            results,
+            failures,
+            self.seconds + more.seconds,
+        )
+    }
+}
+
+/// The seeds on which every summary has a finished episode, ascending.
+pub fn common_seeds(summaries: &[EvalSummary]) -> Vec<u64> {
+    let mut sets = summaries
+        .iter()
+        .map(|s| s.results.iter().map(|r| r.seed).collect::<BTreeSet<u64>>());
+    let Some(mut common) = sets.next() else {
+        return Vec::new();
+    };
+    for s in sets {
+        common = common.intersection(&s).copied().collect();
+    }
+    common.into_iter().collect()
+}
+
+/// Restricts every summary to the first `count` of the seeds on which all
+/// of them have an episode (the reference's counting: every method's means
+/// are over the same piles). A pile that some method could not finish
+/// counts as "not common" for every method: its failure stays in that
+/// method's table, the others' episodes on it are left out. Marks methods
+/// that extract the target less often than `heuristic` (when present).
+/// Returns the common seeds used.
+pub fn restrict_to_common(summaries: &mut [EvalSummary], count: Option<usize>) -> Vec<u64> {
+    let mut common = common_seeds(summaries);
+    if let Some(n) = count {
+        common.truncate(n);
+    }
+    let keep: BTreeSet<u64> = common.iter().copied().collect();
+    for s in summaries.iter_mut() {
+        let results: Vec<EpisodeInfo> = s
+            .results
+            .iter()
+            .filter(|r| keep.contains(&r.seed))
+            .cloned()
+            .collect();
+        *s = EvalSummary::from_results(
+            &s.method,
+            &s.object_set,
+            s.piles_requested,
+            results,
+            s.failures.clone(),
+            s.seconds,
+        );
+    }
+    if let Some(h) = summaries
+        .iter()
+        .find(|s| s.method == "heuristic")
+        .map(|s| s.target_out_rate)
+    {
+        for s in summaries.iter_mut() {
+            s.extracts_less_than_heuristic = Some(s.target_out_rate < h);
+        }
+    }
+    common
 }
 
 /// The first `count` seeds from `first` on whose pile gives an episode (a
@@ -205,8 +306,8 @@ pub fn valid_seeds(
 /// A markdown table in the layout of the paper's Table I, one row per summary.
 pub fn markdown_table(summaries: &[EvalSummary]) -> String {
     let mut s = String::from(
-        "| method | episodes | translation (m) | velocity (m/s) | target out | planner fallback | failures |\n\
-         |---|---|---|---|---|---|---|\n",
+        "| method | episodes | translation (m) | velocity (m/s) | extracted | suction lost | planner fallback | failures |\n\
+         |---|---|---|---|---|---|---|---|\n",
     );
     for e in summaries {
         let failed: usize = e.failures.values().sum();
@@ -217,12 +318,18 @@ pub fn markdown_table(summaries: &[EvalSummary]) -> String {
             .collect::<Vec<_>>()
             .join("; ");
         s.push_str(&format!(
-            "| {} | {} | {} | {} | {:.1} % | {} | {}{} |\n",
+            "| {} | {} | {} | {} | {:.1} %{} | {:.1} % | {} | {}{} |\n",
             e.method,
             e.episodes,
             e.translation,
             e.velocity,
             100.0 * e.target_out_rate,
+            if e.extracts_less_than_heuristic == Some(true) {
+                " (below Heuristic)"
+            } else {
+                ""
+            },
+            100.0 * e.suction_lost_rate,
             if e.method == "rrt-connect" {
                 format!("{:.1} %", 100.0 * e.fallback_rate)
             } else {
@@ -250,5 +357,86 @@ mod tests {
         // sample sd = 1.2910, / sqrt(4) * 1.96
         assert!((s.ci95 - 1.96 * 1.290_994_448_7 / 2.0).abs() < 1e-9);
         assert_eq!(Stat::of(&[]), Stat::default());
+    }
+
+    fn episode(seed: u64, translation: f32, out: bool) -> EpisodeInfo {
+        EpisodeInfo {
+            seed,
+            target: 0,
+            target_class: 0,
+            steps: 5,
+            invalid_actions: 0,
+            done: true,
+            translation,
+            velocity: 2.0 * translation,
+            target_out: out,
+            suction_lost: !out,
+            episode_return: -translation,
+            physics_steps: 100,
+            planner_fallback: false,
+        }
+    }
+
+    fn summary(method: &str, eps: Vec<EpisodeInfo>) -> EvalSummary {
+        EvalSummary::from_results(method, "ycb7", 4, eps, BTreeMap::new(), 1.0)
+    }
+
+    #[test]
+    fn every_method_is_counted_on_the_same_piles() {
+        let mut s = vec![
+            // Heuristic has no episode on pile 2 (a motion timeout, say).
+            summary(
+                "heuristic",
+                vec![
+                    episode(1, 0.5, true),
+                    episode(3, 0.5, true),
+                    episode(4, 0.5, true),
+                ],
+            ),
+            summary(
+                "learned:x@1",
+                vec![
+                    episode(1, 0.1, true),
+                    episode(2, 9.0, true),
+                    episode(3, 0.1, false),
+                    episode(4, 0.1, false),
+                ],
+            ),
+        ];
+        assert_eq!(common_seeds(&s), [1, 3, 4]);
+        let used = restrict_to_common(&mut s, Some(2));
+        assert_eq!(used, [1, 3]);
+        for x in &s {
+            let seeds: Vec<u64> = x.results.iter().map(|r| r.seed).collect();
+            assert_eq!(seeds, [1, 3], "{}", x.method);
+            assert_eq!(x.episodes, 2);
+        }
+        // Pile 2's large translation is not in the learned mean.
+        assert!((s[1].translation.mean - 0.1).abs() < 1e-6);
+        assert_eq!(s[1].target_out_rate, 0.5);
+        assert_eq!(s[1].suction_lost_rate, 0.5);
+        assert_eq!(s[0].extracts_less_than_heuristic, Some(false));
+        assert_eq!(s[1].extracts_less_than_heuristic, Some(true));
+        let table = markdown_table(&s);
+        assert!(
+            table.contains("| 50.0 % (below Heuristic) | 50.0 % |"),
+            "{table}"
+        );
+        let json = serde_json::to_value(&s[1]).unwrap();
+        assert_eq!(json["target_out_rate"], 0.5);
+        assert_eq!(json["suction_lost_rate"], 0.5);
+        assert_eq!(json["extracts_less_than_heuristic"], true);
+    }
+
+    #[test]
+    fn merged_summaries_keep_every_episode_and_failure() {
+        let mut a = summary("naive", vec![episode(2, 1.0, true)]);
+        a.failures.insert("motion timeout".into(), 1);
+        let b = summary("naive", vec![episode(1, 3.0, true)]);
+        let m = a.merge(b);
+        assert_eq!(m.piles_requested, 8);
+        assert_eq!(m.results.iter().map(|r| r.seed).collect::<Vec<_>>(), [1, 2]);
+        assert!((m.translation.mean - 2.0).abs() < 1e-9);
+        assert_eq!(m.failures["motion timeout"], 1);
     }
 }

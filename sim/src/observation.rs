@@ -108,10 +108,12 @@ pub struct ObjectState {
     pub visibility: f32,
 }
 
-/// Builds the pose observation rows and mask. With noise, objects other than
-/// the target whose visibility is below the miss threshold are left out, and
-/// Gaussian noise is added to positions and raw quaternions (then
-/// renormalised). Deterministic for a given `rng` state.
+/// Builds the pose observation rows and mask. With noise, objects whose
+/// visibility is below the miss threshold are left out (the target too, as
+/// in the reference: its row is then missing and no row carries the target
+/// flag), and Gaussian noise is added to positions and raw quaternions (then
+/// renormalised). Deterministic for a given `rng` state. The environment
+/// calls it once per episode (open loop).
 pub fn pose_observation<R: Rng>(
     objects: &[ObjectState],
     target: usize,
@@ -129,7 +131,7 @@ pub fn pose_observation<R: Rng>(
             break;
         }
         if let Some((n, _)) = &noise {
-            if i != target && o.visibility < n.miss_threshold {
+            if o.visibility < n.miss_threshold {
                 continue;
             }
         }

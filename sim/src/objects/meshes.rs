@@ -12,9 +12,23 @@ use rapier3d::prelude::{Isometry, Point, SharedShape, Translation, Vector};
 use super::{ObjectClass, ObjectSet, ObjectSource};
 use crate::error::{Result, SimError};
 
-/// The seven mesh classes of `../shared/ycb` that stand in for the SafePicking
-/// set in tests and benchmarks (three of them are SafePicking classes).
+/// The seven SafePicking classes (DESIGN.md section 2) as folders of
+/// `../shared/ycb`, in the reference's one-hot order (003, 004, 006, 019,
+/// 021, 035, 036): what a directory holding all of them means by default.
 pub const SHARED_YCB7: [&str; 7] = [
+    "YcbCrackerBox",
+    "YcbSugarBox",
+    "YcbMustardBottle",
+    "YcbPitcherBase",
+    "YcbBleachCleanser",
+    "YcbPowerDrill",
+    "YcbWoodBlock",
+];
+
+/// The earlier stand-in set (three SafePicking classes and four other YCB
+/// objects of similar size), kept for benchmarks against earlier numbers:
+/// `DIR:` followed by these names.
+pub const STAND_IN7: [&str; 7] = [
     "YcbCrackerBox",
     "YcbMustardBottle",
     "YcbPowerDrill",
@@ -339,11 +353,25 @@ mod tests {
         );
         let com = cracker.mass_properties.local_com;
         assert!((com.x - 0.03).abs() < 1e-6 && (com.z + 0.02).abs() < 1e-6);
-        // The drill is split into 9 convex parts.
-        let drill = &set.classes()[2];
+        let names: Vec<&str> = set.classes().iter().map(|c| c.name.as_str()).collect();
+        assert_eq!(names, SHARED_YCB7);
+        // The drill is split into 9 convex parts, the pitcher into 16.
+        let drill = &set.classes()[5];
         assert_eq!(drill.shape.as_compound().map(|c| c.shapes().len()), Some(9));
+        let pitcher = &set.classes()[3];
+        assert_eq!(
+            pitcher.shape.as_compound().map(|c| c.shapes().len()),
+            Some(16)
+        );
         // Simplified hulls keep the outer size within a millimetre and the volume within 3 %.
-        let can = &set.classes()[6];
+        let can = load_urdf_class(
+            &crate::objects::shared_ycb_dir()
+                .unwrap()
+                .join("YcbPottedMeatCan/model.urdf"),
+            "YcbPottedMeatCan",
+        )
+        .unwrap();
+        let can = &can;
         let full = SharedShape::convex_hull(
             &read_obj_groups(
                 &crate::objects::shared_ycb_dir()
