@@ -267,7 +267,15 @@ fn every_method_evaluates_on_the_same_valid_piles_and_table_and_json_agree() {
         );
         let out = format!("{:.1} %", 100.0 * r["target_out_rate"].as_f64().unwrap());
         assert!(line.contains(&out), "{line}");
+        // Extraction and suction loss are part of every row, and whether the
+        // method extracts less often than Heuristic on these piles.
+        let lost = r["suction_lost_rate"].as_f64().unwrap();
+        assert!(line.contains(&format!("{:.1} %", 100.0 * lost)), "{line}");
+        assert_eq!(lost, 0.0, "the default grasp holds");
+        let below = r["extracts_less_than_heuristic"].as_bool().unwrap();
+        assert_eq!(below, line.contains("(below Heuristic)"), "{line}");
     }
+    assert!(stdout.contains("| extracted | suction lost |"), "{stdout}");
     assert!(rows[3]["method"]
         .as_str()
         .unwrap()

@@ -230,7 +230,7 @@ impl EnvConfig {
             }
         }
         if let Some(f) = self.suction_max_force {
-            if !(f > 0.0) {
+            if f.is_nan() || f <= 0.0 {
                 return bad(format!(
                     "suction_max_force {f} must be positive (or absent)"
                 ));
