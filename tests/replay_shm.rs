@@ -19,9 +19,9 @@ fn service(tag: &str) -> String {
 }
 
 fn obs(tag: f32) -> PackedObservation {
-    let mut o = PackedObservation::pack(&replay::bench::observation(3));
+    let mut o = replay::bench::observation(3);
     o.objects[8] = tag;
-    o
+    PackedObservation::pack(&o)
 }
 
 fn episode(id: u64, len: u32) -> Vec<InsertStep> {

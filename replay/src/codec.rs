@@ -4,11 +4,12 @@
 //! ```text
 //! u8   number of classes C
 //! f32  grasp x, grasp y
-//! u8   1 when the heightmap is the previous observation's (then omitted), else 0
+//! u8   flags: bit 0 the heightmap is the previous observation's (then
+//!      omitted), bit 1 the object rows and mask are (then omitted)
 //! f32  128 x 128 heights            (unless shared)
 //! u8   128 x 128 target mask (0/1)  (unless shared)
-//! f32  8 x (1 + C + 7) object rows
-//! u8   8 object-mask flags
+//! f32  8 x (1 + C + 7) object rows  (unless shared)
+//! u8   8 object-mask flags          (unless shared)
 //! f32  35 end-effector values
 //! ```
 
@@ -63,29 +64,49 @@ fn put_f32s(out: &mut impl Sink, v: &[f32]) {
     }
 }
 
-/// Appends `o`; with `shared`, the heightmap is left out (the decoder reuses
-/// the previous observation's).
-pub fn encode_into(out: &mut impl Sink, o: &PackedObservation, shared: bool) {
+/// Which parts of `o` are the buffers of `previous` (flag bits of the format).
+fn shared_flags(o: &PackedObservation, previous: Option<&PackedObservation>) -> u8 {
+    previous.map_or(0, |p| {
+        u8::from(o.shares_heightmap(p)) | (u8::from(o.shares_rows(p)) << 1)
+    })
+}
+
+/// Appends `o`; the parts it shares with `previous` (the observation before
+/// it in the same stream) are left out, and the decoder reuses them.
+pub fn encode_into(
+    out: &mut impl Sink,
+    o: &PackedObservation,
+    previous: Option<&PackedObservation>,
+) {
+    let flags = shared_flags(o, previous);
     out.put(&[o.num_classes]);
     put_f32s(out, &o.grasp_xy);
-    out.put(&[u8::from(shared)]);
-    if !shared {
+    out.put(&[flags]);
+    if flags & 1 == 0 {
         out.put(&o.heights);
         out.put(&o.target_mask);
     }
-    put_f32s(out, &o.objects);
-    out.put(&o.object_mask);
+    if flags & 2 == 0 {
+        put_f32s(out, &o.objects);
+        out.put(&o.object_mask);
+    }
     put_f32s(out, &o.ee_history);
 }
 
 /// Bytes [`encode_into`] appends for `o`.
-pub fn encoded_len(o: &PackedObservation, shared: bool) -> usize {
-    let hm = if shared {
-        0
-    } else {
+pub fn encoded_len(o: &PackedObservation, previous: Option<&PackedObservation>) -> usize {
+    let flags = shared_flags(o, previous);
+    let hm = if flags & 1 == 0 {
         o.heights.len() + o.target_mask.len()
+    } else {
+        0
     };
-    1 + 8 + 1 + hm + 4 * o.objects.len() + o.object_mask.len() + 4 * o.ee_history.len()
+    let rows = if flags & 2 == 0 {
+        4 * o.objects.len() + o.object_mask.len()
+    } else {
+        0
+    };
+    1 + 8 + 1 + hm + rows + 4 * o.ee_history.len()
 }
 
 /// A cursor over bytes with bounds-checked reads.
@@ -140,19 +161,28 @@ impl<'a> Reader<'a> {
     }
 }
 
-/// Reads one observation; `previous` supplies a shared heightmap. Values
+/// Reads one observation; `previous` supplies the shared parts. Values
 /// are not checked here (tables check what they store).
 pub fn decode(r: &mut Reader, previous: Option<&PackedObservation>) -> Result<PackedObservation> {
     let c = r.u8()?;
     let grasp = r.f32s(2)?;
-    let shared = r.u8()? == 1;
-    let (heights, target_mask) = if shared {
-        let p = previous.ok_or_else(|| {
+    let flags = r.u8()?;
+    if flags > 3 {
+        return Err(ReplayError::invalid(
+            "encoded data",
+            format!("unknown sharing flags {flags:#x}"),
+        ));
+    }
+    let prev = |what: &str| {
+        previous.ok_or_else(|| {
             ReplayError::invalid(
                 "encoded data",
-                "shared heightmap without a previous observation",
+                format!("shared {what} without a previous observation"),
             )
-        })?;
+        })
+    };
+    let (heights, target_mask) = if flags & 1 == 1 {
+        let p = prev("heightmap")?;
         (p.heights.clone(), p.target_mask.clone())
     } else {
         (
@@ -160,8 +190,21 @@ pub fn decode(r: &mut Reader, previous: Option<&PackedObservation>) -> Result<Pa
             Bytes::copy_from_slice(r.take(N)?),
         )
     };
-    let objects = r.f32s(MAX_OBJECTS * (1 + c as usize + POSE_DIM))?;
-    let object_mask = r.take(MAX_OBJECTS)?.to_vec();
+    let (objects, object_mask) = if flags & 2 == 2 {
+        let p = prev("object rows")?;
+        if p.num_classes != c {
+            return Err(ReplayError::invalid(
+                "encoded data",
+                "shared object rows of another class count",
+            ));
+        }
+        (p.objects.clone(), p.object_mask.clone())
+    } else {
+        (
+            r.f32s(MAX_OBJECTS * (1 + c as usize + POSE_DIM))?.into(),
+            r.take(MAX_OBJECTS)?.into(),
+        )
+    };
     let ee_history = r.f32s(EE_HISTORY * POSE_DIM)?;
     Ok(PackedObservation {
         num_classes: c,
@@ -190,7 +233,7 @@ pub fn encode_step(out: &mut impl Sink, s: &crate::table::InsertStep) {
     out.put(&s.policy_version.to_le_bytes());
     out.put(&[u8::from(s.observation.is_some()) | (u8::from(s.next_observation.is_some()) << 1)]);
     for o in [&s.observation, &s.next_observation].into_iter().flatten() {
-        encode_into(out, o, false);
+        encode_into(out, o, None);
     }
 }
 
@@ -206,7 +249,7 @@ pub fn encoded_step_len(s: &crate::table::InsertStep) -> usize {
         + [&s.observation, &s.next_observation]
             .into_iter()
             .flatten()
-            .map(|o| encoded_len(o, false))
+            .map(|o| encoded_len(o, None))
             .sum::<usize>()
 }
 

@@ -1,7 +1,11 @@
 //! The compact form in which the replay service stores and moves
 //! observations: heights as float32 bytes (little endian), the target mask as
 //! one byte a pixel, in reference-counted buffers that travel from the wire
-//! into the table and back out without copies or re-encoding.
+//! into the table and back out without copies or re-encoding. The part of an
+//! episode's observations that does not change from step to step (the
+//! heightmap and the open-loop object rows) is stored once per episode.
+
+use std::sync::Arc;
 
 use bytes::Bytes;
 use sim::observation::{EE_HISTORY, HEIGHTMAP_SIZE, MAX_OBJECTS, POSE_DIM};
@@ -25,10 +29,11 @@ pub struct PackedObservation {
     pub heights: Bytes,
     /// `128 x 128` bytes, 1 where the target is visible, else 0.
     pub target_mask: Bytes,
-    /// `8 x (1 + C + 7)` object rows (see [`Observation::objects`]).
-    pub objects: Vec<f32>,
-    /// 8 flags, 1 where a row holds an object.
-    pub object_mask: Vec<u8>,
+    /// `8 x (1 + C + 7)` object rows (see [`Observation::objects`]); shared
+    /// between the observations of an episode when equal.
+    pub objects: Arc<[f32]>,
+    /// 8 flags, 1 where a row holds an object (shared with the rows).
+    pub object_mask: Arc<[u8]>,
     /// `5 x 7` end-effector values.
     pub ee_history: Vec<f32>,
 }
@@ -85,7 +90,7 @@ impl PackedObservation {
                 .map(|v| u8::from(*v > 0.5))
                 .collect::<Vec<u8>>()
                 .into(),
-            objects: o.objects.clone(),
+            objects: o.objects.as_slice().into(),
             object_mask: o.object_mask.iter().map(|m| u8::from(*m)).collect(),
             ee_history: o.ee_history.clone(),
         }
@@ -110,7 +115,7 @@ impl PackedObservation {
         self.write_heightmap(&mut hm);
         Observation {
             heightmap: hm.into(),
-            objects: self.objects.clone(),
+            objects: self.objects.to_vec(),
             object_mask: self.object_mask.iter().map(|b| *b == 1).collect(),
             ee_history: self.ee_history.clone(),
             num_classes: self.num_classes as usize,
@@ -118,22 +123,45 @@ impl PackedObservation {
         }
     }
 
-    /// Bytes of memory this observation holds; `shared` leaves out a
-    /// heightmap shared with the previous observation.
-    pub fn stored_bytes(&self, shared: bool) -> u64 {
-        let hm = if shared {
+    /// Bytes of memory this observation holds beyond what it shares with
+    /// `previous` (the episode's observation before it).
+    pub fn stored_bytes(&self, previous: Option<&Self>) -> u64 {
+        let hm = if previous.is_some_and(|p| self.shares_heightmap(p)) {
             0
         } else {
             self.heights.len() + self.target_mask.len()
         };
-        (hm + 4 * (self.objects.len() + self.ee_history.len() + 2) + self.object_mask.len() + 1)
-            as u64
+        let rows = if previous.is_some_and(|p| self.shares_rows(p)) {
+            0
+        } else {
+            4 * self.objects.len() + self.object_mask.len()
+        };
+        (hm + rows + 4 * (self.ee_history.len() + 2) + 1) as u64
     }
 
     /// Whether `other` holds the same heightmap buffers (not just equal values).
     pub fn shares_heightmap(&self, other: &Self) -> bool {
         self.heights.as_ptr() == other.heights.as_ptr()
             && self.target_mask.as_ptr() == other.target_mask.as_ptr()
+    }
+
+    /// Whether `other` holds the same object-row buffers (not just equal values).
+    pub fn shares_rows(&self, other: &Self) -> bool {
+        Arc::ptr_eq(&self.objects, &other.objects)
+            && Arc::ptr_eq(&self.object_mask, &other.object_mask)
+    }
+
+    /// Takes `previous`'s buffers for the parts whose values are equal (the
+    /// heightmap, the object rows), so they are stored once per episode.
+    pub fn share_with(&mut self, previous: &Self) {
+        if self.heights == previous.heights && self.target_mask == previous.target_mask {
+            self.heights = previous.heights.clone();
+            self.target_mask = previous.target_mask.clone();
+        }
+        if self.objects == previous.objects && self.object_mask == previous.object_mask {
+            self.objects = previous.objects.clone();
+            self.object_mask = previous.object_mask.clone();
+        }
     }
 
     /// Checks shapes and values for a table of `num_classes` classes: sizes,

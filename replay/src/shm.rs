@@ -117,8 +117,8 @@ impl ShmConfig {
             grasp_xy: [0.0; 2],
             heights: vec![0u8; 4 * crate::packed::PIXELS].into(),
             target_mask: vec![0u8; crate::packed::PIXELS].into(),
-            objects: vec![0.0; 8 * (1 + self.num_classes + 7)],
-            object_mask: vec![0; 8],
+            objects: vec![0.0; 8 * (1 + self.num_classes + 7)].into(),
+            object_mask: vec![0; 8].into(),
             ee_history: vec![0.0; 35],
         };
         encoded_step_len(&InsertStep {

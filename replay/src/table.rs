@@ -124,7 +124,8 @@ pub struct TableInfo {
     pub ratio: f64,
     pub insert_wait_s: f64,
     pub sample_wait_s: f64,
-    /// Bytes of stored observation data (shared heightmaps counted once).
+    /// Bytes of stored observation data (heightmaps and object rows shared
+    /// within an episode counted once).
     pub bytes: u64,
     pub rejected: u64,
 }
@@ -449,10 +450,9 @@ impl Table {
             b.extend_from_slice(&id.to_le_bytes());
             b.push(u8::from(ep.terminal));
             b.extend_from_slice(&(ep.observations.len() as u32).to_le_bytes());
-            let mut prev: Option<&Arc<PackedObservation>> = None;
+            let mut prev: Option<&PackedObservation> = None;
             for o in &ep.observations {
-                let shared = prev.is_some_and(|p| p.shares_heightmap(o));
-                crate::codec::encode_into(&mut b, o, shared);
+                crate::codec::encode_into(&mut b, o, prev);
                 prev = Some(o);
             }
         }
@@ -510,8 +510,7 @@ impl Table {
                 for _ in 0..n_obs {
                     let prev = observations.last().map(|a| a.as_ref());
                     let o = decode(&mut r, prev)?;
-                    let shared = prev.is_some_and(|p| p.shares_heightmap(&o));
-                    bytes_ep += o.stored_bytes(shared);
+                    bytes_ep += o.stored_bytes(prev);
                     observations.push(Arc::new(o));
                 }
                 st.bytes += bytes_ep;
@@ -643,18 +642,15 @@ impl State {
         });
         let mut added = 0u64;
         if let Some(o) = s.observation {
-            added += o.stored_bytes(false);
+            added += o.stored_bytes(None);
             ep.observations.push(Arc::new(o));
         }
         if let Some(mut o) = s.next_observation {
-            // The heightmap is captured once per episode: share identical ones.
+            // The heightmap and the object rows are estimated once per
+            // episode: identical ones are stored once.
             let prev = ep.observations.last().expect("step 0 stored first");
-            let shared = prev.heights == o.heights && prev.target_mask == o.target_mask;
-            if shared {
-                o.heights = prev.heights.clone();
-                o.target_mask = prev.target_mask.clone();
-            }
-            added += o.stored_bytes(shared);
+            o.share_with(prev);
+            added += o.stored_bytes(Some(prev));
             ep.observations.push(Arc::new(o));
         }
         ep.live_items += 1;
@@ -692,10 +688,9 @@ impl State {
             ep.live_items -= 1;
             if ep.live_items == 0 {
                 let mut freed = 0;
-                let mut prev: Option<&Arc<PackedObservation>> = None;
+                let mut prev: Option<&PackedObservation> = None;
                 for o in &ep.observations {
-                    let shared = prev.is_some_and(|p| p.shares_heightmap(o));
-                    freed += o.stored_bytes(shared);
+                    freed += o.stored_bytes(prev);
                     prev = Some(o);
                 }
                 self.bytes = self.bytes.saturating_sub(freed);

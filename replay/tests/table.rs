@@ -376,3 +376,61 @@ fn checkpoints_round_trip_and_partial_ones_are_ignored() {
     let e = checkpoint::load(&good, cfg).err().unwrap().to_string();
     assert!(e.contains("ckpt-") && e.contains("checksum"), "{e}");
 }
+
+/// An open-loop observation: the heightmap and object rows of the episode,
+/// the tool history of step `t`.
+fn open_loop(t: u32) -> PackedObservation {
+    let mut o = obs(0.1, 0.5);
+    o.ee_history = vec![0.01 * t as f32; 35];
+    o
+}
+
+#[test]
+fn the_constant_part_of_an_episode_is_stored_once() {
+    let cfg = no_limit(100, SelectorConfig::Uniform);
+    let table = Table::new(cfg).unwrap();
+    let steps = |id: u64| {
+        (0..5u32).map(move |t| InsertStep {
+            episode: id,
+            step: t,
+            observation: (t == 0).then(|| open_loop(0)),
+            action: t,
+            reward: -0.1,
+            terminal: t == 4,
+            next_observation: (t < 4).then(|| open_loop(t + 1)),
+            policy_version: 1,
+        })
+    };
+    for s in steps(0) {
+        table.insert(s, T).unwrap();
+    }
+    let one = open_loop(0);
+    let per_step = (4 * (35 + 2) + 1) as u64;
+    let constant = one.stored_bytes(None) - per_step;
+    // Five observations: the heightmap and rows once, the history five times.
+    assert_eq!(table.info().bytes, constant + 5 * per_step);
+    let batch = table.sample(16, T).unwrap();
+    let first = &batch[0].observation;
+    for s in &batch {
+        assert!(s.observation.shares_rows(first) && s.observation.shares_heightmap(first));
+        assert_eq!(*s.observation.objects, *one.objects);
+        if let Some(n) = &s.next_observation {
+            assert!(n.shares_rows(first));
+        }
+    }
+    // The checkpoint writes it once and the restored table shares it again.
+    let snap = table.snapshot();
+    assert!(snap.len() < one.stored_bytes(None) as usize + 5 * 200 + 200);
+    let back = Table::from_snapshot(cfg, &snap).unwrap();
+    assert_eq!(back.info().bytes, table.info().bytes);
+    let b = back.sample(16, T).unwrap();
+    assert!(b
+        .iter()
+        .all(|s| s.observation.shares_rows(&b[0].observation)));
+    // Rows that differ (closed-loop data) are kept apart.
+    for s in episode(1, 3) {
+        table.insert(s, T).unwrap();
+    }
+    let before = table.info().bytes;
+    assert!(before > constant + 5 * per_step + 2 * (4 * 120 + 8));
+}

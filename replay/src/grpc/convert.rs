@@ -3,6 +3,7 @@
 
 use std::sync::Arc;
 
+use bytes::Bytes;
 use proto::replay as pb;
 
 use crate::error::{ReplayError, Result};
@@ -18,8 +19,8 @@ pub fn observation_to_proto(o: &PackedObservation) -> pb::Observation {
         grasp_y: o.grasp_xy[1],
         heights: o.heights.clone(),
         target_mask: o.target_mask.clone(),
-        objects: o.objects.clone(),
-        object_mask: o.object_mask.clone().into(),
+        objects: o.objects.to_vec(),
+        object_mask: Bytes::copy_from_slice(&o.object_mask),
         ee_history: o.ee_history.clone(),
     }
 }
@@ -41,8 +42,8 @@ pub fn observation_from_proto(
         grasp_xy: [o.grasp_x, o.grasp_y],
         heights: o.heights,
         target_mask: o.target_mask,
-        objects: o.objects,
-        object_mask: o.object_mask.to_vec(),
+        objects: o.objects.into(),
+        object_mask: o.object_mask[..].into(),
         ee_history: o.ee_history,
     })
 }
