@@ -451,6 +451,11 @@ fn pose_rows_are_estimated_once_per_episode() {
     let truth = exact.reset(seed).unwrap();
     assert_eq!(first.object_mask, truth.object_mask);
     assert_ne!(first.objects, truth.objects, "noise was drawn");
+    // Noise changes the pose rows only: the same grasp, heightmap and tool.
+    assert_eq!(
+        (&first.heightmap, &first.ee_history, first.grasp_xy),
+        (&truth.heightmap, &truth.ee_history, truth.grasp_xy)
+    );
     let push = env
         .action_set()
         .index_of([1, 0, 0, 0, 0, 0], false)

@@ -500,7 +500,11 @@ impl PickingEnv {
                 pile_objects.len()
             )));
         }
-        let noise = self.cfg.noise.map(|n| n.sample(&mut rng));
+        // The pose noise has a random stream of its own, so that turning it
+        // on changes the pose rows and nothing else (target, grasp, motion).
+        let mut noise_rng = ChaCha8Rng::seed_from_u64(seed);
+        noise_rng.set_stream(2);
+        let noise = self.cfg.noise.map(|n| n.sample(&mut noise_rng));
 
         let mut world = PhysicsWorld::new();
         world.add_ground(0.5);
@@ -710,7 +714,7 @@ impl PickingEnv {
         ));
         // The pose observation, estimated once with the target grasped;
         // noise and misses are drawn here and nowhere else.
-        ep.pose_rows = ep.estimate_poses(noise, &mut rng);
+        ep.pose_rows = ep.estimate_poses(noise, &mut noise_rng);
         ep.refresh_observation();
         Ok(ep)
     }

@@ -258,8 +258,8 @@ pub fn restrict_to_common(summaries: &mut [EvalSummary], count: Option<usize>) -
 
 /// The first `count` seeds from `first` on whose pile gives an episode (a
 /// target in the visibility range and a reachable grasp under `cfg`): the
-/// evaluation set, the same for every method with the same `cfg` (noise
-/// changes the draws, so it has its own set). Checks seeds in parallel, in
+/// evaluation set, the same for every method with the same `cfg` (pose
+/// noise has its own random stream, so it leaves the set unchanged). Checks seeds in parallel, in
 /// order-preserving chunks; `progress` is called per valid seed found.
 pub fn valid_seeds(
     source: &PileSource,
