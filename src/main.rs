@@ -628,6 +628,12 @@ fn parse_range(s: &str) -> Result<Vec<u64>> {
     if b <= a {
         bail!("pile range {s:?} is empty");
     }
+    if b > sim::pile::MAX_SEED {
+        bail!(
+            "pile range {s:?} out of range: seeds must be below {}",
+            sim::pile::MAX_SEED
+        );
+    }
     Ok((a..b).collect())
 }
 
@@ -723,6 +729,9 @@ fn eval(a: EvalArgs) -> Result<()> {
         noise: a.noise.then_some(NoiseConfig::EVALUATION),
         ..EnvConfig::default()
     };
+    if a.valid == Some(0) {
+        bail!("--valid 0: the evaluation needs at least one pile");
+    }
     let pool = thread_pool(a.threads)?;
     let first = *range.first().context("--piles is empty")?;
     let find_valid = |from: u64, n: usize| -> Result<Vec<u64>> {

@@ -105,7 +105,7 @@ fn eval_prints_the_table_and_writes_json() {
 fn bad_input_gives_clear_errors() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path().to_str().unwrap();
-    let cases: [(&[&str], &str); 5] = [
+    let cases: [(&[&str], &str); 7] = [
         (
             &["eval", "--objects", "nope", "--piles-dir", d],
             "unknown object set \"nope\"",
@@ -127,6 +127,20 @@ fn bad_input_gives_clear_errors() {
         (
             &["eval", "--piles", "10000..10002", "--piles-dir", d],
             "out of range",
+        ),
+        (
+            &[
+                "eval",
+                "--piles",
+                "9000..18446744073709551615",
+                "--piles-dir",
+                d,
+            ],
+            "out of range",
+        ),
+        (
+            &["eval", "--valid", "0", "--piles-dir", d],
+            "at least one pile",
         ),
     ];
     for (args, want) in cases {

@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# Rebuilds every table of EVALUATION.md from the shipped policies (run from
+# the repository root after `make build`; the piles are generated into
+# .cache on the first run). Each table is one `safepicking eval` command, so
+# every method of a table is averaged over the same piles.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+BIN=${BIN:-target/debug/safepicking}
+LEARNED=${LEARNED:-policies/fusion-lite,policies/conv}
+SAME_BUDGET=${SAME_BUDGET:-policies/fusion-lite-3k,policies/conv-3k,policies/pose}
+methods=naive,heuristic,rrt-connect,learned
+
+# Table I and II on ycb7 (600 common valid piles from 9000).
+"$BIN" eval --method "$methods" --checkpoint "$LEARNED" --valid 600 \
+    --piles-dir .cache/eval-piles --json evaluation/table1.json --png evaluation/table1.png
+"$BIN" eval --method "$methods" --checkpoint "$LEARNED" --valid 600 --noise \
+    --piles-dir .cache/eval-piles --json evaluation/table2.json --png evaluation/table2.png
+# The same-budget comparison (3 000 iterations).
+"$BIN" eval --method heuristic,rrt-connect,learned --checkpoint "$SAME_BUDGET" --valid 600 \
+    --piles-dir .cache/eval-piles --json evaluation/budget3k-table1.json --png evaluation/budget3k-table1.png
+"$BIN" eval --method heuristic,rrt-connect,learned --checkpoint "$SAME_BUDGET" --valid 600 --noise \
+    --piles-dir .cache/eval-piles --json evaluation/budget3k-table2.json --png evaluation/budget3k-table2.png
+# Table I on the paper's seven YCB meshes (policies trained on ycb7).
+if [ -d ../shared/ycb ]; then
+    "$BIN" eval --method "$methods" --checkpoint policies/fusion-lite --objects ../shared/ycb --valid 600 \
+        --piles-dir .cache/eval-piles-ycb --json evaluation/ycb-table1.json --png evaluation/ycb-table1.png
+fi
