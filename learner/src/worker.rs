@@ -280,8 +280,13 @@ pub fn run(
             .zip(&stats.priorities)
             .map(|(s, p)| (s.key, *p as f64))
             .collect();
-        if let Err(e) = c.update_priorities(&prios) {
-            tracing::warn!(error = %e, "priority update failed");
+        match c.update_priorities(&prios) {
+            Ok(out) if out.unknown > 0 => tracing::warn!(
+                unknown = out.unknown,
+                "priority updates for keys the replay service did not issue (it was restored or reset since the batch was sampled): skipped"
+            ),
+            Ok(_) => {}
+            Err(e) => tracing::warn!(error = %e, "priority update failed"),
         }
         done_here += 1;
         st.iteration = dqn.iteration;

@@ -128,6 +128,8 @@ pub struct TableInfo {
     /// within an episode counted once).
     pub bytes: u64,
     pub rejected: u64,
+    /// Priority updates skipped because the table never issued their key.
+    pub unknown_keys: u64,
 }
 
 #[derive(Clone, Debug)]
@@ -159,6 +161,7 @@ pub(crate) struct State {
     evictions: u64,
     bytes: u64,
     rejected: u64,
+    unknown_keys: u64,
     closed: bool,
 }
 
@@ -187,6 +190,7 @@ impl Table {
                 evictions: 0,
                 bytes: 0,
                 rejected: 0,
+                unknown_keys: 0,
                 closed: false,
             }),
             changed: Condvar::new(),
@@ -209,7 +213,8 @@ impl Table {
         st.selector = cfg.selector.build();
         st.limiter = RateLimiter::new(cfg.limiter);
         st.rng = ChaCha8Rng::seed_from_u64(cfg.seed);
-        st.next_key = 0;
+        // Keys of the wiped items may still be in flight: never issue them again.
+        st.next_key = next_incarnation(st.next_key);
         st.evictions = 0;
         st.bytes = 0;
         st.rejected = 0;
@@ -364,13 +369,6 @@ impl Table {
     pub fn update_priorities(&self, updates: &[(u64, f64)]) -> Result<UpdateOutcome> {
         let mut st = self.lock();
         for (k, p) in updates {
-            if *k >= st.next_key {
-                st.rejected += 1;
-                return Err(ReplayError::invalid(
-                    "priority update",
-                    format!("unknown key {k} (never issued)"),
-                ));
-            }
             if !(p.is_finite() && *p >= 0.0) {
                 st.rejected += 1;
                 return Err(ReplayError::invalid(
@@ -380,13 +378,17 @@ impl Table {
             }
         }
         let mut out = UpdateOutcome::default();
+        let issued = (st.next_key >> KEY_INCARNATION_SHIFT << KEY_INCARNATION_SHIFT)..st.next_key;
         for (k, p) in updates {
             if st.selector.update(*k, *p) {
                 out.updated += 1;
-            } else {
+            } else if issued.contains(k) {
                 out.evicted += 1;
+            } else {
+                out.unknown += 1;
             }
         }
+        st.unknown_keys += out.unknown as u64;
         Ok(out)
     }
 
@@ -405,6 +407,7 @@ impl Table {
             sample_wait_s: st.limiter.sample_wait.as_secs_f64(),
             bytes: st.bytes,
             rejected: st.rejected,
+            unknown_keys: st.unknown_keys,
         }
     }
 
@@ -551,6 +554,9 @@ impl Table {
             if r.pos != r.bytes.len() {
                 return Err(bad("trailing bytes".into()));
             }
+            // The process that wrote this checkpoint may have issued keys
+            // after it: this incarnation issues none of them.
+            st.next_key = next_incarnation(st.next_key);
             st.episodes.retain(|_, e| e.live_items > 0);
             while st.items.len() > st.cfg.capacity {
                 st.evict_oldest();
@@ -566,6 +572,19 @@ pub struct UpdateOutcome {
     pub updated: usize,
     /// Keys whose items were evicted since they were sampled.
     pub evicted: usize,
+    /// Keys this table never issued (issued before a restore or a reset, or
+    /// never): skipped and counted ([`TableInfo::unknown_keys`]).
+    pub unknown: usize,
+}
+
+/// Item keys carry the table's incarnation above this bit: a restore from a
+/// checkpoint or a reset starts the next incarnation, so a key is never
+/// issued twice for different items (2^40 inserts per incarnation).
+pub const KEY_INCARNATION_SHIFT: u32 = 40;
+
+/// The first key of the incarnation after the one `next_key` belongs to.
+fn next_incarnation(next_key: u64) -> u64 {
+    ((next_key >> KEY_INCARNATION_SHIFT) + 1) << KEY_INCARNATION_SHIFT
 }
 
 /// Checks a step on its own: finite reward, action in range, the

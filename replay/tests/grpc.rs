@@ -127,10 +127,10 @@ fn insert_sample_update_info_and_checkpoint_over_grpc() {
             assert_eq!(n.objects[8], s.observation.objects[8] + 1.0);
         }
     }
-    let (updated, evicted) = c
+    let out = c
         .update_priorities(&batch.iter().map(|s| (s.key, 0.5)).collect::<Vec<_>>())
         .unwrap();
-    assert_eq!((updated as usize, evicted), (16, 0));
+    assert_eq!((out.updated, out.evicted, out.unknown), (16, 0, 0));
     let info = c.info().unwrap();
     assert_eq!((info.size, info.inserts), (7, 7));
     // The open sample stream draws a few batches ahead of the caller.
@@ -168,12 +168,15 @@ fn malformed_messages_are_rejected_and_the_stream_goes_on() {
         out[3]
     );
     assert_eq!(c.info().unwrap().rejected, 2);
-    // Unknown keys and bad batch sizes are INVALID_ARGUMENT.
-    match c.update_priorities(&[(999, 1.0)]) {
+    // Keys never issued are skipped and counted; bad priorities and bad
+    // batch sizes are INVALID_ARGUMENT.
+    let out = c.update_priorities(&[(999, 1.0)]).unwrap();
+    assert_eq!((out.updated, out.unknown), (0, 1));
+    match c.update_priorities(&[(0, -1.0)]) {
         Err(ReplayError::Rpc {
             code: tonic::Code::InvalidArgument,
             message,
-        }) => assert!(message.contains("999"), "{message}"),
+        }) => assert!(message.contains("finite and >= 0"), "{message}"),
         other => panic!("{other:?}"),
     }
     match c.sample(0, Duration::from_millis(10)) {

@@ -156,14 +156,20 @@ fn eviction_is_oldest_first_and_frees_whole_episodes() {
     assert_eq!(table.keys(), vec![3, 4, 5, 6, 7]);
     let info = table.info();
     assert_eq!((info.size, info.evictions, info.episodes), (5, 3, 3));
-    // Priorities for evicted keys are skipped, for never-issued keys refused.
-    let out = table.update_priorities(&[(0, 1.0), (4, 2.0)]).unwrap();
-    assert_eq!((out.updated, out.evicted), (1, 1));
+    // Priorities for evicted keys and for never-issued keys are skipped
+    // (and counted); the rest of the batch is applied.
+    let out = table
+        .update_priorities(&[(0, 1.0), (4, 2.0), (8, 1.0)])
+        .unwrap();
+    assert_eq!((out.updated, out.evicted, out.unknown), (1, 1, 1));
+    assert_eq!(table.priority(4), Some(2.0));
+    assert_eq!(table.info().unknown_keys, 1);
+    // A bad priority still refuses the whole batch.
     let e = table
-        .update_priorities(&[(8, 1.0)])
+        .update_priorities(&[(5, 1.0), (6, f64::NAN)])
         .unwrap_err()
         .to_string();
-    assert!(e.contains("unknown key 8"), "{e}");
+    assert!(e.contains("finite"), "{e}");
     // Continuing an evicted episode is refused with advice.
     let mut late = episode(0, 3).remove(2);
     late.step = 2;
@@ -433,4 +439,49 @@ fn the_constant_part_of_an_episode_is_stored_once() {
     }
     let before = table.info().bytes;
     assert!(before > constant + 5 * per_step + 2 * (4 * 120 + 8));
+}
+
+/// After a crash, the service restarts from a checkpoint older than the keys
+/// the learner holds: those keys must not name new items, and updating them
+/// must neither fail the batch nor touch another transition.
+#[test]
+fn keys_are_never_reused_after_a_restore_or_a_reset() {
+    let cfg = no_limit(100, SelectorConfig::Prioritized { alpha: 0.6 });
+    let table = Table::new(cfg).unwrap();
+    for s in episode(0, 3) {
+        table.insert(s, T).unwrap();
+    }
+    let snap = table.snapshot();
+    // Issued after the checkpoint, then the process dies.
+    let mut lost = Vec::new();
+    for s in episode(1, 3) {
+        lost.push(table.insert(s, T).unwrap());
+    }
+    let back = Table::from_snapshot(cfg, &snap).unwrap();
+    let mut fresh = Vec::new();
+    for s in episode(2, 3) {
+        fresh.push(back.insert(s, T).unwrap());
+    }
+    assert!(
+        fresh.iter().all(|k| !lost.contains(k)),
+        "{fresh:?} reuses {lost:?}"
+    );
+    // The learner's in-flight updates for the lost keys are skipped.
+    let before: Vec<_> = fresh.iter().map(|k| back.priority(*k)).collect();
+    let out = back
+        .update_priorities(&lost.iter().map(|k| (*k, 9.0)).collect::<Vec<_>>())
+        .unwrap();
+    assert_eq!((out.updated, out.unknown), (0, 3));
+    assert_eq!(
+        fresh.iter().map(|k| back.priority(*k)).collect::<Vec<_>>(),
+        before
+    );
+    // A restore of a restore moves on again, and so does a reset.
+    let again = Table::from_snapshot(cfg, &back.snapshot()).unwrap();
+    let k = again.insert(episode(3, 1).remove(0), T).unwrap();
+    assert!(!fresh.contains(&k) && !lost.contains(&k));
+    again.reset();
+    let r = again.insert(episode(4, 1).remove(0), T).unwrap();
+    assert!(r > k);
+    assert_eq!(again.update_priorities(&[(k, 1.0)]).unwrap().unknown, 1);
 }

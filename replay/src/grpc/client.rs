@@ -331,8 +331,12 @@ impl BlockingClient {
         }
     }
 
-    /// New priorities; returns (updated, evicted).
-    pub fn update_priorities(&mut self, updates: &[(u64, f64)]) -> Result<(u32, u32)> {
+    /// New priorities; returns what the service did with them (keys of
+    /// evicted items and keys it never issued are skipped and counted).
+    pub fn update_priorities(
+        &mut self,
+        updates: &[(u64, f64)],
+    ) -> Result<crate::table::UpdateOutcome> {
         let req = pb::UpdatePrioritiesRequest {
             updates: updates
                 .iter()
@@ -348,7 +352,11 @@ impl BlockingClient {
                 .block_on(client.update_priorities(authed(&token, req.clone())))
                 .map_err(rpc)?
                 .into_inner();
-            Ok((r.updated, r.evicted))
+            Ok(crate::table::UpdateOutcome {
+                updated: r.updated as usize,
+                evicted: r.evicted as usize,
+                unknown: r.unknown as usize,
+            })
         })
     }
 

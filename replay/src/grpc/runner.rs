@@ -172,6 +172,12 @@ pub fn render_metrics(i: &TableInfo, shm: Option<&ShmStats>) -> String {
         i.rejected as f64,
     );
     m(
+        "safepicking_replay_unknown_priority_keys_total",
+        "counter",
+        "Priority updates skipped: keys this service never issued (sampled before a restore or reset).",
+        i.unknown_keys as f64,
+    );
+    m(
         "safepicking_replay_samples_per_insert_ratio",
         "gauge",
         "Achieved samples per insert.",

@@ -221,6 +221,7 @@ impl Replay for ReplayService {
         Ok(Response::new(pb::UpdatePrioritiesResponse {
             updated: out.updated as u32,
             evicted: out.evicted as u32,
+            unknown: out.unknown as u32,
         }))
     }
 
