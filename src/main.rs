@@ -990,19 +990,27 @@ fn replay_serve(a: ReplayServeArgs) -> Result<()> {
             )
         };
         let local = grpc.local_addr()?;
-        println!("replay listening on {local}");
-        if !local.ip().is_loopback() && cfg.token_file.is_empty() {
-            eprintln!(
-                "warning: {local} is reachable from the network and no token_file is set: \
-                 anyone who can connect can insert into or drain the buffer"
-            );
-        }
-        if !local.ip().is_loopback() && cfg.tls_cert_file.is_empty() {
-            eprintln!("warning: {local} is reachable from the network without TLS (tls_cert_file)");
-        }
-        if let Some(m) = &metrics {
-            println!("metrics on http://{}/metrics", m.local_addr()?);
-        }
+        let metrics_addr = metrics.as_ref().map(|m| m.local_addr()).transpose()?;
+        let (no_token, no_tls) = (cfg.token_file.is_empty(), cfg.tls_cert_file.is_empty());
+        // Announced once the table is restored, so clients that wait for this
+        // line never reach a service still loading its checkpoint.
+        let ready = move || {
+            println!("replay listening on {local}");
+            if !local.ip().is_loopback() && no_token {
+                eprintln!(
+                    "warning: {local} is reachable from the network and no token_file is set: \
+                     anyone who can connect can insert into or drain the buffer"
+                );
+            }
+            if !local.ip().is_loopback() && no_tls {
+                eprintln!(
+                    "warning: {local} is reachable from the network without TLS (tls_cert_file)"
+                );
+            }
+            if let Some(m) = metrics_addr {
+                println!("metrics on http://{m}/metrics");
+            }
+        };
         let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
         let shutdown = async move {
             tokio::select! {
@@ -1011,7 +1019,7 @@ fn replay_serve(a: ReplayServeArgs) -> Result<()> {
             }
             eprintln!("shutting down: finishing requests and writing a checkpoint");
         };
-        if let Some(p) = run(cfg, grpc, metrics, shutdown).await? {
+        if let Some(p) = run(cfg, grpc, metrics, shutdown, ready).await? {
             println!("final checkpoint {}", p.display());
         }
         Ok(())

@@ -154,7 +154,7 @@ fn serve_with_token_metrics_and_checkpoint_on_sigterm() {
 
     // A restart restores the data and the counters.
     let p = spawn(&config);
-    let mut c = BlockingClient::connect(&p.grpc, cfg).unwrap();
+    let mut c = BlockingClient::connect(&p.grpc, cfg.clone()).unwrap();
     let info = c.info().unwrap();
     assert_eq!((info.size, info.inserts, info.samples), (3, 3, samples));
     // A client that keeps its connection open cannot hold the shutdown up for long.
@@ -162,6 +162,38 @@ fn serve_with_token_metrics_and_checkpoint_on_sigterm() {
     sigterm_and_wait(p);
     assert!(t.elapsed() < Duration::from_secs(15));
     drop(c);
+
+    // The newest checkpoint is corrupt and a SIGKILLed writer left its
+    // temporary directory: the service restores the older checkpoint, says
+    // so, and the next checkpoint removes the leftover.
+    let done = replay::checkpoint::list(&ckpt).unwrap();
+    let (_, newest) = done.last().unwrap();
+    let table = newest.join("table.bin");
+    let mut bytes = std::fs::read(&table).unwrap();
+    bytes[60] ^= 0xff;
+    std::fs::write(&table, bytes).unwrap();
+    let stale = ckpt.join(".tmp-ckpt-000000000009-4294967");
+    std::fs::create_dir(&stale).unwrap();
+    std::fs::write(stale.join("table.bin"), vec![0u8; 4096]).unwrap();
+    let p = spawn(&config);
+    let mut c = BlockingClient::connect(&p.grpc, cfg).unwrap();
+    assert_eq!(
+        c.info().unwrap().size,
+        3,
+        "restored from the older checkpoint"
+    );
+    drop(c);
+    sigterm_and_wait(p);
+    assert!(!stale.exists(), "the dead writer's temporary is removed");
+    let numbers: Vec<u64> = replay::checkpoint::list(&ckpt)
+        .unwrap()
+        .iter()
+        .map(|(n, _)| *n)
+        .collect();
+    assert!(
+        numbers.windows(2).all(|w| w[0] < w[1]) && numbers.len() >= 2,
+        "{numbers:?}"
+    );
 }
 
 #[test]

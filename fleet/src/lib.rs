@@ -397,6 +397,7 @@ pub fn train(
             async {
                 let _ = rx.await;
             },
+            || {},
         ));
         ReplayHost::InProcess {
             addr,

@@ -375,12 +375,48 @@ fn checkpoints_round_trip_and_partial_ones_are_ignored() {
         .unwrap();
     assert_eq!(p, good);
     assert_eq!(restored.info().inserts, 9);
-    // Corruption is an error naming the checkpoint.
+    // A newer checkpoint after a reset is numbered higher (not by inserts),
+    // so it is neither pruned nor shadowed by the older data.
+    table.reset();
+    table.insert(episode(7, 1).remove(0), T).unwrap();
+    let after_reset = checkpoint::save(&table, dir.path(), 3).unwrap();
+    assert!(after_reset > good, "{after_reset:?} after {good:?}");
+    let (p, restored) = checkpoint::restore_latest(dir.path(), cfg)
+        .unwrap()
+        .unwrap();
+    assert_eq!((p, restored.info().size), (after_reset.clone(), 1));
+    // Corruption is an error naming the checkpoint ...
+    let mut bytes = std::fs::read(after_reset.join("table.bin")).unwrap();
+    bytes[100] ^= 1;
+    std::fs::write(after_reset.join("table.bin"), bytes).unwrap();
+    let e = checkpoint::load(&after_reset, cfg)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("ckpt-") && e.contains("checksum"), "{e}");
+    // ... and a restore falls back to the newest one that loads.
+    let (p, restored) = checkpoint::restore_latest(dir.path(), cfg)
+        .unwrap()
+        .unwrap();
+    assert_eq!((p, restored.info().inserts), (good.clone(), 9));
+    // When none loads, the newest one's error, not an empty table.
     let mut bytes = std::fs::read(good.join("table.bin")).unwrap();
     bytes[100] ^= 1;
     std::fs::write(good.join("table.bin"), bytes).unwrap();
-    let e = checkpoint::load(&good, cfg).err().unwrap().to_string();
-    assert!(e.contains("ckpt-") && e.contains("checksum"), "{e}");
+    let e = checkpoint::restore_latest(dir.path(), cfg)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains(
+            &after_reset
+                .file_name()
+                .unwrap()
+                .to_string_lossy()
+                .to_string()
+        ),
+        "{e}"
+    );
 }
 
 /// An open-loop observation: the heightmap and object rows of the episode,

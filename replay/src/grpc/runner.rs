@@ -271,15 +271,18 @@ pub async fn serve_text_metrics(
     }
 }
 
-/// Runs the server: restores the newest checkpoint (if any), serves gRPC on
-/// `grpc` and metrics on `metrics`, checkpoints periodically, and on
-/// `shutdown` stops accepting work, closes the table and writes a final
-/// checkpoint. Returns the path of the final checkpoint, if one was written.
+/// Runs the server: restores the newest checkpoint (if any), calls `ready`
+/// (the moment to announce the service: the table is restored and requests
+/// are about to be served), serves gRPC on `grpc` and metrics on `metrics`,
+/// checkpoints periodically, and on `shutdown` stops accepting work, closes
+/// the table and writes a final checkpoint. Returns the path of the final
+/// checkpoint, if one was written.
 pub async fn run(
     cfg: ServeConfig,
     grpc: TcpListener,
     metrics: Option<TcpListener>,
     shutdown: impl std::future::Future<Output = ()> + Send,
+    ready: impl FnOnce() + Send,
 ) -> Result<Option<PathBuf>> {
     cfg.validate()?;
     let dir = (!cfg.checkpoint_dir.is_empty()).then(|| PathBuf::from(&cfg.checkpoint_dir));
@@ -354,6 +357,7 @@ pub async fn run(
         closer.close();
         let _ = stopping_tx.send(());
     };
+    ready();
     let server = serve(service, grpc, shutdown);
     tokio::pin!(server);
     let grace = Duration::from_secs_f64(cfg.shutdown_grace_s.max(0.0));
