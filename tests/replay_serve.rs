@@ -222,6 +222,27 @@ fn a_bad_configuration_is_refused_at_start() {
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("deadlock"), "{err}");
+    // Values that could never work are refused at start, by name, without a panic.
+    for (body, name) in [
+        ("sample_timeout_s = 1e300\n", "sample_timeout_s"),
+        ("insert_timeout_s = -1.0\n", "insert_timeout_s"),
+        ("shutdown_grace_s = nan\n", "shutdown_grace_s"),
+        ("keep_checkpoints = 0\n", "keep_checkpoints"),
+        ("[table]\nnum_actions = 0\n", "num_actions"),
+        ("[table]\nnum_classes = 0\n", "num_classes"),
+        ("[table]\nnum_classes = 300\n", "num_classes"),
+    ] {
+        std::fs::write(&config, format!("listen = \"127.0.0.1:0\"\n{body}")).unwrap();
+        let out = Command::new(env!("CARGO_BIN_EXE_safepicking"))
+            .args(["replay", "serve", "--config", config.to_str().unwrap()])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && err.contains(name) && !err.contains("panicked"),
+            "{body}: {err}"
+        );
+    }
 }
 
 #[test]

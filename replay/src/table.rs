@@ -61,6 +61,18 @@ impl TableConfig {
                 "sample_batch must be at least 1".into(),
             ));
         }
+        if self.num_actions == 0 || self.num_actions > u32::MAX as usize {
+            return Err(ReplayError::Config(format!(
+                "num_actions {} must be at least 1 (729 for the paper's action set, 972 for the reference's)",
+                self.num_actions
+            )));
+        }
+        if !(1..=255).contains(&self.num_classes) {
+            return Err(ReplayError::Config(format!(
+                "num_classes {} must be in 1..=255 (7 for the SafePicking classes)",
+                self.num_classes
+            )));
+        }
         if !(0.0..=1.0).contains(&self.beta) {
             return Err(ReplayError::Config(format!(
                 "beta {} must be in [0, 1]",

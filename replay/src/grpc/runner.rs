@@ -62,6 +62,9 @@ impl Default for ServeConfig {
     }
 }
 
+/// The longest timeout or grace period a configuration may ask for (s).
+pub const MAX_WAIT_S: f64 = 86_400.0;
+
 impl ServeConfig {
     /// Validates everything once, at start.
     pub fn validate(&self) -> Result<()> {
@@ -73,9 +76,22 @@ impl ServeConfig {
             ("insert_timeout_s", self.insert_timeout_s),
             ("sample_timeout_s", self.sample_timeout_s),
         ] {
-            if !(v > 0.0 && v.is_finite()) {
-                return Err(ReplayError::Config(format!("{name} {v} must be positive")));
+            if !(v > 0.0 && v <= MAX_WAIT_S) {
+                return Err(ReplayError::Config(format!(
+                    "{name} {v} must be positive and at most {MAX_WAIT_S} s (one day)"
+                )));
             }
+        }
+        if !(self.shutdown_grace_s >= 0.0 && self.shutdown_grace_s <= MAX_WAIT_S) {
+            return Err(ReplayError::Config(format!(
+                "shutdown_grace_s {} must be in [0, {MAX_WAIT_S}] s",
+                self.shutdown_grace_s
+            )));
+        }
+        if self.keep_checkpoints == 0 {
+            return Err(ReplayError::Config(
+                "keep_checkpoints must be at least 1 (the newest checkpoint is always kept)".into(),
+            ));
         }
         if self.tls_cert_file.is_empty() != self.tls_key_file.is_empty() {
             return Err(ReplayError::Config(
