@@ -3,7 +3,7 @@
 //! one mutex and a condition variable); insert and sample block the calling
 //! thread, so async callers run them on a blocking pool.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
@@ -19,7 +19,11 @@ use crate::selectors::{Selector, SelectorConfig};
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TableConfig {
-    /// Capacity in transitions; the oldest are evicted first.
+    /// Capacity in transitions; the oldest are evicted first. It bounds the
+    /// memory too, whatever the writers do: at most one stored observation
+    /// per live transition plus one per episode holding live transitions
+    /// (so at most `2 x capacity` observations of about 82 KB; heightmaps
+    /// and object rows shared within an episode are stored once).
     pub capacity: usize,
     pub selector: SelectorConfig,
     pub limiter: RateLimiterConfig,
@@ -156,10 +160,42 @@ struct Item {
 
 #[derive(Debug)]
 struct Episode {
-    /// Observation `t` of the episode (the last one is the latest next observation).
-    observations: Vec<Arc<PackedObservation>>,
+    /// Observation `first + i` of the episode at `i` (the last one is the
+    /// latest next observation). Those before the oldest live item are
+    /// dropped as its items are evicted, so a long or never-ending episode
+    /// holds no more observations than it has live items, plus one.
+    observations: VecDeque<Arc<PackedObservation>>,
+    /// Step index of `observations[0]`.
+    first: usize,
     live_items: usize,
     terminal: bool,
+}
+
+impl Episode {
+    /// Observation `t` (must be stored).
+    fn at(&self, t: usize) -> &Arc<PackedObservation> {
+        &self.observations[t - self.first]
+    }
+
+    /// The step index the next stored observation will have.
+    fn end(&self) -> usize {
+        self.first + self.observations.len()
+    }
+
+    /// Drops the observations before step `t`; returns the bytes freed.
+    fn drop_before(&mut self, t: usize) -> u64 {
+        let mut freed = 0;
+        while self.first < t && self.observations.len() > 1 {
+            let gone = self.observations.pop_front().expect("non-empty");
+            self.first += 1;
+            let new_front = &self.observations[0];
+            // The new front no longer shares with a predecessor: what it
+            // shared is now counted as its own.
+            let own_now = new_front.stored_bytes(None) - new_front.stored_bytes(Some(&gone));
+            freed += gone.stored_bytes(None) - own_now;
+        }
+        freed
+    }
 }
 
 pub(crate) struct State {
@@ -434,7 +470,10 @@ impl Table {
     }
 }
 
-const SNAPSHOT_MAGIC: [u8; 8] = *b"SPRPLY\x00\x01";
+/// Version 2: each episode records the step of its first stored observation.
+const SNAPSHOT_MAGIC: [u8; 8] = *b"SPRPLY\x00\x02";
+/// Version 1 (read for old checkpoints): every episode starts at step 0.
+const SNAPSHOT_MAGIC_V1: [u8; 8] = *b"SPRPLY\x00\x01";
 
 impl Table {
     /// Serialises the whole table (data, priorities, limiter counters, the
@@ -465,6 +504,7 @@ impl Table {
             b.extend_from_slice(&id.to_le_bytes());
             b.push(u8::from(ep.terminal));
             b.extend_from_slice(&(ep.observations.len() as u32).to_le_bytes());
+            b.extend_from_slice(&(ep.first as u32).to_le_bytes());
             let mut prev: Option<&PackedObservation> = None;
             for o in &ep.observations {
                 crate::codec::encode_into(&mut b, o, prev);
@@ -494,9 +534,10 @@ impl Table {
     pub fn from_snapshot(cfg: TableConfig, bytes: &[u8]) -> Result<Self> {
         use crate::codec::{decode, Reader};
         let bad = |m: String| ReplayError::invalid("snapshot", m);
-        if bytes.len() < 12 || bytes[..8] != SNAPSHOT_MAGIC {
+        if bytes.len() < 12 || (bytes[..8] != SNAPSHOT_MAGIC && bytes[..8] != SNAPSHOT_MAGIC_V1) {
             return Err(bad("not a replay snapshot (bad magic or version)".into()));
         }
+        let v1 = bytes[..8] == SNAPSHOT_MAGIC_V1;
         let (body, crc) = bytes.split_at(bytes.len() - 4);
         if crc32fast::hash(body) != u32::from_le_bytes(crc.try_into().expect("4")) {
             return Err(bad("checksum mismatch (corrupt or truncated)".into()));
@@ -519,20 +560,22 @@ impl Table {
                 let id = r.u64()?;
                 let terminal = r.u8()? == 1;
                 let n_obs = r.u32()?;
-                let mut observations: Vec<Arc<PackedObservation>> =
-                    Vec::with_capacity(n_obs as usize);
+                let first = if v1 { 0 } else { r.u32()? as usize };
+                let mut observations: VecDeque<Arc<PackedObservation>> =
+                    VecDeque::with_capacity(n_obs as usize);
                 let mut bytes_ep = 0;
                 for _ in 0..n_obs {
-                    let prev = observations.last().map(|a| a.as_ref());
+                    let prev = observations.back().map(|a| a.as_ref());
                     let o = decode(&mut r, prev)?;
                     bytes_ep += o.stored_bytes(prev);
-                    observations.push(Arc::new(o));
+                    observations.push_back(Arc::new(o));
                 }
                 st.bytes += bytes_ep;
                 st.episodes.insert(
                     id,
                     Episode {
                         observations,
+                        first,
                         live_items: 0,
                         terminal,
                     },
@@ -556,7 +599,7 @@ impl Table {
                     .get_mut(&item.episode)
                     .ok_or_else(|| bad(format!("item {key} refers to a missing episode")))?;
                 let next_needed = item.step as usize + usize::from(!item.terminal);
-                if next_needed >= ep.observations.len() || key >= next_key {
+                if (item.step as usize) < ep.first || next_needed >= ep.end() || key >= next_key {
                     return Err(bad(format!("item {key} is inconsistent with its episode")));
                 }
                 ep.live_items += 1;
@@ -653,7 +696,7 @@ impl State {
                 if ep.terminal {
                     return bad(format!("episode {} already ended", s.episode));
                 }
-                let want = ep.observations.len() as u32 - 1;
+                let want = ep.end() as u32 - 1;
                 if k != want {
                     return bad(format!(
                         "episode {}: step {k} out of order, expected {want}",
@@ -667,22 +710,23 @@ impl State {
 
     fn store(&mut self, s: InsertStep) -> u64 {
         let ep = self.episodes.entry(s.episode).or_insert_with(|| Episode {
-            observations: Vec::new(),
+            observations: VecDeque::new(),
+            first: 0,
             live_items: 0,
             terminal: false,
         });
         let mut added = 0u64;
         if let Some(o) = s.observation {
             added += o.stored_bytes(None);
-            ep.observations.push(Arc::new(o));
+            ep.observations.push_back(Arc::new(o));
         }
         if let Some(mut o) = s.next_observation {
             // The heightmap and the object rows are estimated once per
             // episode: identical ones are stored once.
-            let prev = ep.observations.last().expect("step 0 stored first");
+            let prev = ep.observations.back().expect("step 0 stored first");
             o.share_with(prev);
             added += o.stored_bytes(Some(prev));
-            ep.observations.push(Arc::new(o));
+            ep.observations.push_back(Arc::new(o));
         }
         ep.live_items += 1;
         ep.terminal |= s.terminal;
@@ -726,6 +770,11 @@ impl State {
                 }
                 self.bytes = self.bytes.saturating_sub(freed);
                 self.episodes.remove(&item.episode);
+            } else {
+                // Items leave oldest first, so no live item of this episode
+                // needs an observation before the next step's.
+                let freed = ep.drop_before(item.step as usize + 1);
+                self.bytes = self.bytes.saturating_sub(freed);
             }
         }
     }
@@ -743,10 +792,10 @@ impl State {
                 key: sel.key,
                 probability: sel.probability,
                 weight: (size * sel.probability).powf(-beta) as f32,
-                observation: ep.observations[t].clone(),
+                observation: ep.at(t).clone(),
                 action: item.action,
                 reward: item.reward,
-                next_observation: (!item.terminal).then(|| ep.observations[t + 1].clone()),
+                next_observation: (!item.terminal).then(|| ep.at(t + 1).clone()),
                 policy_version: item.policy_version,
             });
         }

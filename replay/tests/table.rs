@@ -521,3 +521,69 @@ fn keys_are_never_reused_after_a_restore_or_a_reset() {
     assert!(r > k);
     assert_eq!(again.update_priorities(&[(k, 1.0)]).unwrap().unknown, 1);
 }
+
+/// A writer that never ends its episode cannot grow the table past its
+/// capacity: the observations of evicted steps are freed as they go.
+#[test]
+fn memory_is_bounded_by_capacity_for_an_episode_that_never_ends() {
+    let cfg = no_limit(20, SelectorConfig::Uniform);
+    let table = Table::new(cfg).unwrap();
+    // Every observation with its own heightmap: the worst case for memory.
+    let o = |t: u32| obs(0.1 + 0.001 * t as f32, t as f32);
+    let per_obs = o(0).stored_bytes(None);
+    for t in 0..600u32 {
+        table
+            .insert(
+                InsertStep {
+                    episode: 9,
+                    step: t,
+                    observation: (t == 0).then(|| o(0)),
+                    action: 0,
+                    reward: 0.0,
+                    terminal: false,
+                    next_observation: Some(o(t + 1)),
+                    policy_version: 0,
+                },
+                T,
+            )
+            .unwrap();
+        let info = table.info();
+        assert!(info.size <= 20);
+        assert!(
+            info.bytes <= 21 * per_obs,
+            "step {t}: {} bytes held for {} items",
+            info.bytes,
+            info.size
+        );
+    }
+    assert_eq!(table.info().bytes, 21 * per_obs);
+    // The transitions still link the right observations ...
+    let check = |t: &Table| {
+        for s in t.sample(40, T).unwrap() {
+            let n = s.next_observation.as_ref().unwrap();
+            assert_eq!(n.objects[8], s.observation.objects[8] + 1.0);
+            assert!(s.observation.objects[8] >= 580.0);
+        }
+    };
+    check(&table);
+    // ... through a checkpoint too, with the same accounting.
+    let back = Table::from_snapshot(cfg, &table.snapshot()).unwrap();
+    assert_eq!(back.info().bytes, table.info().bytes);
+    check(&back);
+    // The episode goes on after the restore.
+    back.insert(
+        InsertStep {
+            episode: 9,
+            step: 600,
+            observation: None,
+            action: 0,
+            reward: 0.0,
+            terminal: true,
+            next_observation: None,
+            policy_version: 0,
+        },
+        T,
+    )
+    .unwrap();
+    assert_eq!(back.info().size, 20);
+}
