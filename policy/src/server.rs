@@ -40,6 +40,73 @@ pub struct PolicyService {
     reference: Arc<ActionSet>,
 }
 
+/// Most objects a Plan request may carry (the network reads 8 rows; the
+/// simulator's cost grows with every object).
+pub const MAX_PLAN_OBJECTS: usize = 32;
+/// Half-size of the workspace box that object positions must lie in (m, base frame).
+pub const WORKSPACE_M: f64 = 2.0;
+/// Farthest a Plan's grasp point may be from the target's origin (m): the
+/// largest SafePicking object is 0.25 m long.
+pub const MAX_GRASP_DISTANCE_M: f64 = 0.3;
+/// Largest height (m) or position coordinate an observation may hold: far
+/// beyond any pile, well inside what the network computes with.
+pub const MAX_OBSERVED_M: f32 = 10.0;
+
+/// Refuses observations whose values no pile gives and that make the
+/// network's output meaningless: heights or positions beyond
+/// [`MAX_OBSERVED_M`], quaternion parts beyond 2 in size, and, for networks
+/// that read poses, no object at all.
+pub fn check_physical(o: &sim::Observation, reads_poses: bool) -> Result<()> {
+    let bad = |field: &'static str, msg: String| Err(PolicyError::invalid(field, msg));
+    let pixels = o.heightmap.len() / 2;
+    if let Some(h) = o.heightmap[..pixels]
+        .iter()
+        .find(|h| h.abs() > MAX_OBSERVED_M)
+    {
+        return bad(
+            "heights",
+            format!("a height of {h} m: heights must be within +-{MAX_OBSERVED_M} m"),
+        );
+    }
+    if o.grasp_xy.iter().any(|v| v.abs() > MAX_OBSERVED_M) {
+        return bad(
+            "grasp_xy",
+            format!("{:?} m is outside +-{MAX_OBSERVED_M} m", o.grasp_xy),
+        );
+    }
+    let row = o.object_row_len();
+    let c = o.num_classes;
+    for (k, r) in o.objects.chunks(row).enumerate() {
+        if r[1 + c..4 + c].iter().any(|v| v.abs() > MAX_OBSERVED_M)
+            || r[4 + c..].iter().any(|v| v.abs() > 2.0)
+        {
+            return bad(
+                "objects",
+                format!(
+                    "row {k}: position beyond +-{MAX_OBSERVED_M} m or quaternion parts beyond 2"
+                ),
+            );
+        }
+    }
+    for (k, r) in o.ee_history.chunks(7).enumerate() {
+        if r[..3].iter().any(|v| v.abs() > MAX_OBSERVED_M) || r[3..].iter().any(|v| v.abs() > 2.0) {
+            return bad(
+                "ee_history",
+                format!(
+                    "row {k}: position beyond +-{MAX_OBSERVED_M} m or quaternion parts beyond 2"
+                ),
+            );
+        }
+    }
+    if reads_poses && !o.object_mask.iter().any(|m| *m) {
+        return bad(
+            "object_mask",
+            "no object: this network reads the object poses and needs at least one".into(),
+        );
+    }
+    Ok(())
+}
+
 fn motion(set: &ActionSet, action: usize) -> Result<(pb::Motion, bool)> {
     let a = set
         .decode(action)
@@ -106,11 +173,13 @@ impl PolicyService {
         }
     }
 
-    /// Checks an observation for the current model and converts it.
+    /// Checks an observation for the current model and converts it: shapes,
+    /// finite values, and values a pile can have (see [`check_physical`]).
     fn observation(
         &self,
         o: Option<proto::replay::Observation>,
         num_classes: usize,
+        reads_poses: bool,
     ) -> Result<sim::Observation> {
         let o = o.ok_or_else(|| PolicyError::invalid("observation", "missing"))?;
         let invalid = |e: replay::ReplayError| match e {
@@ -120,7 +189,9 @@ impl PolicyService {
         let packed =
             replay::grpc::convert::observation_from_proto(o, "observation").map_err(invalid)?;
         packed.check(num_classes, "observation").map_err(invalid)?;
-        Ok(packed.unpack())
+        let obs = packed.unpack();
+        check_physical(&obs, reads_poses)?;
+        Ok(obs)
     }
 
     async fn q_values(&self, obs: sim::Observation) -> Result<(Vec<f32>, u64)> {
@@ -132,7 +203,8 @@ impl PolicyService {
     async fn act_inner(&self, r: pb::ActRequest) -> Result<pb::ActResponse> {
         let info = self.worker.info();
         let net = info.net.ok_or(PolicyError::NoParameters)?;
-        let obs = self.observation(r.observation, net.num_classes)?;
+        let reads_poses = net.kind != qnet::ModelKind::Conv;
+        let obs = self.observation(r.observation, net.num_classes, reads_poses)?;
         if let Some(a) = r
             .valid_actions
             .iter()
@@ -147,6 +219,12 @@ impl PolicyService {
             ));
         }
         let (q, version) = self.q_values(obs).await?;
+        if q.iter().any(|v| !v.is_finite()) {
+            return Err(PolicyError::invalid(
+                "observation",
+                "the network's Q-values are not finite for this observation",
+            ));
+        }
         let action = best_action(&q, &r.valid_actions);
         let (m, terminate) = motion(self.actions(net.action_set), action)?;
         Ok(pb::ActResponse {
@@ -160,6 +238,15 @@ impl PolicyService {
 
     fn scene(&self, r: &pb::PlanRequest) -> Result<(Vec<PileObject>, usize, [f32; 3])> {
         let n = self.cfg.objects.len();
+        if r.objects.len() > MAX_PLAN_OBJECTS {
+            return Err(PolicyError::invalid(
+                "objects",
+                format!(
+                    "{} objects: a plan takes at most {MAX_PLAN_OBJECTS} (piles have 8)",
+                    r.objects.len()
+                ),
+            ));
+        }
         let mut objects = Vec::with_capacity(r.objects.len());
         for (i, o) in r.objects.iter().enumerate() {
             if o.class_index as usize >= n {
@@ -178,6 +265,18 @@ impl PolicyService {
                 return Err(PolicyError::invalid(
                     "objects",
                     format!("object {i}: pose must be finite with a non-zero quaternion"),
+                ));
+            }
+            if p.x.abs() > WORKSPACE_M
+                || p.y.abs() > WORKSPACE_M
+                || !(-0.1..=WORKSPACE_M).contains(&p.z)
+            {
+                return Err(PolicyError::invalid(
+                    "objects",
+                    format!(
+                        "object {i}: position ({:.3}, {:.3}, {:.3}) m is outside the robot's workspace (|x|, |y| <= {WORKSPACE_M} m, -0.1 <= z <= {WORKSPACE_M} m, base frame)",
+                        p.x, p.y, p.z
+                    ),
                 ));
             }
             objects.push(PileObject {
@@ -199,6 +298,19 @@ impl PolicyService {
         let g = [r.grasp_x, r.grasp_y, r.grasp_z];
         if g.iter().any(|x| !x.is_finite()) {
             return Err(PolicyError::invalid("grasp", "must be finite"));
+        }
+        let t = objects[r.target as usize].position;
+        let d = ((g[0] - t[0] as f64).powi(2)
+            + (g[1] - t[1] as f64).powi(2)
+            + (g[2] - t[2] as f64).powi(2))
+        .sqrt();
+        if d > MAX_GRASP_DISTANCE_M {
+            return Err(PolicyError::invalid(
+                "grasp",
+                format!(
+                    "{d:.3} m from the target's origin: a grasp point on the target is within {MAX_GRASP_DISTANCE_M} m of it"
+                ),
+            ));
         }
         Ok((objects, r.target as usize, g.map(|x| x as f32)))
     }

@@ -223,10 +223,22 @@ fn malformed_requests_are_refused_counted_and_serving_goes_on() {
     nan.heights = h.into();
     let mut classes = good.clone();
     classes.num_classes = 6;
+    // Finite but no pile's: heights of 3e38, a pose at 1e30, no object at all.
+    let mut huge = good.clone();
+    let mut h = huge.heights.to_vec();
+    h[0..4].copy_from_slice(&3e38f32.to_le_bytes());
+    huge.heights = h.into();
+    let mut far = good.clone();
+    far.objects[8] = 1e30;
+    let mut empty = good.clone();
+    empty.object_mask = vec![0u8; 8].into();
     let cases = [
         (req(short, vec![]), "heights"),
         (req(nan, vec![]), "non-finite"),
         (req(classes, vec![]), "classes"),
+        (req(huge, vec![]), "heights must be within"),
+        (req(far, vec![]), "row 0: position"),
+        (req(empty, vec![]), "no object"),
         (req(good.clone(), vec![5, 729]), "valid_actions"),
         (
             pb::ActRequest {
@@ -258,7 +270,7 @@ fn malformed_requests_are_refused_counted_and_serving_goes_on() {
     assert!(c.act_raw(req(good, vec![])).is_ok());
     assert!(metrics
         .render()
-        .contains("safepicking_policy_rejected_total 5"));
+        .contains("safepicking_policy_rejected_total 8"));
 }
 
 #[test]
@@ -331,10 +343,43 @@ fn plan_rolls_the_policy_in_the_simulator_from_given_poses() {
         prev = tool;
     }
     assert!(plan.translation.is_finite() && plan.translation >= 0.0);
-    // A bad scene is INVALID_ARGUMENT.
-    let (code, msg) = code(c.plan(pb::PlanRequest { target: 99, ..req }).unwrap_err());
-    assert_eq!(code, tonic::Code::InvalidArgument, "{msg}");
+    // A bad scene is INVALID_ARGUMENT: a target that is not there, a grasp
+    // far from the target, an object outside the workspace, too many objects.
+    let (code_, msg) = code(
+        c.plan(pb::PlanRequest {
+            target: 99,
+            ..req.clone()
+        })
+        .unwrap_err(),
+    );
+    assert_eq!(code_, tonic::Code::InvalidArgument, "{msg}");
     assert!(msg.contains("target"), "{msg}");
+    let far_grasp = pb::PlanRequest {
+        grasp_x: grasp.x + 10.0,
+        ..req.clone()
+    };
+    let (code_, msg) = code(c.plan(far_grasp).unwrap_err());
+    assert!(
+        code_ == tonic::Code::InvalidArgument && msg.contains("grasp"),
+        "{msg}"
+    );
+    let mut outside = req.clone();
+    outside.objects[0].pose.as_mut().unwrap().x = 1e300;
+    let (code_, msg) = code(c.plan(outside).unwrap_err());
+    assert!(
+        code_ == tonic::Code::InvalidArgument && msg.contains("workspace"),
+        "{msg}"
+    );
+    let mut crowd = req.clone();
+    let o = crowd.objects[0].clone();
+    crowd.objects.extend(std::iter::repeat_n(o, 200));
+    let t0 = std::time::Instant::now();
+    let (code_, msg) = code(c.plan(crowd).unwrap_err());
+    assert!(
+        code_ == tonic::Code::InvalidArgument && msg.contains("at most"),
+        "{msg}"
+    );
+    assert!(t0.elapsed() < std::time::Duration::from_secs(5));
 }
 
 #[test]
