@@ -778,11 +778,9 @@ fn eval(a: EvalArgs) -> Result<()> {
                 s.seconds,
                 s.seconds_per_episode
             );
-            if i < summaries.len() {
-                let prev = summaries.remove(i);
-                summaries.insert(i, prev.merge(s));
-            } else {
-                summaries.push(s);
+            match summaries.get_mut(i) {
+                Some(earlier) => earlier.merge(s),
+                None => summaries.push(s),
             }
         }
         tried += batch.len();

@@ -182,22 +182,21 @@ impl EvalSummary {
         }
     }
 
-    /// This summary and `more` (the same method on other piles) as one.
-    pub fn merge(self, more: EvalSummary) -> Self {
-        let mut failures = self.failures;
+    /// Adds `more` (the same method on other piles) to this summary.
+    pub fn merge(&mut self, more: EvalSummary) {
         for (k, v) in more.failures {
-            *failures.entry(k).or_insert(0) += v;
+            *self.failures.entry(k).or_insert(0) += v;
         }
-        let mut results = self.results;
+        let mut results = std::mem::take(&mut self.results);
         results.extend(more.results);
-        Self::from_results(
+        *self = Self::from_results(
             &self.method,
             &self.object_set,
             self.piles_requested + more.piles_requested,
             results,
-            failures,
+            std::mem::take(&mut self.failures),
             self.seconds + more.seconds,
-        )
+        );
     }
 }
 
@@ -433,7 +432,8 @@ mod tests {
         let mut a = summary("naive", vec![episode(2, 1.0, true)]);
         a.failures.insert("motion timeout".into(), 1);
         let b = summary("naive", vec![episode(1, 3.0, true)]);
-        let m = a.merge(b);
+        a.merge(b);
+        let m = a;
         assert_eq!(m.piles_requested, 8);
         assert_eq!(m.results.iter().map(|r| r.seed).collect::<Vec<_>>(), [1, 2]);
         assert!((m.translation.mean - 2.0).abs() < 1e-9);
