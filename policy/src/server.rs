@@ -74,24 +74,25 @@ pub fn check_physical(o: &sim::Observation, reads_poses: bool) -> Result<()> {
             format!("{:?} m is outside +-{MAX_OBSERVED_M} m", o.grasp_xy),
         );
     }
-    let row = o.object_row_len();
-    let c = o.num_classes;
-    for (k, r) in o.objects.chunks(row).enumerate() {
-        if r[1 + c..4 + c].iter().any(|v| v.abs() > MAX_OBSERVED_M)
-            || r[4 + c..].iter().any(|v| v.abs() > 2.0)
-        {
+    // A pose: position (3) then quaternion (4).
+    let pose_ok = |p: &[f32]| {
+        p[..3].iter().all(|v| v.abs() <= MAX_OBSERVED_M) && p[3..].iter().all(|v| v.abs() <= 2.0)
+    };
+    let rows = o
+        .objects
+        .chunks(o.object_row_len())
+        .map(|r| &r[1 + o.num_classes..]);
+    let history = o.ee_history.chunks(sim::observation::POSE_DIM);
+    for (field, mut poses) in [
+        (
+            "objects",
+            Box::new(rows) as Box<dyn Iterator<Item = &[f32]>>,
+        ),
+        ("ee_history", Box::new(history)),
+    ] {
+        if let Some(k) = poses.position(|p| !pose_ok(p)) {
             return bad(
-                "objects",
-                format!(
-                    "row {k}: position beyond +-{MAX_OBSERVED_M} m or quaternion parts beyond 2"
-                ),
-            );
-        }
-    }
-    for (k, r) in o.ee_history.chunks(7).enumerate() {
-        if r[..3].iter().any(|v| v.abs() > MAX_OBSERVED_M) || r[3..].iter().any(|v| v.abs() > 2.0) {
-            return bad(
-                "ee_history",
+                field,
                 format!(
                     "row {k}: position beyond +-{MAX_OBSERVED_M} m or quaternion parts beyond 2"
                 ),

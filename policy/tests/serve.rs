@@ -371,7 +371,7 @@ fn plan_rolls_the_policy_in_the_simulator_from_given_poses() {
         "{msg}"
     );
     let mut crowd = req.clone();
-    let o = crowd.objects[0].clone();
+    let o = crowd.objects[0];
     crowd.objects.extend(std::iter::repeat_n(o, 200));
     let t0 = std::time::Instant::now();
     let (code_, msg) = code(c.plan(crowd).unwrap_err());
