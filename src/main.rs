@@ -924,6 +924,23 @@ fn bench_learner(a: BenchLearnerArgs) -> Result<()> {
         r.target_s
     );
     println!("| action choice, 1 observation (s) | {:.5} |", r.act_s);
+    println!("| scoring | {} |", r.scoring);
+    println!(
+        "| target max, libtorch operators (s) | {:.4} |",
+        r.target_libtorch_s
+    );
+    println!(
+        "| action choice, libtorch operators (s) | {:.5} |",
+        r.act_libtorch_s
+    );
+    println!(
+        "| target max GFLOP (8 objects) / GFLOP/s fused / libtorch | {:.1} / {:.1} / {:.1} |",
+        r.target_gflop, r.target_gflops, r.target_libtorch_gflops
+    );
+    println!(
+        "| anchors: fp32 SGEMM 4096 / bf16 GEMM 1024 in libtorch (GFLOP/s) | {:.1} / {:.1} |",
+        r.sgemm_gflops, r.bf16_gemm_gflops
+    );
     if let Some(path) = a.json {
         std::fs::write(&path, serde_json::to_string_pretty(&r)?)
             .with_context(|| format!("writing {}", path.display()))?;

@@ -3,11 +3,11 @@
 use std::time::Instant;
 
 use qnet::batch::synthetic_observation;
-use qnet::{ModelKind, NetConfig, QNet};
+use qnet::{ModelKind, NetConfig, QNet, Scoring};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use sim::actions::ActionSetKind;
-use tch::Device;
+use tch::{Device, Kind, Tensor};
 
 use crate::dqn::{Batch, Dqn, DqnConfig, TransitionRef};
 use crate::error::Result;
@@ -45,6 +45,49 @@ pub struct LearnerBench {
     pub target_s: f64,
     /// Mean seconds to score every action of one observation.
     pub act_s: f64,
+    /// How every motion was scored (`Fused(..)` or `Libtorch`).
+    pub scoring: String,
+    /// The same target max and action choice with the libtorch operators
+    /// (the path before the fused kernels), for comparison in one run.
+    pub target_libtorch_s: f64,
+    pub act_libtorch_s: f64,
+    /// Nominal multiply-adds x 2 of one target max (8 objects per state),
+    /// and the rate each path reached.
+    pub target_gflop: f64,
+    pub target_gflops: f64,
+    pub target_libtorch_gflops: f64,
+    /// Anchors measured in the same run: one 4096 x 4096 fp32 matrix
+    /// product in libtorch, and a 1024 x 1024 bf16 one (far slower where the CPU has no bf16 arithmetic).
+    pub sgemm_gflops: f64,
+    pub bf16_gemm_gflops: f64,
+}
+
+/// FLOPs of scoring one observation's every motion, 8 objects (multiply-adds x 2).
+fn score_flops(model: ModelKind, motions: usize, heads: usize) -> f64 {
+    let d = 32.0;
+    let layer = d * 3.0 * d + d * d + 2.0 * d * 64.0 + 2.0 * 8.0 * d; // per token
+    let per_motion = match model {
+        ModelKind::Fusion => 8.0 * (d * d + 4.0 * layer) + d * heads as f64,
+        ModelKind::Pose => 8.0 * 4.0 * layer + d * heads as f64,
+        ModelKind::Conv | ModelKind::FusionLite => 64.0 * 64.0 + 64.0 * heads as f64,
+    };
+    2.0 * per_motion * motions as f64
+}
+
+/// GFLOP/s of one `n x n` matrix product of `kind` in libtorch (best of 3).
+pub fn gemm_gflops(n: i64, kind: Kind) -> f64 {
+    let a = Tensor::randn([n, n], (Kind::Float, Device::Cpu)).to_kind(kind);
+    let b = Tensor::randn([n, n], (Kind::Float, Device::Cpu)).to_kind(kind);
+    let _ = a.matmul(&b); // warm-up
+    let best = (0..3)
+        .map(|_| {
+            let t = Instant::now();
+            let c = a.matmul(&b);
+            let _ = c.numel();
+            t.elapsed().as_secs_f64()
+        })
+        .fold(f64::INFINITY, f64::min);
+    2.0 * (n as f64).powi(3) / best / 1e9
 }
 
 /// Runs the benchmark on synthetic observations (8 objects each).
@@ -83,13 +126,31 @@ pub fn run(p: LearnerBenchParams) -> Result<LearnerBench> {
     }
     let target_s = t.elapsed().as_secs_f64();
     let updates = n as f64;
-    let act_net: &QNet = &dqn.online;
-    act_net.q_values_one(&obs[0])?; // warm-up
+    let time_acts = |net: &QNet| -> Result<f64> {
+        net.q_values_one(&obs[0])?; // warm-up
+        let t = Instant::now();
+        for i in 0..p.acts.max(1) {
+            net.q_values_one(&obs[i % obs.len()])?;
+        }
+        Ok(t.elapsed().as_secs_f64() / p.acts.max(1) as f64)
+    };
+    let act_s = time_acts(&dqn.online)?;
+    let scoring = format!("{:?}", dqn.target.scoring());
+    // The libtorch path, for comparison.
+    dqn.target.set_scoring(Scoring::Libtorch);
+    dqn.online.set_scoring(Scoring::Libtorch);
+    let _ = dqn.targets(&batch);
     let t = Instant::now();
-    for i in 0..p.acts.max(1) {
-        act_net.q_values_one(&obs[i % obs.len()])?;
+    for _ in 0..n {
+        let _ = dqn.targets(&batch);
     }
-    let act_s = t.elapsed().as_secs_f64() / p.acts.max(1) as f64;
+    let target_libtorch_s = t.elapsed().as_secs_f64() / updates;
+    let act_libtorch_s = time_acts(&dqn.online)?;
+    let heads = net.head() as usize;
+    let next_states = ts.iter().filter(|t| t.next_obs.is_some()).count();
+    let motions = dqn.online.num_actions() / heads;
+    let target_gflop = score_flops(p.model, motions, heads) * next_states as f64 / 1e9;
+    let target_s = target_s / updates;
     Ok(LearnerBench {
         model: p.model.to_string(),
         actions: p.actions.to_string(),
@@ -100,7 +161,15 @@ pub fn run(p: LearnerBenchParams) -> Result<LearnerBench> {
         parameters: dqn.online.num_parameters(),
         update_s: total / updates,
         updates_per_s: updates / total,
-        target_s: target_s / updates,
+        target_s,
         act_s,
+        scoring,
+        target_libtorch_s,
+        act_libtorch_s,
+        target_gflop,
+        target_gflops: target_gflop / target_s,
+        target_libtorch_gflops: target_gflop / target_libtorch_s,
+        sgemm_gflops: gemm_gflops(4096, Kind::Float),
+        bf16_gemm_gflops: gemm_gflops(1024, Kind::BFloat16),
     })
 }

@@ -4,6 +4,8 @@
 use tch::nn::{Init, Path};
 use tch::{Kind, Tensor};
 
+use crate::fused::{self, Dense};
+
 /// A linear layer `y = x W^T + b`. [`Linear::partial`] applies a column range
 /// of `W`, so a layer over concatenated inputs can be evaluated part by part
 /// (the same math, without materialising the concatenation).
@@ -46,6 +48,44 @@ impl Linear {
     pub fn partial(&self, x: &Tensor, start: i64, len: i64) -> Tensor {
         x.linear::<Tensor>(&self.w.narrow(1, start, len), None)
     }
+
+    /// Columns `start..start + len` for the fused kernels, with the bias or
+    /// without (zeros).
+    pub fn dense(&self, start: usize, len: usize, bias: bool) -> Dense {
+        let s = self.w.size();
+        let (n, k) = (s[0] as usize, s[1] as usize);
+        let b = bias.then(|| host(&self.b));
+        Dense::from_torch(&host(&self.w), n, k, start, len, b.as_deref())
+    }
+
+    /// The whole layer for the fused kernels.
+    pub fn dense_all(&self) -> Dense {
+        self.dense(0, self.w.size()[1] as usize, true)
+    }
+}
+
+/// A tensor's values, row-major, as `f32` on the host. Contiguous CPU
+/// float tensors (parameters, encoder outputs) are read in place, without a
+/// libtorch call per tensor: the fused kernels read about 60 per action
+/// choice.
+pub(crate) fn host(t: &Tensor) -> Vec<f32> {
+    if t.device() == tch::Device::Cpu && t.kind() == Kind::Float && t.is_contiguous() {
+        let n = t.numel();
+        if n == 0 {
+            return Vec::new();
+        }
+        // SAFETY: a contiguous CPU float tensor holds `numel` f32 values
+        // from `data_ptr` (which accounts for the storage offset); `t` is
+        // borrowed, so the storage outlives the copy.
+        return unsafe { std::slice::from_raw_parts(t.data_ptr() as *const f32, n) }.to_vec();
+    }
+    let t = t
+        .detach()
+        .to_device(tch::Device::Cpu)
+        .to_kind(Kind::Float)
+        .contiguous()
+        .view([-1]);
+    Vec::<f32>::try_from(&t).expect("a float tensor converts to Vec<f32>")
 }
 
 /// The reference heightmap encoder: six 3x3 convolutions (4, 8, 16, 24, 32, 64
@@ -158,6 +198,21 @@ impl EncoderLayer {
         }
     }
 
+    /// This layer for the fused kernels.
+    pub fn fused(&self) -> fused::Layer {
+        let d = self.out_proj.w.size()[0] as usize;
+        let qkv_w = host(&self.in_proj_w);
+        let qkv_b = host(&self.in_proj_b);
+        fused::Layer {
+            qkv: Dense::from_torch(&qkv_w, 3 * d, d, 0, d, Some(&qkv_b)),
+            out: self.out_proj.dense_all(),
+            ff1: self.linear1.dense_all(),
+            ff2: self.linear2.dense_all(),
+            norm1: (host(&self.norm1.0), host(&self.norm1.1)),
+            norm2: (host(&self.norm2.0), host(&self.norm2.1)),
+        }
+    }
+
     /// `x`: `N x O x d`; `key_bias`: `N x 1 x 1 x O`, 0 where a key may be
     /// attended to (present objects) and -inf elsewhere.
     pub fn forward(&self, x: &Tensor, key_bias: &Tensor, train: bool) -> Tensor {
@@ -207,6 +262,11 @@ impl ObjectTransformer {
                 .map(|i| EncoderLayer::new(&(&p / i), d, heads, ff, dropout))
                 .collect(),
         }
+    }
+
+    /// The layers for the fused kernels.
+    pub fn fused(&self) -> Vec<fused::Layer> {
+        self.layers.iter().map(EncoderLayer::fused).collect()
     }
 
     /// `x`: `N x O x d`, `mask`: `N x O` booleans (present objects). Returns

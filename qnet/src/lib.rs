@@ -9,6 +9,9 @@
 //!   actions the environment reports infeasible.
 //! * [`blob`]: versioned, self-describing parameter blobs that actors load.
 //! * [`device`]: GPU when present, CPU otherwise, from the same binary.
+//! * [`fused`]: the CPU kernels that score every motion in evaluation mode
+//!   (action choice, the target network's max); [`Scoring`] picks them or
+//!   the libtorch path.
 //!
 //! Thread safety: a `QNet` is `Send` but not `Sync` (libtorch modules are
 //! not); give each thread its own copy, loaded from a blob.
@@ -17,6 +20,7 @@ pub mod batch;
 pub mod blob;
 pub mod device;
 pub mod error;
+pub mod fused;
 pub mod layers;
 pub mod nets;
 pub mod policy;
@@ -115,6 +119,28 @@ impl NetConfig {
     }
 }
 
+/// How [`QNet::q_values`] and [`QNet::q_max`] score every motion. Training
+/// passes (`q_taken`) always run in libtorch.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Scoring {
+    /// Batched libtorch operators (any device).
+    Libtorch,
+    /// The fused CPU kernels ([`fused`]) with the given instruction set, on
+    /// `tch::get_num_threads()` threads. Only used on the CPU.
+    Fused(fused::Isa),
+}
+
+impl Scoring {
+    /// The default for a device: fused kernels on the CPU (the fastest
+    /// instruction set the CPU has), libtorch on a GPU.
+    pub fn default_for(device: Device) -> Scoring {
+        match device {
+            Device::Cpu => Scoring::Fused(fused::Isa::detect()),
+            _ => Scoring::Libtorch,
+        }
+    }
+}
+
 enum Net {
     Fusion(Fusion),
     FusionLite(FusionLite),
@@ -130,6 +156,7 @@ pub struct QNet {
     /// `M x 6` motion features of the action set, on the device.
     motions: Tensor,
     num_q: usize,
+    scoring: Scoring,
 }
 
 impl std::fmt::Debug for QNet {
@@ -166,7 +193,104 @@ impl QNet {
             cfg,
             motions,
             num_q: set.len(),
+            scoring: Scoring::default_for(device),
         }
+    }
+
+    /// How every motion is scored ([`Scoring::default_for`] the device
+    /// unless set).
+    pub fn scoring(&self) -> Scoring {
+        self.scoring
+    }
+
+    /// Chooses how every motion is scored; the fused kernels are ignored
+    /// off the CPU. Panics if `Fused(Avx2Fma)` is asked of a CPU without
+    /// AVX2 and FMA.
+    pub fn set_scoring(&mut self, scoring: Scoring) {
+        if scoring == Scoring::Fused(fused::Isa::Avx2Fma) {
+            assert_eq!(
+                fused::Isa::detect(),
+                fused::Isa::Avx2Fma,
+                "this CPU lacks AVX2/FMA"
+            );
+        }
+        self.scoring = scoring;
+    }
+
+    /// The action-dependent layers of `fusion` / `pose` for the fused
+    /// kernels (a copy of the current parameters); `None` for the others.
+    pub fn fused_token_net(&self) -> Option<fused::TokenNet> {
+        match &self.net {
+            Net::Fusion(n) => Some(n.fused()),
+            Net::Pose(n) => Some(n.fused()),
+            _ => None,
+        }
+    }
+
+    /// Every motion scored by the fused kernels (`B x M x H` for
+    /// [`fused::Reduce::All`], `B` for `Max`), or `None` where they do not
+    /// apply (libtorch scoring or a GPU).
+    fn fused_scores(
+        &self,
+        obs: &ObsBatch,
+        enc: &Encoded,
+        motions: &Tensor,
+        reduce: fused::Reduce,
+    ) -> Option<Tensor> {
+        let Scoring::Fused(isa) = self.scoring else {
+            return None;
+        };
+        if self.device() != Device::Cpu {
+            return None;
+        }
+        let threads = tch::get_num_threads().max(1) as usize;
+        let b = obs.len() as usize;
+        let m = motions.size()[0] as usize;
+        let (q, h) = match (&self.net, enc) {
+            (Net::Fusion(_) | Net::Pose(_), Encoded::Tokens { pre, mix, mask }) => {
+                let (tn, act) = match &self.net {
+                    Net::Fusion(n) => (n.fused(), n.action_part(motions)),
+                    Net::Pose(n) => (n.fused(), n.action_part(motions)),
+                    _ => unreachable!(),
+                };
+                let pre = layers::host(pre);
+                let mix = mix.as_ref().map(layers::host);
+                let act = layers::host(&act);
+                let mask_t = mask.to_device(Device::Cpu).contiguous().view([-1]);
+                let mask = Vec::<bool>::try_from(&mask_t).expect("a bool mask");
+                let x = fused::TokenInputs {
+                    b,
+                    pre: &pre,
+                    mix: mix.as_deref(),
+                    mask: &mask,
+                    act: &act,
+                    m,
+                };
+                (tn.score(&x, reduce, isa, threads), tn.heads())
+            }
+            (Net::Conv(_) | Net::FusionLite(_), Encoded::Flat(pre)) => {
+                let (fnet, act) = match &self.net {
+                    Net::Conv(n) => (n.fused(), n.action_part(motions)),
+                    Net::FusionLite(n) => (n.fused(), n.action_part(motions)),
+                    _ => unreachable!(),
+                };
+                let pre = layers::host(pre);
+                let act = layers::host(&act);
+                let x = fused::FlatInputs {
+                    b,
+                    pre: &pre,
+                    act: &act,
+                    m,
+                };
+                (fnet.score(&x, reduce, isa, threads), fnet.heads())
+            }
+            _ => unreachable!("each network encodes its own kind"),
+        };
+        let t = Tensor::from_slice(&q);
+        Some(match reduce {
+            fused::Reduce::All => t.view([b as i64, m as i64, h as i64]),
+            fused::Reduce::Max => t,
+        })
     }
 
     /// The configuration.
@@ -221,7 +345,8 @@ impl QNet {
     pub fn q_values(&self, obs: &ObsBatch) -> Tensor {
         tch::no_grad(|| {
             let enc = self.encode(obs, false);
-            self.score(&enc, Actions::All(&self.motions), false)
+            self.fused_scores(obs, &enc, &self.motions, fused::Reduce::All)
+                .unwrap_or_else(|| self.score(&enc, Actions::All(&self.motions), false))
                 .reshape([obs.len(), self.num_q as i64])
         })
     }
@@ -248,11 +373,15 @@ impl QNet {
     }
 
     /// The largest Q-value over all actions of each observation, `B`, in
-    /// evaluation mode without gradients; motions are scored `chunk` at a
-    /// time to bound memory (the result does not depend on `chunk`).
+    /// evaluation mode without gradients; the libtorch path scores `chunk`
+    /// motions at a time to bound memory (the result does not depend on
+    /// `chunk`; the fused kernels tile on their own).
     pub fn q_max(&self, obs: &ObsBatch, chunk: usize) -> Tensor {
         tch::no_grad(|| {
             let enc = self.encode(obs, false);
+            if let Some(q) = self.fused_scores(obs, &enc, &self.motions, fused::Reduce::Max) {
+                return q;
+            }
             let m = self.motions.size()[0];
             let chunk = (chunk.max(1) as i64).min(m);
             let mut best: Option<Tensor> = None;

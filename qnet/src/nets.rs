@@ -12,6 +12,7 @@ use tch::nn::Path;
 use tch::Tensor;
 
 use crate::batch::ObsBatch;
+use crate::fused::{FlatNet, TokenNet};
 use crate::layers::{ConvEncoder, Linear, ObjectTransformer};
 
 const EE: i64 = (EE_HISTORY * POSE_DIM) as i64;
@@ -109,6 +110,20 @@ impl Fusion {
         }
     }
 
+    /// The action part of the first token layer, `M x D`.
+    pub fn action_part(&self, act: &Tensor) -> Tensor {
+        self.fc_pose.partial(act, self.tdim + EE, ACT)
+    }
+
+    /// The action-dependent layers for the fused kernels.
+    pub fn fused(&self) -> TokenNet {
+        TokenNet {
+            mix: Some(self.fc_mix.dense(D as usize, D as usize, false)),
+            layers: self.transformer.fused(),
+            head: self.head.dense_all(),
+        }
+    }
+
     pub fn score(&self, enc: &Encoded, actions: Actions, train: bool) -> Tensor {
         let Encoded::Tokens { pre, mix, mask } = enc else {
             unreachable!("fusion encodes tokens")
@@ -180,6 +195,20 @@ impl PoseOnly {
         }
     }
 
+    /// The action part of the first token layer, `M x D`.
+    pub fn action_part(&self, act: &Tensor) -> Tensor {
+        self.fc.partial(act, self.tdim + EE, ACT)
+    }
+
+    /// The action-dependent layers for the fused kernels.
+    pub fn fused(&self) -> TokenNet {
+        TokenNet {
+            mix: None,
+            layers: self.transformer.fused(),
+            head: self.head.dense_all(),
+        }
+    }
+
     pub fn score(&self, enc: &Encoded, actions: Actions, train: bool) -> Tensor {
         let Encoded::Tokens { pre, mask, .. } = enc else {
             unreachable!("pose encodes tokens")
@@ -219,6 +248,19 @@ impl ConvOnly {
             .forward(&self.conv.forward(&obs.heightmap))
             .relu();
         Encoded::Flat(self.fc1.partial(&raw, 0, D) + self.fc1.partial(&obs.ee, D, EE) + &self.fc1.b)
+    }
+
+    /// The action part of the first layer, `M x 64`.
+    pub fn action_part(&self, act: &Tensor) -> Tensor {
+        self.fc1.partial(act, D + EE, ACT)
+    }
+
+    /// The action-dependent layers for the fused kernels.
+    pub fn fused(&self) -> FlatNet {
+        FlatNet {
+            fc2: self.fc2.dense_all(),
+            head: self.head.dense_all(),
+        }
     }
 
     pub fn score(&self, enc: &Encoded, actions: Actions, _train: bool) -> Tensor {
@@ -283,6 +325,19 @@ impl FusionLite {
     pub fn encode(&self, obs: &ObsBatch, train: bool) -> Encoded {
         let e = self.embed(obs, train);
         Encoded::Flat(self.fc1.partial(&e, 0, D) + &self.fc1.b)
+    }
+
+    /// The action part of the first action layer, `M x 64`.
+    pub fn action_part(&self, act: &Tensor) -> Tensor {
+        self.fc1.partial(act, D, ACT)
+    }
+
+    /// The action-dependent layers for the fused kernels.
+    pub fn fused(&self) -> FlatNet {
+        FlatNet {
+            fc2: self.fc2.dense_all(),
+            head: self.head.dense_all(),
+        }
     }
 
     pub fn score(&self, enc: &Encoded, actions: Actions, _train: bool) -> Tensor {
