@@ -497,6 +497,8 @@ fn reexec_with_huge_pages() {
 }
 
 fn run(cli: Cli) -> Result<()> {
+    // A misspelt SAFEPICKING_SCORING is an error here, not a warning later.
+    qnet::Scoring::from_env()?;
     match cli.command {
         Command::Piles(PilesCommand::Generate(a)) => piles_generate(a),
         Command::Piles(PilesCommand::Scene(a)) => piles_scene(a),

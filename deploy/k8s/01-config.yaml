@@ -42,6 +42,13 @@ data:
     min_size_to_sample = 1000       # the learner waits for this many transitions
     error_buffer = 1024.0
 
+    # Cost per update at batch 128 on a 2-core CPU (AMD EPYC, `safepicking bench
+    # learner`, BENCHMARKS.md): fusion 0.85-0.96 s, pose 0.68 s, fusion-lite
+    # 0.22-0.25 s, conv 0.18-0.20 s; about a quarter of that at batch 32. In
+    # training with one actor on the same cores, fusion at batch 128 ran 0.93
+    # updates/s (1 000 iterations in about 18 minutes, 12 000 in about 3.6 h);
+    # the defaults are the reference's (fusion, batch 128). For a first run on
+    # such a machine, fusion-lite or conv at batch 32 learn in minutes.
     [learner]
     model = "fusion"                # fusion, fusion-lite, conv, pose
     action_set = "paper"            # "paper" (729) or "reference" (972)
@@ -58,7 +65,7 @@ data:
 
     [learner.dqn]
     gamma = 0.9
-    max_chunk = 9                   # motions per pass of the target max
+    max_chunk = 9                   # motions per pass of the target max (libtorch path only: GPU or SAFEPICKING_SCORING=libtorch)
 
     [learner.dqn.adam]
     lr = 0.001

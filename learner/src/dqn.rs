@@ -25,9 +25,11 @@ pub struct DqnConfig {
     pub gamma: f64,
     pub adam: AdamConfig,
     pub target: TargetUpdate,
-    /// Motions scored per pass when taking the target network's max. Small
-    /// passes stay in cache: for `fusion` at batch 128 on 2 cores, 9 motions
-    /// a pass took 1.1-1.3 s against 2.4 s for 81 and 4.1 s for all 729.
+    /// Motions scored per pass when the target network's max runs on
+    /// libtorch's operators (a GPU, or `SAFEPICKING_SCORING=libtorch`; the
+    /// CPU's fused kernels tile on their own). Small passes stay in cache:
+    /// for `fusion` at batch 128 on 2 cores, 9 motions a pass took 1.1-1.3 s
+    /// against 2.4 s for 81 and 4.1 s for all 729.
     pub max_chunk: usize,
 }
 

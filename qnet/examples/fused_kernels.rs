@@ -1,7 +1,12 @@
-//! Times the fused scoring kernels alone (no encoder, no libtorch):
-//! `cargo run -p qnet --example fused_kernels -- [threads] [objects]`.
-//! Prints seconds and GFLOP/s for one `fusion` target max at batch 128 over
-//! 729 motions.
+//! Times the fused scoring kernels (BENCHMARKS.md, "Fused CPU kernels"):
+//!
+//! * `cargo run -p qnet --example fused_kernels -- [threads] [objects] [fast]`:
+//!   one `fusion` target max at batch 128 over 729 motions, the kernels
+//!   alone (no encoder), seconds and GFLOP/s, fastest kernels then portable
+//!   (`fast`: the fastest only);
+//! * `... -- gemm`: the matrix-product kernel alone on 96-row blocks;
+//! * `... -- act`: one action choice of every network, libtorch and fused,
+//!   on one and two threads.
 
 use std::time::Instant;
 

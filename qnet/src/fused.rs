@@ -772,7 +772,8 @@ mod avx2 {
     }
 
     /// Rows per register block: 5 x 16 columns is 10 accumulators, 2 weight
-    /// vectors and the broadcasts (6 rows spilled an accumulator every step).
+    /// vectors and the broadcasts (with 6 rows the compiler spilled one
+    /// accumulator every step; 5 measured the same speed, with room).
     const ROWS: usize = 5;
 
     /// `R` rows (stride `K`) times the `K x 16` weight block at `w` (row

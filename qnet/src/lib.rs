@@ -131,11 +131,39 @@ pub enum Scoring {
 }
 
 impl Scoring {
+    /// The environment variable that overrides [`Scoring::default_for`] in
+    /// every process: `libtorch`, `fused` (the fastest kernels the CPU has)
+    /// or `portable` (the fused kernels without intrinsics).
+    pub const ENV: &'static str = "SAFEPICKING_SCORING";
+
+    /// The override in `SAFEPICKING_SCORING`, if set; an unknown value is
+    /// a [`QnetError::Config`] naming the accepted ones.
+    pub fn from_env() -> Result<Option<Scoring>> {
+        match std::env::var(Self::ENV).ok().as_deref() {
+            None | Some("") => Ok(None),
+            Some("fused") => Ok(Some(Scoring::Fused(fused::Isa::detect()))),
+            Some("portable") => Ok(Some(Scoring::Fused(fused::Isa::Portable))),
+            Some("libtorch") => Ok(Some(Scoring::Libtorch)),
+            Some(other) => Err(QnetError::Config(format!(
+                "{}={other:?}: expected libtorch, fused or portable",
+                Self::ENV
+            ))),
+        }
+    }
+
     /// The default for a device: fused kernels on the CPU (the fastest
-    /// instruction set the CPU has), libtorch on a GPU.
+    /// instruction set the CPU has), libtorch on a GPU, unless
+    /// `SAFEPICKING_SCORING` says otherwise (an unknown value there is
+    /// ignored with a warning on stderr; binaries check it at start with
+    /// [`Scoring::from_env`]).
     pub fn default_for(device: Device) -> Scoring {
-        match device {
-            Device::Cpu => Scoring::Fused(fused::Isa::detect()),
+        let chosen = Self::from_env().unwrap_or_else(|e| {
+            eprintln!("warning: {e}; using the default");
+            None
+        });
+        match (device, chosen) {
+            (Device::Cpu, Some(s)) => s,
+            (Device::Cpu, None) => Scoring::Fused(fused::Isa::detect()),
             _ => Scoring::Libtorch,
         }
     }
