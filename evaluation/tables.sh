@@ -7,7 +7,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-target/debug/safepicking}
 LEARNED=${LEARNED:-policies/fusion-lite,policies/conv}
-SAME_BUDGET=${SAME_BUDGET:-policies/fusion-lite-3k,policies/conv-3k,policies/pose}
+SAME_BUDGET=${SAME_BUDGET:-policies/fusion,policies/fusion-lite-3k,policies/conv-3k,policies/pose}
 methods=naive,heuristic,rrt-connect,learned
 
 # Table I and II on ycb7 (600 common valid piles from 9000).
