@@ -18,7 +18,7 @@ methods=naive,heuristic,rrt-connect,learned
 # The same-budget comparison (3 000 iterations).
 "$BIN" eval --method heuristic,rrt-connect,learned --checkpoint "$SAME_BUDGET" --valid 600 \
     --piles-dir .cache/eval-piles --json evaluation/budget3k-table1.json --png evaluation/budget3k-table1.png
-"$BIN" eval --method heuristic,rrt-connect,learned --checkpoint "$SAME_BUDGET,policies/fusion-noise" --valid 600 --noise \
+"$BIN" eval --method heuristic,rrt-connect,learned --checkpoint "$SAME_BUDGET,policies/fusion-noise,policies/pose-noise" --valid 600 --noise \
     --piles-dir .cache/eval-piles --json evaluation/budget3k-table2.json --png evaluation/budget3k-table2.png
 # Table I on the paper's seven YCB meshes (policies trained on ycb7).
 if [ -d ../shared/ycb ]; then
