@@ -38,7 +38,7 @@ const MOTIONS_PER_ITEM: usize = 48;
 /// Work (multiply-adds) below which one more thread does not pay: starting
 /// a thread, and sharing the cores with libtorch's OpenMP workers that spin
 /// after each operator, cost more than small calls gain (measured: a
-/// `conv` / `fusion-lite` action choice, 3 M multiply-adds, took 2.1 ms on
+/// `fusion-lite` action choice, 3 M multiply-adds, took 2.1 ms on
 /// one thread and 4.8 ms on two; a `fusion` one, 210 M, 11.6 and 10.2 ms).
 const MACS_PER_THREAD: usize = 25_000_000;
 
