@@ -218,6 +218,28 @@ fn the_documented_configs_parse_and_the_training_one_holds_the_defaults() {
         e.contains("learner.batch") && e.contains("sample_batch"),
         "{e}"
     );
+    // The evaluation actor's piles (validation piles from 8000 by default)
+    // may not be piles the actors train on.
+    assert_eq!(cfg.eval.first_pile, 8000);
+    std::fs::write(&bad, "[actor]\npiles = 8010\n").unwrap();
+    let e = fleet::TrainConfig::load(&bad)
+        .unwrap()
+        .validate()
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("overlap the actors' training piles 0..8010"),
+        "{e}"
+    );
+    std::fs::write(&bad, "[actor]\npiles = 8000\n").unwrap();
+    fleet::TrainConfig::load(&bad).unwrap().validate().unwrap();
+    std::fs::write(&bad, "[actor]\npiles = 8010\n[eval]\nfirst_pile = 9000\n").unwrap();
+    fleet::TrainConfig::load(&bad).unwrap().validate().unwrap();
+    for name in ["policy-fusion", "policy-fusion-lite", "policy-fusion-b128"] {
+        let c = fleet::TrainConfig::load(&root.join(format!("config/{name}.toml"))).unwrap();
+        c.validate().unwrap();
+        assert_eq!(c.eval.first_pile, 8000, "{name}");
+    }
 }
 
 #[test]

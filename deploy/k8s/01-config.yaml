@@ -95,8 +95,8 @@ data:
     # suction_max_force = 300.0     # a breaking suction (N); absent: the grasp holds, as
     #                               # in the reference; a drop ends the episode with -1
 
-    [eval]                          # the evaluation actor: the greedy policy on unseen piles
+    [eval]                          # the evaluation actor: the greedy policy on piles the actors never train on
     every = 1000                    # iterations between evaluations (0: never) -> RUN/eval.csv
     piles = 50                      # seeds first_pile .. first_pile + piles
-    first_pile = 9000
-    pile_dir = ".cache/eval-piles"
+    first_pile = 8000               # validation piles (the test piles are 9000 and up)
+    pile_dir = ".cache/val-piles"

@@ -16,7 +16,10 @@ use sim::{EnvConfig, Environment, Finish, PickingEnv, PileSource, SimError};
 pub struct EvalConfig {
     /// Iterations between evaluations (0: never).
     pub every: u64,
-    /// Piles per evaluation, seeds `first_pile ..`.
+    /// Piles per evaluation, seeds `first_pile ..`: by default the
+    /// validation piles from 8000 (EVALUATION.md chooses checkpoints on
+    /// them; the test piles are 9000 and up). Must not overlap the actors'
+    /// training piles.
     pub piles: u64,
     pub first_pile: u64,
     pub pile_dir: PathBuf,
@@ -27,8 +30,8 @@ impl Default for EvalConfig {
         Self {
             every: 1000,
             piles: 50,
-            first_pile: 9000,
-            pile_dir: PathBuf::from(".cache/eval-piles"),
+            first_pile: 8000,
+            pile_dir: PathBuf::from(".cache/val-piles"),
         }
     }
 }

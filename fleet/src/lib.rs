@@ -206,10 +206,18 @@ impl TrainConfig {
                 self.learner.batch, self.replay.table.sample_batch
             )));
         }
-        if self.eval.first_pile < 9000 {
+        let (e0, e1) = (
+            self.eval.first_pile,
+            self.eval.first_pile.saturating_add(self.eval.piles),
+        );
+        let (t0, t1) = (
+            self.actor.first_pile,
+            self.actor.first_pile.saturating_add(self.actor.piles),
+        );
+        if self.eval.every > 0 && e0 < t1 && t0 < e1 {
             return Err(FleetError::Config(format!(
-                "eval.first_pile {} must be 9000 or more (unseen evaluation piles)",
-                self.eval.first_pile
+                "eval piles {e0}..{e1} overlap the actors' training piles {t0}..{t1} \
+                 (eval.first_pile: use validation piles from 8000 or test piles from 9000)"
             )));
         }
         self.replay.validate()?;
