@@ -289,6 +289,10 @@ fn an_actor_killed_with_sigkill_is_restarted_and_training_goes_on() {
         out.contains("it 150 ") && out.contains("restarts 1"),
         "{out}"
     );
+    // The restarted actor counts from 0; the run's env_steps does not go back.
+    let rows = fleet::read_metrics(&dir.path().join("run")).unwrap();
+    let steps = column(&rows, "env_steps");
+    assert!(steps.windows(2).all(|w| w[0] <= w[1]), "{steps:?}");
 }
 
 #[test]
@@ -332,6 +336,9 @@ fn a_launcher_killed_with_sigkill_takes_its_actors_along_and_resumes_from_checkp
     assert!(out.contains("it 150 "), "{out}");
     let rows = fleet::read_metrics(&dir.path().join("run")).unwrap();
     assert_eq!(*column(&rows, "started_at").last().unwrap(), 100.0);
+    // The resumed launch counts its actors' steps on from the first's.
+    let steps = column(&rows, "env_steps");
+    assert!(steps.windows(2).all(|w| w[0] <= w[1]), "{steps:?}");
 }
 
 #[test]

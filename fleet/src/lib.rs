@@ -234,6 +234,13 @@ pub struct Progress {
     pub learner: LearnerStatus,
     /// Latest status of each actor (index = actor id).
     pub actors: Vec<Option<ActorStatus>>,
+    /// Which start of each actor `actors` holds the status of.
+    #[serde(skip)]
+    pub status_incarnation: Vec<u64>,
+    /// Environment steps of actor processes that have ended, and (on a
+    /// resumed run) of the earlier launches, from the last metrics.csv row:
+    /// [`Progress::env_steps`] never goes back when an actor restarts.
+    pub retired_env_steps: u64,
     pub actor_restarts: u64,
     /// Replay service restarts (when it runs as its own process).
     pub replay_restarts: u64,
@@ -245,8 +252,37 @@ pub struct Progress {
 }
 
 impl Progress {
+    /// Environment steps of the whole run: every actor process's, including
+    /// those that ended and earlier launches of a resumed run.
     pub fn env_steps(&self) -> u64 {
-        self.actors.iter().flatten().map(|a| a.env_steps).sum()
+        self.retired_env_steps
+            + self
+                .actors
+                .iter()
+                .flatten()
+                .map(|a| a.env_steps)
+                .sum::<u64>()
+    }
+
+    /// A status line from start `incarnation` of actor `id` (ignored when a
+    /// later start of it has reported already).
+    pub fn actor_status(&mut self, id: usize, incarnation: u64, s: ActorStatus) {
+        if self.status_incarnation.len() < self.actors.len() {
+            self.status_incarnation.resize(self.actors.len(), 0);
+        }
+        if incarnation >= self.status_incarnation[id] {
+            self.status_incarnation[id] = incarnation;
+            self.actors[id] = Some(s);
+        }
+    }
+
+    /// Start `incarnation` of actor `id` ended after `last` (its last
+    /// status, if any): its steps move to [`Progress::retired_env_steps`].
+    pub fn actor_ended(&mut self, id: usize, incarnation: u64, last: Option<&ActorStatus>) {
+        self.retired_env_steps += last.map_or(0, |s| s.env_steps);
+        if self.status_incarnation.get(id) == Some(&incarnation) {
+            self.actors[id] = None;
+        }
     }
 
     pub fn env_steps_per_s(&self) -> f64 {
@@ -347,6 +383,27 @@ struct ActorProc {
     next_start: Instant,
 }
 
+/// `env_steps` of the last row of an existing metrics.csv (0 without one or
+/// with an unreadable last row): a resumed run counts on from there.
+fn last_env_steps(csv: &Path) -> u64 {
+    let Ok(text) = std::fs::read_to_string(csv) else {
+        return 0;
+    };
+    let col = CSV_HEADER.split(',').position(|c| c == "env_steps");
+    let last = text
+        .lines()
+        .rev()
+        .find(|l| !l.trim().is_empty() && !l.starts_with("elapsed_s"));
+    match (col, last) {
+        (Some(c), Some(l)) => l
+            .split(',')
+            .nth(c)
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(0),
+        _ => 0,
+    }
+}
+
 /// Runs the fleet until the learner reaches `learner.iterations` or `stop`
 /// is set; then stops the actors, checkpoints the learner and the replay
 /// table. `exe` is the `safepicking` binary (for the actor processes).
@@ -432,6 +489,8 @@ pub fn train(
     // The learner, on its own thread.
     let progress = Arc::new(Mutex::new(Progress {
         actors: vec![None; cfg.actors],
+        status_incarnation: vec![0; cfg.actors],
+        retired_env_steps: last_env_steps(&run.join("metrics.csv")),
         ..Progress::default()
     }));
     let learner_stop = Arc::new(AtomicBool::new(false));
@@ -517,7 +576,7 @@ pub fn train(
             next_start: Instant::now(),
         })
         .collect();
-    let spawn_actor = |id: usize| -> std::io::Result<Child> {
+    let spawn_actor = |id: usize, incarnation: u64| -> std::io::Result<Child> {
         let mut child = Command::new(exe)
             .args(["actor", "--config"])
             .arg(&config_path)
@@ -538,14 +597,24 @@ pub fn train(
         let out = child.stdout.take().expect("piped");
         let p = progress.clone();
         std::thread::spawn(move || {
+            let mut last = None;
             for line in BufReader::new(out).lines() {
                 let Ok(line) = line else { break };
                 if let Some(j) = line.strip_prefix("status ") {
                     if let Ok(s) = serde_json::from_str::<ActorStatus>(j) {
-                        p.lock().unwrap_or_else(|e| e.into_inner()).actors[id] = Some(s);
+                        p.lock().unwrap_or_else(|e| e.into_inner()).actor_status(
+                            id,
+                            incarnation,
+                            s.clone(),
+                        );
+                        last = Some(s);
                     }
                 }
             }
+            // The process is gone (its stdout closed): keep its steps.
+            p.lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .actor_ended(id, incarnation, last.as_ref());
         });
         Ok(child)
     };
@@ -576,7 +645,7 @@ pub fn train(
             }
             if a.child.is_none() && Instant::now() >= a.next_start && !stop.load(Ordering::Relaxed)
             {
-                match spawn_actor(id) {
+                match spawn_actor(id, a.restarts) {
                     Ok(c) => {
                         eprintln!("actor {id} started (pid {})", c.id());
                         a.child = Some(c);
