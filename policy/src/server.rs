@@ -468,8 +468,11 @@ pub async fn serve(
 ) -> Result<(), tonic::transport::Error> {
     let (mut health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<PolicyServer<PolicyService>>().await;
+    // The descriptor set holds every service of the project; advertise only
+    // the one served here.
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+        .with_service_name(<PolicyServer<PolicyService> as tonic::server::NamedService>::NAME)
         .build_v1()
         .expect("descriptor set is valid");
     let max = service.cfg.max_message_bytes;

@@ -418,3 +418,40 @@ fn tls_and_token_together() {
             .is_err()
     );
 }
+
+#[test]
+fn reflection_lists_the_policy_service_only() {
+    use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
+    use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
+    use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
+    use tonic_reflection::pb::v1::ServerReflectionRequest;
+    tch::manual_seed(1);
+    let net = QNet::new(net_config(), Device::Cpu);
+    let metrics = Arc::new(Metrics::default());
+    let worker = Worker::start(Some(net), 1, "test".into(), 8, Device::Cpu, metrics);
+    let server = start(worker, config(None));
+    let names = server._rt.block_on(async {
+        let ch = tonic::transport::Endpoint::from_shared(server.addr.clone())
+            .unwrap()
+            .connect()
+            .await
+            .unwrap();
+        let req = ServerReflectionRequest {
+            host: String::new(),
+            message_request: Some(MessageRequest::ListServices(String::new())),
+        };
+        let mut stream = ServerReflectionClient::new(ch)
+            .server_reflection_info(tokio_stream::iter([req]))
+            .await
+            .unwrap()
+            .into_inner();
+        let r = stream.message().await.unwrap().unwrap();
+        let Some(MessageResponse::ListServicesResponse(l)) = r.message_response else {
+            panic!("{r:?}")
+        };
+        l.service.into_iter().map(|s| s.name).collect::<Vec<_>>()
+    });
+    // Not the replay service or the learner's parameter source, which share
+    // the descriptor set.
+    assert_eq!(names, ["safepicking.policy.v1.Policy"]);
+}

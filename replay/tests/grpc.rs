@@ -216,7 +216,34 @@ fn malformed_messages_are_rejected_and_the_stream_goes_on() {
             tonic_health::pb::health_check_response::ServingStatus::Serving as i32
         );
         let _ = pb::InfoRequest {};
+        // Reflection lists the replay service, not the other services of
+        // the shared descriptor set (policy, parameters).
+        assert_eq!(list_services(ch).await, ["safepicking.replay.v1.Replay"]);
     });
+}
+
+/// The services a server's reflection lists, sorted.
+async fn list_services(ch: tonic::transport::Channel) -> Vec<String> {
+    use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
+    use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
+    use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
+    use tonic_reflection::pb::v1::ServerReflectionRequest;
+    let req = ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(MessageRequest::ListServices(String::new())),
+    };
+    let mut stream = ServerReflectionClient::new(ch)
+        .server_reflection_info(tokio_stream::iter([req]))
+        .await
+        .unwrap()
+        .into_inner();
+    let r = stream.message().await.unwrap().unwrap();
+    let Some(MessageResponse::ListServicesResponse(l)) = r.message_response else {
+        panic!("{r:?}")
+    };
+    let mut names: Vec<String> = l.service.into_iter().map(|s| s.name).collect();
+    names.sort();
+    names
 }
 
 #[test]
