@@ -191,6 +191,11 @@ struct PolicyServeArgs {
     /// Most concurrent Act queries answered by one forward pass.
     #[arg(long, default_value_t = 32)]
     max_batch: usize,
+    /// Seconds open connections get to finish after SIGTERM or Ctrl-C
+    /// before the server stops anyway (a client holding an idle connection
+    /// would otherwise keep it up).
+    #[arg(long, default_value_t = 5.0)]
+    shutdown_grace_s: f64,
     #[command(flatten)]
     objects: ObjectsArg,
 }
@@ -1198,6 +1203,14 @@ fn read_token(path: &Option<PathBuf>) -> Result<Option<String>> {
 }
 
 fn policy_serve(a: PolicyServeArgs) -> Result<()> {
+    if !(a.shutdown_grace_s >= 0.0 && a.shutdown_grace_s <= replay::grpc::runner::MAX_WAIT_S) {
+        bail!(
+            "--shutdown-grace-s {} must be in [0, {}] s",
+            a.shutdown_grace_s,
+            replay::grpc::runner::MAX_WAIT_S
+        );
+    }
+    let grace = std::time::Duration::from_secs_f64(a.shutdown_grace_s);
     let tls = match (&a.tls_cert_file, &a.tls_key_file) {
         (Some(c), Some(k)) => Some(replay::grpc::server::TlsIdentity {
             cert_pem: std::fs::read(c).with_context(|| format!("reading {}", c.display()))?,
@@ -1256,7 +1269,7 @@ fn policy_serve(a: PolicyServeArgs) -> Result<()> {
         if let Some(m) = &metrics {
             println!("metrics on http://{}/metrics", m.local_addr()?);
         }
-        policy::run::run(worker, opts.service, grpc, metrics, shutdown).await?;
+        policy::run::run(worker, opts.service, grpc, metrics, shutdown, grace).await?;
         Ok(())
     })
 }

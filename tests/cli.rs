@@ -362,3 +362,55 @@ fn every_shipped_policy_loads_and_evaluates() {
         assert_eq!(seeds.get_or_insert_with(|| s.clone()), &s, "{method}");
     }
 }
+
+#[test]
+fn serve_stops_after_its_grace_period_while_a_client_holds_an_idle_connection() {
+    use std::io::{BufRead, BufReader};
+    use std::time::{Duration, Instant};
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut child = bin()
+        .args(["serve", "--checkpoint"])
+        .arg(root.join("policies/fusion-lite"))
+        .args(["--listen", "127.0.0.1:0", "--metrics-listen", ""])
+        .args(["--shutdown-grace-s", "1"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut out = BufReader::new(child.stdout.take().unwrap());
+    let mut line = String::new();
+    let addr = loop {
+        line.clear();
+        assert!(out.read_line(&mut line).unwrap() > 0, "server exited early");
+        if let Some(a) = line.trim().strip_prefix("policy listening on ") {
+            break format!("http://{a}");
+        }
+    };
+    // A client that connects, asks once, and then keeps its connection idle.
+    let mut client = policy::client::PolicyClient::connect(&addr, None, None).unwrap();
+    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
+    let obs = qnet::batch::synthetic_observation(&mut rng, 4, 7);
+    client.act(&obs, &[], false).unwrap();
+    let t = Instant::now();
+    assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGTERM) }, 0);
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        if t.elapsed() > Duration::from_secs(15) {
+            let _ = child.kill();
+            panic!("the server did not stop within 15 s of SIGTERM");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert!(status.success(), "{status}");
+    assert!(
+        t.elapsed() >= Duration::from_millis(900),
+        "{:?}",
+        t.elapsed()
+    );
+    drop(client);
+    // A grace period that cannot be waited out is refused.
+    let (ok, _, err) = run(&["serve", "--shutdown-grace-s", "nan"]);
+    assert!(!ok && err.contains("--shutdown-grace-s"), "{err}");
+}

@@ -68,19 +68,37 @@ pub async fn start_worker(opts: &ServeOptions) -> Result<Worker> {
     })
 }
 
-/// Serves `worker` over gRPC on `grpc` (and metrics on `metrics`) until `shutdown`.
+/// Serves `worker` over gRPC on `grpc` (and metrics on `metrics`) until
+/// `shutdown`; open connections then get `grace` to finish, after which the
+/// server stops anyway (idle client connections would hold a graceful
+/// shutdown forever).
 pub async fn run(
     worker: Worker,
     service: PolicyConfig,
     grpc: TcpListener,
     metrics: Option<TcpListener>,
     shutdown: impl std::future::Future<Output = ()> + Send,
+    grace: std::time::Duration,
 ) -> Result<()> {
     if let Some(l) = metrics {
         tokio::spawn(serve_metrics(l, worker.clone()));
     }
     let service = PolicyService::new(worker, service);
-    serve(service, grpc, shutdown)
-        .await
-        .map_err(|e| PolicyError::Load(format!("gRPC server: {e}")))
+    let (stopping_tx, stopping_rx) = tokio::sync::oneshot::channel::<()>();
+    let shutdown = async move {
+        shutdown.await;
+        let _ = stopping_tx.send(());
+    };
+    let server = serve(service, grpc, shutdown);
+    tokio::pin!(server);
+    tokio::select! {
+        r = &mut server => r.map_err(|e| PolicyError::Load(format!("gRPC server: {e}")))?,
+        _ = async {
+            let _ = stopping_rx.await;
+            tokio::time::sleep(grace).await;
+        } => {
+            tracing::warn!("connections still open after {grace:?}; stopping anyway");
+        }
+    }
+    Ok(())
 }
