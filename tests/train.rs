@@ -208,12 +208,15 @@ fn the_documented_configs_parse_and_the_training_one_holds_the_defaults() {
     // A bad value is refused at start with the field named.
     let dir = tempfile::tempdir().unwrap();
     let bad = dir.path().join("bad.toml");
-    std::fs::write(&bad, "[learner]\nbatch = 64\n").unwrap();
-    let e = fleet::TrainConfig::load(&bad)
-        .unwrap()
-        .validate()
-        .unwrap_err()
-        .to_string();
+    let refused = |text: &str| {
+        std::fs::write(&bad, text).unwrap();
+        fleet::TrainConfig::load(&bad)
+            .unwrap()
+            .validate()
+            .unwrap_err()
+            .to_string()
+    };
+    let e = refused("[learner]\nbatch = 64\n");
     assert!(
         e.contains("learner.batch") && e.contains("sample_batch"),
         "{e}"
@@ -221,12 +224,7 @@ fn the_documented_configs_parse_and_the_training_one_holds_the_defaults() {
     // The evaluation actor's piles (validation piles from 8000 by default)
     // may not be piles the actors train on.
     assert_eq!(cfg.eval.first_pile, 8000);
-    std::fs::write(&bad, "[actor]\npiles = 8010\n").unwrap();
-    let e = fleet::TrainConfig::load(&bad)
-        .unwrap()
-        .validate()
-        .unwrap_err()
-        .to_string();
+    let e = refused("[actor]\npiles = 8010\n");
     assert!(
         e.contains("overlap the actors' training piles 0..8010"),
         "{e}"

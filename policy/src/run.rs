@@ -89,16 +89,7 @@ pub async fn run(
         shutdown.await;
         let _ = stopping_tx.send(());
     };
-    let server = serve(service, grpc, shutdown);
-    tokio::pin!(server);
-    tokio::select! {
-        r = &mut server => r.map_err(|e| PolicyError::Load(format!("gRPC server: {e}")))?,
-        _ = async {
-            let _ = stopping_rx.await;
-            tokio::time::sleep(grace).await;
-        } => {
-            tracing::warn!("connections still open after {grace:?}; stopping anyway");
-        }
-    }
-    Ok(())
+    replay::grpc::server::with_shutdown_grace(serve(service, grpc, shutdown), stopping_rx, grace)
+        .await
+        .map_err(|e| PolicyError::Load(format!("gRPC server: {e}")))
 }

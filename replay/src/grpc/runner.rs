@@ -8,7 +8,7 @@ use std::time::Duration;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpListener;
 
-use super::server::{serve, ReplayService, ServiceConfig, TlsIdentity};
+use super::server::{serve, with_shutdown_grace, ReplayService, ServiceConfig, TlsIdentity};
 use crate::checkpoint;
 use crate::error::{ReplayError, Result};
 use crate::shm::{ShmConfig, ShmIngest, ShmStats};
@@ -374,20 +374,10 @@ pub async fn run(
         let _ = stopping_tx.send(());
     };
     ready();
-    let server = serve(service, grpc, shutdown);
-    tokio::pin!(server);
     let grace = Duration::from_secs_f64(cfg.shutdown_grace_s.max(0.0));
-    tokio::select! {
-        r = &mut server => r.map_err(|e| ReplayError::Config(format!("gRPC server: {e}")))?,
-        _ = async {
-            let _ = stopping_rx.await;
-            tokio::time::sleep(grace).await;
-        } => {
-            // Clients that keep idle connections open would hold a graceful
-            // shutdown forever; after the grace period the server stops anyway.
-            tracing::warn!("connections still open after {grace:?}; stopping anyway");
-        }
-    }
+    with_shutdown_grace(serve(service, grpc, shutdown), stopping_rx, grace)
+        .await
+        .map_err(|e| ReplayError::Config(format!("gRPC server: {e}")))?;
     if let Some(i) = ingest {
         tokio::task::spawn_blocking(move || i.stop())
             .await

@@ -325,6 +325,29 @@ pub async fn serve(
         .await
 }
 
+/// Drives `server` (a gRPC server future) to its end, or until `grace`
+/// after `stopping` fires (its graceful shutdown began): clients that keep
+/// idle connections open would otherwise hold a graceful shutdown forever,
+/// so after the grace period the server is dropped with a warning and
+/// `Ok(())` returned. Shared by the replay and policy servers.
+pub async fn with_shutdown_grace<E>(
+    server: impl std::future::Future<Output = Result<(), E>>,
+    stopping: tokio::sync::oneshot::Receiver<()>,
+    grace: Duration,
+) -> Result<(), E> {
+    tokio::pin!(server);
+    tokio::select! {
+        r = &mut server => r,
+        _ = async {
+            let _ = stopping.await;
+            tokio::time::sleep(grace).await;
+        } => {
+            tracing::warn!("connections still open after {grace:?}; stopping anyway");
+            Ok(())
+        }
+    }
+}
+
 /// Accepted connections with Nagle's algorithm off: acks are small writes
 /// that must not wait for the peer's delayed TCP acknowledgement. Shared by
 /// the gRPC servers of the project.
