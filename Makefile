@@ -63,12 +63,16 @@ unit: setup python-setup deploy-tools
 
 test: fmt lint unit
 
+# The simulator on both mesh sets, each with the PyBullet anchor run right
+# after it (.venv-bench: pybullet from PyPI, once).
 bench: build
 	$(BIN) bench sim --json .cache/bench-sim-ycb7.json
 	@if [ -d ../shared/ycb ]; then \
-		$(BIN) bench sim --objects ../shared/ycb --json .cache/bench-sim-meshes.json; \
+		bash scripts/setup-bench.sh && \
+		$(BIN) bench sim --objects ../shared/ycb --pybullet .venv-bench/bin/python \
+			--json .cache/bench-sim-meshes.json && \
 		$(BIN) bench sim --objects ../shared/ycb:YcbCrackerBox,YcbMustardBottle,YcbPowerDrill,YcbMasterChefCan,YcbChipsCan,YcbGelatinBox,YcbPottedMeatCan \
-			--json .cache/bench-sim-stand-ins.json; \
+			--pybullet .venv-bench/bin/python --json .cache/bench-sim-stand-ins.json; \
 	fi
 
 clean:

@@ -437,6 +437,11 @@ struct BenchSimArgs {
     /// Write the results as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Also run the PyBullet anchor (scripts/pybullet_anchor.py, same meshes,
+    /// same pile procedure and rest rule, same sweep) with this Python, right
+    /// after, and print both side by side (`make bench` sets up .venv-bench).
+    #[arg(long, value_name = "PYTHON")]
+    pybullet: Option<PathBuf>,
 }
 
 fn main() {
@@ -874,27 +879,144 @@ fn bench_sim(a: BenchSimArgs) -> Result<()> {
         episodes: a.episodes.max(1),
         ..Default::default()
     };
+    // Checked before the long run: the anchor needs meshes and the script.
+    let anchor_objects = match &a.pybullet {
+        Some(_) => Some(anchor_objects(&a.objects.objects, &set)?),
+        None => None,
+    };
     let r = sim::bench::run(&set, &dir, params)?;
-    println!("| measure | value | anchor (PyBullet, this machine) |");
-    println!("|---|---|---|");
-    println!("| pile generation (s/pile) | {:.3} | 1.86 |", r.pile_s);
-    println!("| physics steps per pile | {:.0} | 4770 |", r.pile_steps);
-    println!(
-        "| pile generation (steps/s) | {:.0} | - |",
-        r.pile_steps_per_s
+    let anchor = match (&a.pybullet, anchor_objects) {
+        (Some(python), Some(objects)) => Some(pybullet_anchor(python, &objects, params)?),
+        _ => None,
+    };
+    let num = |k: &str| anchor.as_ref().and_then(|v| v[k].as_f64());
+    // `faster`: how many times faster rapier is, from the two values.
+    let row = |what: &str,
+               ours: f64,
+               theirs: Option<f64>,
+               digits: usize,
+               faster: Option<fn(f64, f64) -> f64>| {
+        match (theirs, faster) {
+            (Some(t), Some(f)) => println!(
+                "| {what} | {ours:.digits$} | {t:.digits$} | {:.1}x |",
+                f(ours, t)
+            ),
+            (Some(t), None) => println!("| {what} | {ours:.digits$} | {t:.digits$} | - |"),
+            (None, _) => println!("| {what} | {ours:.digits$} | - | - |"),
+        }
+    };
+    let time_ratio: Option<fn(f64, f64) -> f64> = Some(|ours, theirs| theirs / ours);
+    let rate_ratio: Option<fn(f64, f64) -> f64> = Some(|ours, theirs| ours / theirs);
+    println!("| measure | rapier (this build) | PyBullet (same run) | speed-up |");
+    println!("|---|---|---|---|");
+    row(
+        "pile generation (s/pile)",
+        r.pile_s,
+        num("pile_s"),
+        3,
+        time_ratio,
     );
-    println!(
-        "| arm sweep (steps/s) | {:.0} | 2700 |",
-        r.sweep_steps_per_s
+    row(
+        "physics steps per pile",
+        r.pile_steps,
+        num("pile_steps"),
+        0,
+        None,
     );
-    println!("| episode from cached pile (s) | {:.4} | - |", r.episode_s);
-    println!("| reset from cached pile (s) | {:.4} | - |", r.reset_s);
+    row(
+        "pile generation (steps/s)",
+        r.pile_steps_per_s,
+        num("pile_steps_per_s"),
+        0,
+        rate_ratio,
+    );
+    row(
+        "arm sweep (steps/s)",
+        r.sweep_steps_per_s,
+        num("sweep_steps_per_s"),
+        0,
+        rate_ratio,
+    );
+    row(
+        "settled pile, all awake (steps/s)",
+        r.rest_steps_per_s,
+        None,
+        0,
+        rate_ratio,
+    );
+    row(
+        "  its largest drift in 1 s (mm)",
+        r.rest_drift_mm,
+        None,
+        2,
+        None,
+    );
+    row(
+        "  its deepest penetration (mm)",
+        r.rest_penetration_mm,
+        None,
+        2,
+        None,
+    );
+    row(
+        "episode from cached pile (s)",
+        r.episode_s,
+        None,
+        4,
+        time_ratio,
+    );
+    row("reset from cached pile (s)", r.reset_s, None, 4, time_ratio);
+    // The rapier keys stay at the top level; the anchor's under "pybullet".
+    let mut r = serde_json::to_value(&r)?;
+    r["pybullet"] = anchor.unwrap_or(serde_json::Value::Null);
     if let Some(path) = a.json {
         std::fs::write(&path, serde_json::to_string_pretty(&r)?)
             .with_context(|| format!("writing {}", path.display()))?;
         println!("\nwrote {}", path.display());
     }
     Ok(())
+}
+
+const PYBULLET_ANCHOR: &str = "scripts/pybullet_anchor.py";
+
+/// The anchor's `--objects DIR:A,B,...` for this set: refused for the
+/// built-in set, and when the script is not at hand.
+fn anchor_objects(spec: &str, set: &ObjectSet) -> Result<String> {
+    let ObjectSetSpec::Dir { dir, .. } = ObjectSetSpec::parse(spec)? else {
+        bail!("the PyBullet anchor needs a mesh directory (--objects DIR[:A,B,...]), not {spec}");
+    };
+    anyhow::ensure!(
+        Path::new(PYBULLET_ANCHOR).is_file(),
+        "{PYBULLET_ANCHOR} not found: run the anchor from the repository root"
+    );
+    let classes: Vec<&str> = set.classes().iter().map(|c| c.name.as_str()).collect();
+    Ok(format!("{}:{}", dir.display(), classes.join(",")))
+}
+
+/// Runs the PyBullet anchor with `python` on `objects`, with the same pile
+/// and sweep counts; returns its JSON.
+fn pybullet_anchor(
+    python: &Path,
+    objects: &str,
+    params: sim::bench::BenchParams,
+) -> Result<serde_json::Value> {
+    eprintln!(
+        "running the PyBullet anchor ({} piles; several seconds per pile)",
+        params.piles
+    );
+    let out = std::process::Command::new(python)
+        .arg(PYBULLET_ANCHOR)
+        .args(["--objects", objects, "--piles", &params.piles.to_string()])
+        .args(["--sweeps", &params.sweeps.to_string()])
+        .stderr(std::process::Stdio::inherit())
+        .output()
+        .with_context(|| format!("running {}", python.display()))?;
+    anyhow::ensure!(
+        out.status.success(),
+        "the PyBullet anchor failed ({})",
+        out.status
+    );
+    serde_json::from_slice(&out.stdout).context("reading the PyBullet anchor's JSON")
 }
 
 fn bench_learner(a: BenchLearnerArgs) -> Result<()> {

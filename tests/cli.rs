@@ -191,9 +191,18 @@ fn bench_sim_writes_the_documented_keys() {
         "pile_steps_per_s",
         "sweep_steps_per_s",
         "episode_s",
+        "rest_steps_per_s",
     ] {
         assert!(v[key].as_f64().unwrap() > 0.0, "{key}: {v}");
     }
+    assert!(v["pybullet"].is_null(), "no anchor asked for: {v}");
+}
+
+#[test]
+fn bench_sim_refuses_the_pybullet_anchor_on_the_built_in_set() {
+    let (ok, _, stderr) = run(&["bench", "sim", "--piles", "1", "--pybullet", "python3"]);
+    assert!(!ok);
+    assert!(stderr.contains("needs a mesh directory"), "{stderr}");
 }
 
 #[test]

@@ -3,6 +3,7 @@
 use std::time::Instant;
 
 use rapier3d::na::{Isometry3, Translation3, Vector3};
+use rapier3d::prelude::RigidBodyHandle;
 
 use crate::baselines::Baseline;
 use crate::env::{EnvConfig, PickingEnv, PileSource};
@@ -10,9 +11,27 @@ use crate::error::Result;
 use crate::grasp::minimal_rotation;
 use crate::objects::ObjectSet;
 use crate::panda::{ArmBodies, IkParams, Joints, Panda, HOME};
-use crate::pile::{generate_pile, spawn_object, PileCache, PileConfig, Spawn, FIRST_EVAL_SEED};
+use crate::pile::{
+    generate_pile, spawn_object, Pile, PileCache, PileConfig, Spawn, FIRST_EVAL_SEED,
+};
 use crate::world::PhysicsWorld;
 use crate::{Environment, SimError};
+
+/// Settled piles and physics steps (1 s each) behind `rest_steps_per_s`.
+const REST_PILES: usize = 10;
+const REST_STEPS: usize = 240;
+const REST_REPEATS: usize = 3;
+
+/// Largest distance (m) an object of `pile` moved from its cached pose.
+fn drift_of(world: &PhysicsWorld, bodies: &[RigidBodyHandle], pile: &Pile) -> f64 {
+    bodies
+        .iter()
+        .zip(&pile.objects)
+        .map(|(b, o)| {
+            (world.bodies[*b].translation() - o.isometry().translation.vector).norm() as f64
+        })
+        .fold(0.0, f64::max)
+}
 
 /// Benchmark sizes.
 #[derive(Clone, Copy, Debug)]
@@ -54,6 +73,15 @@ pub struct SimBench {
     pub reset_s: f64,
     /// Episodes timed for `episode_s`.
     pub episodes: usize,
+    /// Physics steps per second of settled evaluation piles (the episodes'
+    /// first ones, as cached) with every body awake and kept awake: the load
+    /// of a pile's bin-lowering phase, on the same poses whatever the build,
+    /// so small changes to shapes or settings compare on equal terms.
+    pub rest_steps_per_s: f64,
+    /// Stability of those piles after that second: the largest distance an
+    /// object moved (mm), and the deepest penetration (mm), means over piles.
+    pub rest_drift_mm: f64,
+    pub rest_penetration_mm: f64,
 }
 
 /// Runs the benchmark on one thread. `cache_dir` holds the evaluation piles
@@ -109,8 +137,12 @@ pub fn run(set: &ObjectSet, cache_dir: &std::path::Path, params: BenchParams) ->
     let mut resets = Vec::new();
     let mut seed = FIRST_EVAL_SEED;
     let last = FIRST_EVAL_SEED + 10 * params.episodes as u64 + 10;
+    let mut rest_piles = Vec::new();
     while times.len() < params.episodes && seed < last {
-        cache.get_or_generate(seed)?;
+        let pile = cache.get_or_generate(seed)?;
+        if rest_piles.len() < REST_PILES {
+            rest_piles.push(pile);
+        }
         let t = Instant::now();
         if env.reset(seed).is_ok() {
             resets.push(t.elapsed().as_secs_f64());
@@ -121,6 +153,47 @@ pub fn run(set: &ObjectSet, cache_dir: &std::path::Path, params: BenchParams) ->
         }
         seed += 1;
     }
+
+    // Settled piles, everything awake.
+    let mut rest_steps = 0u64;
+    let mut rest_s = 0.0;
+    let (mut drift, mut depth) = (0.0, 0.0);
+    let mut last = None;
+    for pile in &rest_piles {
+        // Deterministic: the same second three times; the fastest counts
+        // (this shared machine's speed wanders by tens of per cent).
+        let mut best = f64::INFINITY;
+        for _ in 0..REST_REPEATS {
+            let mut world = PhysicsWorld::new();
+            world.add_ground(0.5);
+            let bodies: Vec<_> = pile
+                .objects
+                .iter()
+                .map(|o| {
+                    spawn_object(
+                        &mut world,
+                        set,
+                        o.class as usize,
+                        o.isometry(),
+                        Spawn::NeverSleep,
+                    )
+                    .0
+                })
+                .collect();
+            let t = Instant::now();
+            for _ in 0..REST_STEPS {
+                world.step();
+            }
+            best = best.min(t.elapsed().as_secs_f64());
+            last = Some((world, bodies));
+        }
+        rest_s += best;
+        rest_steps += REST_STEPS as u64;
+        let (world, bodies) = last.take().expect("one repeat");
+        drift += drift_of(&world, &bodies, pile);
+        depth += world.max_penetration() as f64;
+    }
+    let n = rest_piles.len().max(1) as f64;
     Ok(SimBench {
         object_set: set.name().to_string(),
         pile_s: gen / params.piles as f64,
@@ -130,6 +203,9 @@ pub fn run(set: &ObjectSet, cache_dir: &std::path::Path, params: BenchParams) ->
         episode_s: times.iter().sum::<f64>() / times.len().max(1) as f64,
         reset_s: resets.iter().sum::<f64>() / resets.len().max(1) as f64,
         episodes: times.len(),
+        rest_steps_per_s: rest_steps as f64 / rest_s.max(1e-9),
+        rest_drift_mm: drift / n * 1e3,
+        rest_penetration_mm: depth / n * 1e3,
     })
 }
 

@@ -108,8 +108,10 @@ impl ObjectSet {
         self.classes.is_empty()
     }
 
-    /// A stable 64-bit fingerprint of class names, masses and shapes' bounding
-    /// boxes. Pile files record it so that a pile is never replayed with another set.
+    /// A stable 64-bit fingerprint of class names, masses and shapes: their
+    /// bounding boxes, convex parts, vertex counts and volumes. Pile files
+    /// record it so that a pile is never replayed with another set, nor with
+    /// the same meshes simplified differently.
     pub fn fingerprint(&self) -> u64 {
         let mut h = Fnv::new();
         for c in self.classes.iter() {
@@ -119,6 +121,18 @@ impl ObjectSet {
             for v in aabb.mins.iter().chain(aabb.maxs.iter()) {
                 // Millimetre rounding: insensitive to float noise in hull building.
                 h.write(&((v * 1000.0).round() as i32).to_le_bytes());
+            }
+            let parts: Vec<&dyn rapier3d::parry::shape::Shape> = match c.shape.as_compound() {
+                Some(k) => k.shapes().iter().map(|(_, s)| &**s).collect(),
+                None => vec![&*c.shape],
+            };
+            h.write(&(parts.len() as u32).to_le_bytes());
+            for p in parts {
+                let vertices = p.as_convex_polyhedron().map_or(0, |p| p.points().len());
+                h.write(&(vertices as u32).to_le_bytes());
+                // Volume in 0.1 cm^3, rounded for the same reason.
+                let volume = p.mass_properties(1.0).mass() * 1e7;
+                h.write(&(volume.round() as i64).to_le_bytes());
             }
         }
         h.finish()

@@ -1,0 +1,239 @@
+//! rapier3d 0.22 (the pinned release) against the newest release on the same
+//! workload: settled piles (cached pile files) stepped for one second each,
+//! every body awake, the simulator's settings (1/240 s, 3 solver iterations,
+//! 90 Hz contacts), the same convex parts (dumped by `sim`'s `hulls`
+//! example). Alternates the two engines ROUNDS times and prints steps/s and
+//! how far the piles drift, for each.
+//! `rapier-probe CLASSES.json PILE_DIR [PILES] [ROUNDS]`
+use std::time::Instant;
+
+#[derive(serde::Deserialize)]
+struct Class {
+    mass: f32,
+    friction: f32,
+    parts: Vec<Vec<[f32; 3]>>,
+}
+
+struct Obj {
+    class: usize,
+    pos: [f32; 3],
+    quat: [f32; 4], // x y z w
+}
+
+fn read_pile(path: &std::path::Path) -> Vec<Obj> {
+    let b = std::fs::read(path).expect("pile");
+    let n = b[28] as usize;
+    let f = |o: usize| f32::from_le_bytes(b[o..o + 4].try_into().unwrap());
+    (0..n)
+        .map(|i| {
+            let o = 32 + 36 * i;
+            Obj {
+                class: u16::from_le_bytes([b[o], b[o + 1]]) as usize,
+                pos: [f(o + 4), f(o + 8), f(o + 12)],
+                quat: [f(o + 16), f(o + 20), f(o + 24), f(o + 28)],
+            }
+        })
+        .collect()
+}
+
+/// Returns (seconds, largest drift in m).
+fn run22(classes: &[Class], pile: &[Obj]) -> (f64, f32) {
+    use r22::prelude::*;
+    let mut bodies = RigidBodySet::new();
+    let mut colliders = ColliderSet::new();
+    let g = bodies.insert(RigidBodyBuilder::fixed());
+    colliders.insert_with_parent(
+        ColliderBuilder::halfspace(Vector::z_axis()).friction(0.5),
+        g,
+        &mut bodies,
+    );
+    let mut handles = Vec::new();
+    for o in pile {
+        let c = &classes[o.class];
+        let q = r22::na::UnitQuaternion::new_normalize(r22::na::Quaternion::new(
+            o.quat[3], o.quat[0], o.quat[1], o.quat[2],
+        ));
+        let pose = Isometry::from_parts(Translation::new(o.pos[0], o.pos[1], o.pos[2]), q);
+        let parts: Vec<(Isometry<f32>, SharedShape)> = c
+            .parts
+            .iter()
+            .map(|p| {
+                let pts: Vec<Point<f32>> = p.iter().map(|v| Point::new(v[0], v[1], v[2])).collect();
+                (
+                    Isometry::identity(),
+                    SharedShape::convex_hull(&pts).expect("hull"),
+                )
+            })
+            .collect();
+        let shape = if parts.len() == 1 {
+            parts[0].1.clone()
+        } else {
+            SharedShape::compound(parts)
+        };
+        let volume = shape.mass_properties(1.0).mass();
+        let b = bodies.insert(
+            RigidBodyBuilder::dynamic()
+                .position(pose)
+                .linear_damping(0.04)
+                .angular_damping(0.04)
+                .can_sleep(false),
+        );
+        colliders.insert_with_parent(
+            ColliderBuilder::new(shape)
+                .density(c.mass / volume)
+                .friction(c.friction),
+            b,
+            &mut bodies,
+        );
+        handles.push(b);
+    }
+    let params = IntegrationParameters {
+        dt: 1.0 / 240.0,
+        contact_natural_frequency: 90.0,
+        num_solver_iterations: std::num::NonZeroUsize::new(3).unwrap(),
+        ..IntegrationParameters::default()
+    };
+    let (mut islands, mut bp, mut np) = (
+        IslandManager::new(),
+        DefaultBroadPhase::new(),
+        NarrowPhase::new(),
+    );
+    let (mut ij, mut mj, mut ccd, mut pipe) = (
+        ImpulseJointSet::new(),
+        MultibodyJointSet::new(),
+        CCDSolver::new(),
+        PhysicsPipeline::new(),
+    );
+    let gravity = vector![0.0, 0.0, -9.81];
+    let t = Instant::now();
+    for _ in 0..240 {
+        pipe.step(
+            &gravity,
+            &params,
+            &mut islands,
+            &mut bp,
+            &mut np,
+            &mut bodies,
+            &mut colliders,
+            &mut ij,
+            &mut mj,
+            &mut ccd,
+            None,
+            &(),
+            &(),
+        );
+    }
+    let s = t.elapsed().as_secs_f64();
+    let drift = handles
+        .iter()
+        .zip(pile)
+        .map(|(h, o)| (bodies[*h].translation() - vector![o.pos[0], o.pos[1], o.pos[2]]).norm())
+        .fold(0.0f32, f32::max);
+    (s, drift)
+}
+
+fn run36(classes: &[Class], pile: &[Obj]) -> (f64, f32) {
+    use r36::prelude::*;
+    let mut w = PhysicsWorld::new();
+    w.gravity = Vector::new(0.0, 0.0, -9.81);
+    w.integration_parameters.dt = 1.0 / 240.0;
+    w.integration_parameters.num_solver_iterations = 3;
+    w.integration_parameters.contact_softness.natural_frequency = 90.0;
+    let g = w.bodies.insert(RigidBodyBuilder::fixed());
+    w.colliders.insert_with_parent(
+        ColliderBuilder::halfspace(r36::na::Unit::new_unchecked(Vector::Z)).friction(0.5),
+        g,
+        &mut w.bodies,
+    );
+    let mut handles = Vec::new();
+    for o in pile {
+        let c = &classes[o.class];
+        let pose = Pose::from_parts(
+            Vector::new(o.pos[0], o.pos[1], o.pos[2]),
+            Rotation::from_xyzw(o.quat[0], o.quat[1], o.quat[2], o.quat[3]).normalize(),
+        );
+        let parts: Vec<(Pose, SharedShape)> = c
+            .parts
+            .iter()
+            .map(|p| {
+                let pts: Vec<Vector> = p.iter().map(|v| Vector::new(v[0], v[1], v[2])).collect();
+                (
+                    Pose::IDENTITY,
+                    SharedShape::convex_hull(&pts).expect("hull"),
+                )
+            })
+            .collect();
+        let shape = if parts.len() == 1 {
+            parts[0].1.clone()
+        } else {
+            SharedShape::compound(parts)
+        };
+        let volume = shape.mass_properties(1.0).mass();
+        let b = w.bodies.insert(
+            RigidBodyBuilder::dynamic()
+                .pose(pose)
+                .linear_damping(0.04)
+                .angular_damping(0.04)
+                .can_sleep(false),
+        );
+        w.colliders.insert_with_parent(
+            ColliderBuilder::new(shape)
+                .density(c.mass / volume)
+                .friction(c.friction),
+            b,
+            &mut w.bodies,
+        );
+        handles.push(b);
+    }
+    let t = Instant::now();
+    for _ in 0..240 {
+        w.step();
+    }
+    let s = t.elapsed().as_secs_f64();
+    let drift = handles
+        .iter()
+        .zip(pile)
+        .map(|(h, o)| {
+            (w.bodies[*h].translation() - Vector::new(o.pos[0], o.pos[1], o.pos[2])).length()
+        })
+        .fold(0.0f32, f32::max);
+    (s, drift)
+}
+
+fn main() {
+    let a: Vec<String> = std::env::args().collect();
+    let classes: Vec<Class> =
+        serde_json::from_slice(&std::fs::read(&a[1]).expect("classes")).expect("json");
+    let mut files: Vec<_> = std::fs::read_dir(&a[2])
+        .expect("dir")
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "bin"))
+        .collect();
+    files.sort();
+    let n: usize = a.get(3).map_or(20, |s| s.parse().unwrap());
+    let rounds: usize = a.get(4).map_or(3, |s| s.parse().unwrap());
+    let piles: Vec<Vec<Obj>> = files.iter().take(n).map(|p| read_pile(p)).collect();
+    for r in 0..rounds {
+        for (name, f) in [
+            (
+                "rapier3d 0.22.0",
+                run22 as fn(&[Class], &[Obj]) -> (f64, f32),
+            ),
+            ("rapier3d 0.36.1", run36),
+        ] {
+            let (mut s, mut drift, mut over) = (0.0, 0.0, 0);
+            for p in &piles {
+                let (t, d) = f(&classes, p);
+                s += t;
+                drift += d;
+                over += (d > 0.01) as usize;
+            }
+            println!(
+                "round {r}: {name}: {:.0} steps/s, largest drift per pile mean {:.2} mm, {over} of {} over 10 mm",
+                (240 * piles.len()) as f64 / s,
+                drift / piles.len() as f32 * 1e3,
+                piles.len()
+            );
+        }
+    }
+}
