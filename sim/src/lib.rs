@@ -18,6 +18,7 @@ pub mod objects;
 pub mod observation;
 pub mod panda;
 pub mod pile;
+pub mod raycast;
 pub mod rrt;
 pub mod world;
 

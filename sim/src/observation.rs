@@ -8,6 +8,7 @@ use rand::Rng;
 use rand_distr::{Distribution, Normal};
 use rapier3d::prelude::*;
 
+use crate::raycast::RayScene;
 use crate::world::PhysicsWorld;
 
 /// Heightmap side in pixels.
@@ -192,33 +193,28 @@ pub fn render_heightmap(
     resolution: f32,
 ) -> Vec<f32> {
     let mut out = vec![0.0f32; 2 * size * size];
-    let aabbs: Vec<Aabb> = colliders
-        .iter()
-        .map(|h| world.colliders[*h].compute_aabb())
-        .collect();
+    let scene = RayScene::new(world, colliders);
     let dir = vector![0.0, 0.0, -1.0];
     let half = size as f32 / 2.0;
-    let mut candidates: Vec<ColliderHandle> = Vec::with_capacity(colliders.len());
-    let mut index: Vec<usize> = Vec::with_capacity(colliders.len());
+    let mut candidates: Vec<usize> = Vec::with_capacity(colliders.len());
     for r in 0..size {
         let y = center[1] - (r as f32 + 0.5 - half) * resolution;
         for c in 0..size {
             let x = center[0] + (c as f32 + 0.5 - half) * resolution;
             candidates.clear();
-            index.clear();
-            for (k, a) in aabbs.iter().enumerate() {
+            for k in 0..colliders.len() {
+                let a = scene.aabb(k);
                 if x >= a.mins.x && x <= a.maxs.x && y >= a.mins.y && y <= a.maxs.y {
-                    candidates.push(colliders[k]);
-                    index.push(k);
+                    candidates.push(k);
                 }
             }
             if candidates.is_empty() {
                 continue;
             }
             let ray = Ray::new(Point::new(x, y, RAY_TOP), dir);
-            if let Some((k, hit)) = world.cast_ray_among(&candidates, &ray, RAY_TOP + 1.0) {
+            if let Some((k, hit)) = scene.cast(candidates.iter().copied(), &ray, RAY_TOP + 1.0) {
                 out[r * size + c] = (RAY_TOP - hit.time_of_impact).max(0.0);
-                if Some(index[k]) == target {
+                if Some(k) == target {
                     out[size * size + r * size + c] = 1.0;
                 }
             }
@@ -255,6 +251,7 @@ pub fn visible_surface(
     let x0 = aabb.mins.x - pad as f32 * resolution;
     let y0 = aabb.mins.y - pad as f32 * resolution;
     let dir = vector![0.0, 0.0, -1.0];
+    let scene = RayScene::new(world, colliders);
     // Per raster cell: Some(height) where `which` is the visible surface.
     let mut grid: Vec<Option<f32>> = vec![None; nx * ny];
     let mut hits = Vec::new();
@@ -263,7 +260,7 @@ pub fn visible_surface(
         for iy in 0..ny {
             let y = y0 + (iy as f32 + 0.5) * resolution;
             let ray = Ray::new(Point::new(x, y, RAY_TOP), dir);
-            if let Some((k, hit)) = world.cast_ray_among(colliders, &ray, RAY_TOP + 1.0) {
+            if let Some((k, hit)) = scene.cast(0..colliders.len(), &ray, RAY_TOP + 1.0) {
                 if k == which {
                     let mut n = hit.normal;
                     if n.z < 0.0 {

@@ -224,6 +224,7 @@ pub fn spawn_object(
     let ch = world
         .colliders
         .insert_with_parent(co, bh, &mut world.bodies);
+    world.ray_hulls.insert(ch, c.ray_hull.clone());
     (bh, ch)
 }
 

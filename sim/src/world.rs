@@ -22,6 +22,9 @@ pub struct PhysicsWorld {
     pub gravity: Vector<f32>,
     /// Physics steps taken so far.
     pub steps: u64,
+    /// Colliders of objects with their parts prepared for exact ray casts
+    /// ([`crate::raycast::RayScene`]); others are cast by parry.
+    pub ray_hulls: std::collections::HashMap<ColliderHandle, crate::raycast::SharedRayHull>,
 }
 
 impl Default for PhysicsWorld {
@@ -57,6 +60,7 @@ impl PhysicsWorld {
             params,
             gravity: vector![0.0, 0.0, -9.81],
             steps: 0,
+            ray_hulls: Default::default(),
         }
     }
 
@@ -90,6 +94,11 @@ impl PhysicsWorld {
 
     /// Removes a body with its colliders and joints.
     pub fn remove_body(&mut self, handle: RigidBodyHandle) {
+        if let Some(b) = self.bodies.get(handle) {
+            for c in b.colliders() {
+                self.ray_hulls.remove(c);
+            }
+        }
         self.bodies.remove(
             handle,
             &mut self.islands,

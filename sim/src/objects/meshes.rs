@@ -14,6 +14,7 @@ use rapier3d::prelude::{Isometry, Point, SharedShape, Translation, Vector};
 
 use super::{ObjectClass, ObjectSet, ObjectSource};
 use crate::error::{Result, SimError};
+use crate::raycast::hull_planes;
 
 /// The seven SafePicking classes (DESIGN.md section 2) as folders of
 /// `../shared/ycb`, in the reference's one-hot order (003, 004, 006, 019,
@@ -283,44 +284,8 @@ pub struct Simplified {
     pub volume_lost: f32,
 }
 
-/// A face plane: outward unit normal and offset (`n . x = d` on the plane).
-type Plane = (Vector<f32>, f32);
-
 /// A convex part being merged: its shape, vertices and volume.
 type Part = (SharedShape, Vec<Point<f32>>, f32);
-
-/// Outward face planes (unit normal, offset) and volume of the convex hull of
-/// `pts`, from parry's hull triangulation; `None` when the points span no
-/// volume. (parry's own point queries on scanned hulls with many nearly
-/// coplanar faces put hull vertices up to 15 mm outside their own hull, so
-/// the distances here are plane distances.)
-fn hull_planes(pts: &[Point<f32>]) -> Option<(Vec<Plane>, f32)> {
-    if pts.len() < 4 {
-        return None;
-    }
-    let (v, tris) = rapier3d::parry::transformation::convex_hull(pts);
-    if tris.len() < 4 {
-        return None;
-    }
-    let c = v.iter().fold(Vector::zeros(), |s, p| s + p.coords) / v.len() as f32;
-    let mut planes = Vec::with_capacity(tris.len());
-    let mut volume = 0.0f32;
-    for t in &tris {
-        let [a, b, d] = t.map(|i| v[i as usize].coords);
-        let n = (b - a).cross(&(d - a));
-        volume += (a - c).dot(&(b - c).cross(&(d - c))).abs() / 6.0;
-        let len = n.norm();
-        if len < 1e-12 {
-            continue;
-        }
-        let mut n = n / len;
-        if n.dot(&(a - c)) < 0.0 {
-            n = -n;
-        }
-        planes.push((n, n.dot(&a)));
-    }
-    (volume > 0.0).then_some((planes, volume))
-}
 
 /// Volume of the convex hull of `pts` (m^3; 0 when they span none), from
 /// the same triangulation as the simplification's distances.

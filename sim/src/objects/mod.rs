@@ -18,6 +18,7 @@ use std::sync::Arc;
 use rapier3d::prelude::{MassProperties, SharedShape};
 
 use crate::error::{Result, SimError};
+use crate::raycast::{RayHull, SharedRayHull};
 
 /// One object class: geometry and mass, in the object's own frame.
 #[derive(Clone)]
@@ -32,6 +33,8 @@ pub struct ObjectClass {
     pub mass_properties: MassProperties,
     /// Coulomb friction coefficient.
     pub friction: f32,
+    /// The shape's convex parts prepared for exact ray casts (heightmaps).
+    pub ray_hull: SharedRayHull,
 }
 
 impl std::fmt::Debug for ObjectClass {
@@ -53,6 +56,7 @@ impl ObjectClass {
             name: name.into(),
             mass,
             mass_properties: shape.mass_properties(density),
+            ray_hull: Arc::new(RayHull::new(&shape)),
             shape,
             friction,
         }
