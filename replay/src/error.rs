@@ -32,6 +32,9 @@ pub enum ReplayError {
     /// The table is shutting down.
     #[error("the replay table is closed")]
     Closed,
+    /// The caller went away while it waited; nothing was drawn.
+    #[error("the sampler went away while it waited; nothing was drawn")]
+    Cancelled,
     /// An item or request is malformed; nothing was stored.
     #[error("invalid {what}: {msg}")]
     Invalid { what: &'static str, msg: String },

@@ -112,6 +112,14 @@ impl RateLimiter {
             && self.diff(self.inserts, self.samples + n) >= self.centre() - self.cfg.error_buffer
     }
 
+    /// The largest batch that can ever be sampled at once, once sampling has
+    /// started: the band is 2 x error_buffer samples wide, and inserts stop
+    /// at its top. `None` when there is no limit (an infinite buffer).
+    pub fn max_sample_batch(&self) -> Option<u64> {
+        let w = 2.0 * self.cfg.error_buffer;
+        (w.is_finite() && w < u64::MAX as f64).then(|| w.floor() as u64)
+    }
+
     /// Why an insert has to wait (for error messages).
     pub fn insert_block_reason(&self) -> String {
         format!(

@@ -4,6 +4,7 @@
 //! thread, so async callers run them on a blocking pool.
 
 use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
@@ -374,6 +375,18 @@ impl Table {
     /// to `timeout`). Importance weights use the table's beta, normalised by
     /// the batch maximum.
     pub fn sample(&self, n: usize, timeout: Duration) -> Result<Vec<Sampled>> {
+        self.sample_unless(n, timeout, &AtomicBool::new(false))
+    }
+
+    /// [`Table::sample`] that gives up with [`ReplayError::Cancelled`] as
+    /// soon as `cancelled` is set and the table woken ([`Table::wake`]),
+    /// without drawing: for callers that can go away while they wait.
+    pub fn sample_unless(
+        &self,
+        n: usize,
+        timeout: Duration,
+        cancelled: &AtomicBool,
+    ) -> Result<Vec<Sampled>> {
         if n == 0 {
             return Err(ReplayError::invalid("sample request", "batch size 0"));
         }
@@ -381,10 +394,25 @@ impl Table {
         if st.closed {
             return Err(ReplayError::Closed);
         }
+        if let Some(max) = st.limiter.max_sample_batch() {
+            if n as u64 > max {
+                return Err(ReplayError::invalid(
+                    "sample request",
+                    format!(
+                        "a batch of {n} can never be drawn: the rate limiter keeps samples within \
+                         2 x error_buffer = {max} of its target, so batches are at most {max}"
+                    ),
+                ));
+            }
+        }
         let start = Instant::now();
         while !st.limiter.can_sample(n as u64) || st.items.is_empty() {
             if st.closed {
                 return Err(ReplayError::Closed);
+            }
+            if cancelled.load(Ordering::Acquire) {
+                st.limiter.sample_wait += start.elapsed();
+                return Err(ReplayError::Cancelled);
             }
             let waited = start.elapsed();
             if waited >= timeout {
@@ -405,10 +433,20 @@ impl Table {
         if st.closed {
             return Err(ReplayError::Closed);
         }
+        if cancelled.load(Ordering::Acquire) {
+            return Err(ReplayError::Cancelled);
+        }
         let out = st.draw(n);
         drop(st);
         self.changed.notify_all();
         Ok(out)
+    }
+
+    /// Wakes every waiting inserter and sampler so that they look at their
+    /// cancellation flags again. Never blocks for long (takes the lock).
+    pub fn wake(&self) {
+        drop(self.lock());
+        self.changed.notify_all();
     }
 
     /// Sets new priorities. Keys that were evicted are skipped and counted in

@@ -345,3 +345,64 @@ fn an_oversized_message_is_refused_with_a_clear_status_and_counted() {
     assert_eq!(c.info().unwrap().rejected, 1);
     assert_eq!(c.info().unwrap().size, 0);
 }
+
+#[test]
+fn samplers_that_go_away_free_their_waits_and_draw_nothing() {
+    let server = start(small_table(), ServiceConfig::default());
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        let ch = tonic::transport::Channel::from_shared(server.addr.clone())
+            .unwrap()
+            .connect()
+            .await
+            .unwrap();
+        // 40 samplers wait on the empty table with a ten-minute timeout...
+        let mut streams = Vec::new();
+        for _ in 0..40 {
+            let mut c = pb::replay_client::ReplayClient::new(ch.clone());
+            let req = pb::SampleRequest {
+                batch_size: 4,
+                batches: 0,
+                timeout_ms: 600_000,
+            };
+            streams.push(c.sample(req).await.unwrap().into_inner());
+        }
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        // ...and go away.
+        drop(streams);
+        tokio::time::sleep(Duration::from_millis(500)).await;
+    });
+    // Data arrives: nothing is drawn for the samplers that left.
+    let mut c = BlockingClient::connect(&server.addr, ClientConfig::default()).unwrap();
+    c.insert(&episode(1, 8)).unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    assert_eq!(
+        c.info().unwrap().samples,
+        0,
+        "samples drawn for gone samplers"
+    );
+    // A live sampler is served at once.
+    let t = std::time::Instant::now();
+    assert_eq!(c.sample(4, Duration::from_secs(5)).unwrap().len(), 4);
+    assert!(t.elapsed() < Duration::from_secs(2), "{:?}", t.elapsed());
+}
+
+#[test]
+fn a_batch_wider_than_the_rate_limiter_band_is_refused_at_once() {
+    // error_buffer 64: the band is 128 samples wide.
+    let server = start(small_table(), ServiceConfig::default());
+    let mut c = BlockingClient::connect(&server.addr, ClientConfig::default()).unwrap();
+    c.insert(&episode(1, 8)).unwrap();
+    let t = std::time::Instant::now();
+    let err = c.sample(129, Duration::from_secs(30)).unwrap_err();
+    assert!(t.elapsed() < Duration::from_secs(5), "{:?}", t.elapsed());
+    let msg = err.to_string();
+    assert!(
+        msg.contains("can never be drawn") && msg.contains("128"),
+        "{msg}"
+    );
+    // Filled to the band's top (20 inserts x 4 = 80 = centre 16 + 64), the
+    // widest batch is drawn.
+    c.insert(&episode(2, 12)).unwrap();
+    assert_eq!(c.sample(128, Duration::from_secs(5)).unwrap().len(), 128);
+}

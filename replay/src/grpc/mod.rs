@@ -16,6 +16,7 @@ pub fn to_status(e: &ReplayError) -> Status {
         ReplayError::Invalid { .. } => Status::invalid_argument(e.to_string()),
         ReplayError::Timeout { .. } => Status::deadline_exceeded(e.to_string()),
         ReplayError::Closed => Status::unavailable(e.to_string()),
+        ReplayError::Cancelled => Status::cancelled(e.to_string()),
         ReplayError::Config(_) => Status::failed_precondition(e.to_string()),
         ReplayError::Checkpoint { .. } | ReplayError::Io { .. } | ReplayError::Shm(_) => {
             Status::internal(e.to_string())

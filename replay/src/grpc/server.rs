@@ -2,6 +2,7 @@
 
 use std::path::PathBuf;
 use std::pin::Pin;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -180,11 +181,28 @@ impl Replay for ReplayService {
             let mut sent = 0u32;
             while r.batches == 0 || sent < r.batches {
                 let n = r.batch_size as usize;
+                // Nothing is drawn for a client that has gone: not before a
+                // draw, and a wait ends (and frees its thread) when it goes.
+                if tx.is_closed() {
+                    break;
+                }
                 let drawn = match table.try_sample(n) {
                     Some(r) => Ok(r),
                     None => {
                         let t = table.clone();
-                        tokio::task::spawn_blocking(move || t.sample(n, timeout)).await
+                        let cancelled = Arc::new(AtomicBool::new(false));
+                        let flag = cancelled.clone();
+                        let mut wait =
+                            tokio::task::spawn_blocking(move || t.sample_unless(n, timeout, &flag));
+                        tokio::select! {
+                            r = &mut wait => r,
+                            _ = tx.closed() => {
+                                cancelled.store(true, Ordering::Release);
+                                table.wake();
+                                let _ = wait.await;
+                                break;
+                            }
+                        }
                     }
                 };
                 let out = match drawn {
