@@ -1,7 +1,7 @@
 //! rapier3d 0.22 (the pinned release) against the newest release on the same
 //! workload: settled piles (cached pile files) stepped for one second each,
 //! every body awake, the simulator's settings (1/240 s, 3 solver iterations,
-//! 90 Hz contacts), the same convex parts (dumped by `sim`'s `hulls`
+//! 90 Hz contacts), the same convex parts (dumped by `sim`'s `dump_classes`
 //! example). Alternates the two engines ROUNDS times and prints steps/s and
 //! how far the piles drift, for each.
 //! `rapier-probe CLASSES.json PILE_DIR [PILES] [ROUNDS]`
