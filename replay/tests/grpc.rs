@@ -406,3 +406,56 @@ fn a_batch_wider_than_the_rate_limiter_band_is_refused_at_once() {
     c.insert(&episode(2, 12)).unwrap();
     assert_eq!(c.sample(128, Duration::from_secs(5)).unwrap().len(), 128);
 }
+
+#[test]
+fn samplers_beyond_the_waiting_bound_are_refused_at_once_and_admitted_once_others_leave() {
+    let server = start(
+        small_table(),
+        ServiceConfig {
+            max_waiting_samplers: 4,
+            ..ServiceConfig::default()
+        },
+    );
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        let ch = tonic::transport::Channel::from_shared(server.addr.clone())
+            .unwrap()
+            .connect()
+            .await
+            .unwrap();
+        let req = || pb::SampleRequest {
+            batch_size: 4,
+            batches: 0,
+            timeout_ms: 600_000,
+        };
+        let mut waiting = Vec::new();
+        for _ in 0..4 {
+            let mut c = pb::replay_client::ReplayClient::new(ch.clone());
+            waiting.push(c.sample(req()).await.unwrap().into_inner());
+        }
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        // A fifth would wait too: refused at once, not after ten minutes.
+        let mut c = pb::replay_client::ReplayClient::new(ch.clone());
+        let mut fifth = c.sample(req()).await.unwrap().into_inner();
+        let err = tokio::time::timeout(Duration::from_secs(5), fifth.message())
+            .await
+            .expect("answered at once")
+            .unwrap_err();
+        assert_eq!(err.code(), tonic::Code::ResourceExhausted, "{err}");
+        assert!(err.message().contains("4 samplers"), "{err}");
+        // Once the four leave, a new sampler may wait again (and times out
+        // with the limiter's reason, as any sampler on an empty table).
+        drop(waiting);
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        let mut again = c
+            .sample(pb::SampleRequest {
+                timeout_ms: 500,
+                ..req()
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        let err = again.message().await.unwrap_err();
+        assert_eq!(err.code(), tonic::Code::DeadlineExceeded, "{err}");
+    });
+}

@@ -38,6 +38,11 @@ pub struct ServiceConfig {
     pub token: Option<String>,
     /// When set, the server speaks TLS (rustls) with this identity.
     pub tls: Option<TlsIdentity>,
+    /// Most Sample calls waiting on the rate limiter at once; each holds a
+    /// thread of tokio's blocking pool (512), which inserts and checkpoints
+    /// need too. Beyond it a Sample that would wait is refused at once with
+    /// RESOURCE_EXHAUSTED.
+    pub max_waiting_samplers: usize,
 }
 
 /// A server certificate chain and its private key, both PEM.
@@ -69,6 +74,7 @@ impl Default for ServiceConfig {
             max_batch: 4096,
             token: None,
             tls: None,
+            max_waiting_samplers: 256,
         }
     }
 }
@@ -78,6 +84,8 @@ impl Default for ServiceConfig {
 pub struct ReplayService {
     table: Arc<Table>,
     cfg: ServiceConfig,
+    /// Permits for Sample calls waiting in the blocking pool.
+    waiting: Arc<tokio::sync::Semaphore>,
     started: Instant,
 }
 
@@ -85,6 +93,7 @@ impl ReplayService {
     pub fn new(table: Arc<Table>, cfg: ServiceConfig) -> Self {
         Self {
             table,
+            waiting: Arc::new(tokio::sync::Semaphore::new(cfg.max_waiting_samplers.max(1))),
             cfg,
             started: Instant::now(),
         }
@@ -177,6 +186,8 @@ impl Replay for ReplayService {
         };
         let (tx, rx) = mpsc::channel(2);
         let table = self.table.clone();
+        let waiting = self.waiting.clone();
+        let max_waiting = self.cfg.max_waiting_samplers;
         tokio::spawn(async move {
             let mut sent = 0u32;
             while r.batches == 0 || sent < r.batches {
@@ -189,11 +200,20 @@ impl Replay for ReplayService {
                 let drawn = match table.try_sample(n) {
                     Some(r) => Ok(r),
                     None => {
+                        let Ok(permit) = waiting.clone().try_acquire_owned() else {
+                            let busy = Status::resource_exhausted(format!(
+                                "{max_waiting} samplers are already waiting for data; try again later"
+                            ));
+                            let _ = tx.send(Err(busy)).await;
+                            break;
+                        };
                         let t = table.clone();
                         let cancelled = Arc::new(AtomicBool::new(false));
                         let flag = cancelled.clone();
-                        let mut wait =
-                            tokio::task::spawn_blocking(move || t.sample_unless(n, timeout, &flag));
+                        let mut wait = tokio::task::spawn_blocking(move || {
+                            let _permit = permit;
+                            t.sample_unless(n, timeout, &flag)
+                        });
                         tokio::select! {
                             r = &mut wait => r,
                             _ = tx.closed() => {
