@@ -22,9 +22,9 @@ pub type Plane = (Vector<f32>, f32);
 /// Outward face planes and volume of the convex hull of `pts`, from parry's
 /// hull triangulation; `None` when the points span no volume or the
 /// triangulation is not a closed surface (then the part is cast by parry).
-/// (parry's own
-/// point queries on scanned hulls with many nearly coplanar faces put hull
-/// vertices up to 20 mm outside their own hull, so planes are built here.)
+/// (parry's own point queries on scanned hulls with many nearly coplanar
+/// faces put hull vertices up to 20 mm outside their own hull, so planes are
+/// built here.)
 pub fn hull_planes(pts: &[Point<f32>]) -> Option<(Vec<Plane>, f32)> {
     if pts.len() < 4 {
         return None;
