@@ -8,9 +8,8 @@ use sim::baselines::Baseline;
 use sim::eval::evaluate;
 use sim::objects::{ObjectSet, ObjectSetSpec};
 use sim::pile::{
-    generate_into, generate_pile, spawn_object, Pile, PileCache, PileConfig, PileObject, Spawn,
+    generate_into, generate_pile, spawn_pile, Pile, PileCache, PileConfig, PileObject, Spawn,
 };
-use sim::world::PhysicsWorld;
 use sim::{EnvConfig, Environment, PickingEnv, PileSource};
 
 fn ycb7() -> ObjectSet {
@@ -64,22 +63,8 @@ fn generated_piles_are_valid() {
     for seed in [0, 1, 9500] {
         let pile = generate_pile(&set, seed, &cfg).unwrap();
         assert_eq!(pile.objects.len(), 8);
-        let mut world = PhysicsWorld::new();
-        world.add_ground(0.5);
-        let bodies: Vec<_> = pile
-            .objects
-            .iter()
-            .map(|o| {
-                spawn_object(
-                    &mut world,
-                    &set,
-                    o.class as usize,
-                    o.isometry(),
-                    Spawn::Awake,
-                )
-                .0
-            })
-            .collect();
+        let (mut world, handles) = spawn_pile(&set, &pile.objects, Spawn::Awake);
+        let bodies: Vec<_> = handles.iter().map(|h| h.0).collect();
         for (o, b) in pile.objects.iter().zip(&bodies) {
             // Inside the bin's footprint (grown by the release margin).
             let p = o.position;

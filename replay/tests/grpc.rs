@@ -198,11 +198,7 @@ fn malformed_messages_are_rejected_and_the_stream_goes_on() {
     }
     // Health service and reflection answer.
     server.rt.block_on(async {
-        let ch = tonic::transport::Endpoint::from_shared(server.addr.clone())
-            .unwrap()
-            .connect()
-            .await
-            .unwrap();
+        let ch = channel(&server.addr).await;
         let mut health = tonic_health::pb::health_client::HealthClient::new(ch.clone());
         let r = health
             .check(tonic_health::pb::HealthCheckRequest {
@@ -346,27 +342,44 @@ fn an_oversized_message_is_refused_with_a_clear_status_and_counted() {
     assert_eq!(c.info().unwrap().size, 0);
 }
 
+async fn channel(addr: &str) -> tonic::transport::Channel {
+    tonic::transport::Channel::from_shared(addr.to_string())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap()
+}
+
+/// Batches of 4 for as long as the stream lasts, each waiting up to ten minutes.
+fn waiting_request() -> pb::SampleRequest {
+    pb::SampleRequest {
+        batch_size: 4,
+        batches: 0,
+        timeout_ms: 600_000,
+    }
+}
+
+/// `n` Sample streams of [`waiting_request`], open.
+async fn waiting_samplers(
+    ch: &tonic::transport::Channel,
+    n: usize,
+) -> Vec<tonic::Streaming<pb::SampleBatch>> {
+    let mut streams = Vec::with_capacity(n);
+    for _ in 0..n {
+        let mut c = pb::replay_client::ReplayClient::new(ch.clone());
+        streams.push(c.sample(waiting_request()).await.unwrap().into_inner());
+    }
+    streams
+}
+
 #[test]
 fn samplers_that_go_away_free_their_waits_and_draw_nothing() {
     let server = start(small_table(), ServiceConfig::default());
     let rt = tokio::runtime::Runtime::new().unwrap();
     rt.block_on(async {
-        let ch = tonic::transport::Channel::from_shared(server.addr.clone())
-            .unwrap()
-            .connect()
-            .await
-            .unwrap();
+        let ch = channel(&server.addr).await;
         // 40 samplers wait on the empty table with a ten-minute timeout...
-        let mut streams = Vec::new();
-        for _ in 0..40 {
-            let mut c = pb::replay_client::ReplayClient::new(ch.clone());
-            let req = pb::SampleRequest {
-                batch_size: 4,
-                batches: 0,
-                timeout_ms: 600_000,
-            };
-            streams.push(c.sample(req).await.unwrap().into_inner());
-        }
+        let streams = waiting_samplers(&ch, 40).await;
         tokio::time::sleep(Duration::from_millis(300)).await;
         // ...and go away.
         drop(streams);
@@ -418,25 +431,12 @@ fn samplers_beyond_the_waiting_bound_are_refused_at_once_and_admitted_once_other
     );
     let rt = tokio::runtime::Runtime::new().unwrap();
     rt.block_on(async {
-        let ch = tonic::transport::Channel::from_shared(server.addr.clone())
-            .unwrap()
-            .connect()
-            .await
-            .unwrap();
-        let req = || pb::SampleRequest {
-            batch_size: 4,
-            batches: 0,
-            timeout_ms: 600_000,
-        };
-        let mut waiting = Vec::new();
-        for _ in 0..4 {
-            let mut c = pb::replay_client::ReplayClient::new(ch.clone());
-            waiting.push(c.sample(req()).await.unwrap().into_inner());
-        }
+        let ch = channel(&server.addr).await;
+        let waiting = waiting_samplers(&ch, 4).await;
         tokio::time::sleep(Duration::from_millis(300)).await;
         // A fifth would wait too: refused at once, not after ten minutes.
         let mut c = pb::replay_client::ReplayClient::new(ch.clone());
-        let mut fifth = c.sample(req()).await.unwrap().into_inner();
+        let mut fifth = c.sample(waiting_request()).await.unwrap().into_inner();
         let err = tokio::time::timeout(Duration::from_secs(5), fifth.message())
             .await
             .expect("answered at once")
@@ -450,7 +450,7 @@ fn samplers_beyond_the_waiting_bound_are_refused_at_once_and_admitted_once_other
         let mut again = c
             .sample(pb::SampleRequest {
                 timeout_ms: 500,
-                ..req()
+                ..waiting_request()
             })
             .await
             .unwrap()

@@ -5,8 +5,7 @@
 //! Prints the piles' drift and penetration after that second (stability).
 //! `cargo run -p sim --example rest_steps -- OBJECTS PILE_DIR [COUNT]`
 use sim::objects::ObjectSetSpec;
-use sim::pile::{spawn_object, Pile, Spawn};
-use sim::world::PhysicsWorld;
+use sim::pile::{largest_drift, spawn_pile, Pile, Spawn};
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
@@ -27,30 +26,12 @@ fn main() {
     let (mut drift, mut depth, mut n) = (Vec::new(), Vec::new(), 0usize);
     for path in files.iter().take(count) {
         let pile = Pile::decode(&std::fs::read(path).expect("read"), path).expect("decode");
-        let mut world = PhysicsWorld::new();
-        world.add_ground(0.5);
-        let bodies: Vec<_> = pile
-            .objects
-            .iter()
-            .map(|o| {
-                spawn_object(
-                    &mut world,
-                    &set,
-                    o.class as usize,
-                    o.isometry(),
-                    Spawn::NeverSleep,
-                )
-                .0
-            })
-            .collect();
+        let (mut world, handles) = spawn_pile(&set, &pile.objects, Spawn::NeverSleep);
+        let bodies: Vec<_> = handles.iter().map(|h| h.0).collect();
         for _ in 0..240 {
             world.step();
         }
-        let d = bodies
-            .iter()
-            .zip(&pile.objects)
-            .map(|(b, o)| (world.bodies[*b].translation() - o.isometry().translation.vector).norm())
-            .fold(0.0f32, f32::max);
+        let d = largest_drift(&world, &bodies, &pile.objects);
         if d > 0.01 && std::env::var_os("REST_STEPS_VERBOSE").is_some() {
             let (k, _) = bodies
                 .iter()

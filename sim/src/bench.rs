@@ -3,7 +3,6 @@
 use std::time::Instant;
 
 use rapier3d::na::{Isometry3, Translation3, Vector3};
-use rapier3d::prelude::RigidBodyHandle;
 
 use crate::baselines::Baseline;
 use crate::env::{EnvConfig, PickingEnv, PileSource};
@@ -12,7 +11,7 @@ use crate::grasp::minimal_rotation;
 use crate::objects::ObjectSet;
 use crate::panda::{ArmBodies, IkParams, Joints, Panda, HOME};
 use crate::pile::{
-    generate_pile, spawn_object, Pile, PileCache, PileConfig, Spawn, FIRST_EVAL_SEED,
+    generate_pile, largest_drift, spawn_pile, PileCache, PileConfig, Spawn, FIRST_EVAL_SEED,
 };
 use crate::world::PhysicsWorld;
 use crate::{Environment, SimError};
@@ -21,17 +20,6 @@ use crate::{Environment, SimError};
 const REST_PILES: usize = 10;
 const REST_STEPS: usize = 240;
 const REST_REPEATS: usize = 3;
-
-/// Largest distance (m) an object of `pile` moved from its cached pose.
-fn drift_of(world: &PhysicsWorld, bodies: &[RigidBodyHandle], pile: &Pile) -> f64 {
-    bodies
-        .iter()
-        .zip(&pile.objects)
-        .map(|(b, o)| {
-            (world.bodies[*b].translation() - o.isometry().translation.vector).norm() as f64
-        })
-        .fold(0.0, f64::max)
-}
 
 /// Benchmark sizes.
 #[derive(Clone, Copy, Debug)]
@@ -102,17 +90,7 @@ pub fn run(set: &ObjectSet, cache_dir: &std::path::Path, params: BenchParams) ->
 
     // Sweep: the arm from home down into the settled pile and back.
     let panda = Panda::default();
-    let mut world = PhysicsWorld::new();
-    world.add_ground(0.5);
-    for o in &pile.objects {
-        spawn_object(
-            &mut world,
-            set,
-            o.class as usize,
-            o.isometry(),
-            Spawn::Awake,
-        );
-    }
+    let (mut world, _) = spawn_pile(set, &pile.objects, Spawn::Awake);
     let arm = ArmBodies::spawn(&mut world, &panda, &HOME);
     let home = panda.tool_pose(&HOME);
     let down = minimal_rotation(&(home.rotation * Vector3::z()), &-Vector3::z()) * home.rotation;
@@ -158,39 +136,25 @@ pub fn run(set: &ObjectSet, cache_dir: &std::path::Path, params: BenchParams) ->
     let mut rest_steps = 0u64;
     let mut rest_s = 0.0;
     let (mut drift, mut depth) = (0.0, 0.0);
-    let mut last = None;
     for pile in &rest_piles {
         // Deterministic: the same second three times; the fastest counts
         // (this shared machine's speed wanders by tens of per cent).
         let mut best = f64::INFINITY;
+        let mut last = None;
         for _ in 0..REST_REPEATS {
-            let mut world = PhysicsWorld::new();
-            world.add_ground(0.5);
-            let bodies: Vec<_> = pile
-                .objects
-                .iter()
-                .map(|o| {
-                    spawn_object(
-                        &mut world,
-                        set,
-                        o.class as usize,
-                        o.isometry(),
-                        Spawn::NeverSleep,
-                    )
-                    .0
-                })
-                .collect();
+            let (mut world, handles) = spawn_pile(set, &pile.objects, Spawn::NeverSleep);
             let t = Instant::now();
             for _ in 0..REST_STEPS {
                 world.step();
             }
             best = best.min(t.elapsed().as_secs_f64());
-            last = Some((world, bodies));
+            last = Some((world, handles));
         }
         rest_s += best;
         rest_steps += REST_STEPS as u64;
-        let (world, bodies) = last.take().expect("one repeat");
-        drift += drift_of(&world, &bodies, pile);
+        let (world, handles) = last.expect("REST_REPEATS >= 1");
+        let bodies: Vec<_> = handles.iter().map(|h| h.0).collect();
+        drift += largest_drift(&world, &bodies, &pile.objects) as f64;
         depth += world.max_penetration() as f64;
     }
     let n = rest_piles.len().max(1) as f64;

@@ -20,7 +20,7 @@ use crate::observation::{
     ObjectState, Observation, EE_HISTORY, HEIGHTMAP_RESOLUTION, HEIGHTMAP_SIZE,
 };
 use crate::panda::{to_f32, ArmBodies, IkParams, Joints, Panda, HOME};
-use crate::pile::{generate_pile, spawn_object, Pile, PileCache, PileConfig, PileObject, Spawn};
+use crate::pile::{generate_pile, spawn_pile, Pile, PileCache, PileConfig, PileObject, Spawn};
 use crate::world::{PhysicsWorld, DT};
 
 /// Grasp points are preferred where the target's visible surface extends at
@@ -506,25 +506,17 @@ impl PickingEnv {
         noise_rng.set_stream(2);
         let noise = self.cfg.noise.map(|n| n.sample(&mut noise_rng));
 
-        let mut world = PhysicsWorld::new();
-        world.add_ground(0.5);
-        let mut objects = Vec::with_capacity(pile_objects.len());
-        let mut colliders = Vec::with_capacity(pile_objects.len());
-        for o in pile_objects {
-            let (body, co) = spawn_object(
-                &mut world,
-                set,
-                o.class as usize,
-                o.isometry(),
-                Spawn::Asleep,
-            );
-            objects.push(ObjectBody {
-                body,
+        let (mut world, handles) = spawn_pile(set, pile_objects, Spawn::Asleep);
+        let objects: Vec<ObjectBody> = handles
+            .iter()
+            .zip(pile_objects)
+            .map(|((body, _), o)| ObjectBody {
+                body: *body,
                 class: o.class as usize,
                 visibility: o.visibility,
-            });
-            colliders.push(co);
-        }
+            })
+            .collect();
+        let colliders: Vec<ColliderHandle> = handles.iter().map(|h| h.1).collect();
         let arm = ArmBodies::spawn(&mut world, &self.panda, &HOME);
 
         // Grasp candidates on the target's visible surface: the point nearest

@@ -228,6 +228,37 @@ pub fn spawn_object(
     (bh, ch)
 }
 
+/// A new world with the ground (friction 0.5) and `objects` spawned as
+/// `spawn`: how a settled pile is put back into a simulation. Returns the
+/// world and each object's body and collider, in the order of `objects`.
+pub fn spawn_pile(
+    set: &ObjectSet,
+    objects: &[PileObject],
+    spawn: Spawn,
+) -> (PhysicsWorld, Vec<(RigidBodyHandle, ColliderHandle)>) {
+    let mut world = PhysicsWorld::new();
+    world.add_ground(0.5);
+    let handles = objects
+        .iter()
+        .map(|o| spawn_object(&mut world, set, o.class as usize, o.isometry(), spawn))
+        .collect();
+    (world, handles)
+}
+
+/// The largest distance (m) any of `bodies` has moved from the pose of the
+/// same object in `objects` (same order, as [`spawn_pile`] gives them).
+pub fn largest_drift(
+    world: &PhysicsWorld,
+    bodies: &[RigidBodyHandle],
+    objects: &[PileObject],
+) -> f32 {
+    bodies
+        .iter()
+        .zip(objects)
+        .map(|(b, o)| (world.bodies[*b].translation() - o.isometry().translation.vector).norm())
+        .fold(0.0, f32::max)
+}
+
 fn poses(world: &PhysicsWorld, bodies: &[RigidBodyHandle]) -> Vec<Isometry<f32>> {
     bodies
         .iter()

@@ -19,13 +19,10 @@ use crate::world::PhysicsWorld;
 /// A face plane: outward unit normal and offset (`n . x = d` on the plane).
 pub type Plane = (Vector<f32>, f32);
 
-/// Outward face planes and volume of the convex hull of `pts`, from parry's
-/// hull triangulation; `None` when the points span no volume or the
-/// triangulation is not a closed surface (then the part is cast by parry).
-/// (parry's own point queries on scanned hulls with many nearly coplanar
-/// faces put hull vertices up to 20 mm outside their own hull, so planes are
-/// built here.)
-pub fn hull_planes(pts: &[Point<f32>]) -> Option<(Vec<Plane>, f32)> {
+/// Outward face planes of the convex hull of `pts`, from parry's hull
+/// triangulation; `None` when the points span no volume or the triangulation
+/// is not a closed surface (then the part is cast by parry).
+fn hull_planes(pts: &[Point<f32>]) -> Option<Vec<Plane>> {
     if pts.len() < 4 {
         return None;
     }
@@ -61,7 +58,7 @@ pub fn hull_planes(pts: &[Point<f32>]) -> Option<(Vec<Plane>, f32)> {
         }
         planes.push((n, n.dot(&a)));
     }
-    (volume > 0.0).then_some((planes, volume))
+    (volume > 0.0).then_some(planes)
 }
 
 /// One convex part of an object, in the object's frame.
@@ -112,7 +109,7 @@ impl RayHull {
             })
         };
         match points.as_deref().and_then(hull_planes) {
-            Some((planes, _)) => Part::Planes {
+            Some(planes) => Part::Planes {
                 aabb: Aabb::from_points(points.as_deref().unwrap_or_default()),
                 planes,
             },
@@ -268,7 +265,7 @@ mod tests {
     use crate::objects::meshes::MeshDir;
     use crate::objects::primitives::Ycb7Primitives;
     use crate::objects::{ObjectSet, ObjectSource};
-    use crate::pile::{generate_pile, spawn_object, PileConfig, Spawn};
+    use crate::pile::{generate_pile, spawn_pile, PileConfig, Spawn};
     use rand::{Rng, SeedableRng};
 
     /// Casts the same rays through parry and through the planes over a
@@ -276,22 +273,8 @@ mod tests {
     /// parry's iterative cast errs beside steep sides (a few per cent).
     fn agrees_with_parry(set: &ObjectSet, seed: u64) {
         let pile = generate_pile(set, seed, &PileConfig::default()).unwrap();
-        let mut world = PhysicsWorld::new();
-        world.add_ground(0.5);
-        let colliders: Vec<ColliderHandle> = pile
-            .objects
-            .iter()
-            .map(|o| {
-                spawn_object(
-                    &mut world,
-                    set,
-                    o.class as usize,
-                    o.isometry(),
-                    Spawn::Asleep,
-                )
-                .1
-            })
-            .collect();
+        let (mut world, handles) = spawn_pile(set, &pile.objects, Spawn::Asleep);
+        let colliders: Vec<ColliderHandle> = handles.iter().map(|h| h.1).collect();
         // Bounds and positions are up to date once the world has stepped.
         world.step();
         let scene = RayScene::new(&world, &colliders);
