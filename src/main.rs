@@ -99,6 +99,10 @@ enum Command {
         )]
         metrics_listen: String,
     },
+    /// Fault-injection soak: trains with the replay service as its own
+    /// process, SIGKILLs it, actors or the launcher at random times, and
+    /// reports what was lost against what was acknowledged (RUN_DIR/soak.json).
+    Soak(SoakArgs),
     /// Exit 0 when URL answers an HTTP GET with 200 within 3 s (container
     /// health checks; the images carry no curl).
     #[command(hide = true)]
@@ -196,6 +200,10 @@ struct PolicyServeArgs {
     /// would otherwise keep it up).
     #[arg(long, default_value_t = 5.0)]
     shutdown_grace_s: f64,
+    /// Longest a Plan may run, in seconds (DEADLINE_EXCEEDED after; a call's
+    /// own shorter deadline stops it too).
+    #[arg(long, default_value_t = policy::server::DEFAULT_PLAN_TIME_LIMIT.as_secs_f64())]
+    plan_time_limit_s: f64,
     #[command(flatten)]
     objects: ObjectsArg,
 }
@@ -231,6 +239,26 @@ struct ReplayServeArgs {
     /// Print the resolved configuration as TOML and exit.
     #[arg(long)]
     print_config: bool,
+    /// Stop (with the final checkpoint) when the parent process dies (the
+    /// launcher sets this).
+    #[arg(long, hide = true)]
+    die_with_parent: bool,
+}
+
+#[derive(Args)]
+struct SoakArgs {
+    /// The fleet's experiment config: `replay_process = true`, transport
+    /// grpc, a fixed `replay.listen` port.
+    #[arg(long, default_value = "config/soak.toml")]
+    config: PathBuf,
+    #[arg(long, default_value_t = 20.0)]
+    minutes: f64,
+    /// Seeds the fault schedule.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Mean seconds between faults (exponentially distributed).
+    #[arg(long, default_value_t = 60.0)]
+    mean_fault_interval_s: f64,
 }
 
 #[derive(Subcommand)]
@@ -518,6 +546,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Replay(ReplayCommand::Serve(a)) => replay_serve(a),
         Command::Serve(a) => policy_serve(a),
         Command::Train(a) => train(a),
+        Command::Soak(a) => soak(a),
         Command::Learner {
             experiment,
             replay,
@@ -553,13 +582,7 @@ fn run(cli: Cli) -> Result<()> {
             install_stop_handlers();
             if die_with_parent {
                 // An actor never outlives its launcher (even one killed with SIGKILL).
-                // SAFETY: prctl with PR_SET_PDEATHSIG only sets a flag of this process.
-                unsafe {
-                    libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
-                }
-                if std::os::unix::process::parent_id() == 1 {
-                    bail!("the launcher is gone");
-                }
+                die_with_parent_process()?;
             }
             fleet::actor_process(&cfg, id, &replay, &params, &STOP)?;
             Ok(())
@@ -1078,8 +1101,60 @@ fn bench_learner(a: BenchLearnerArgs) -> Result<()> {
     Ok(())
 }
 
+/// Asks the kernel for a SIGTERM when the parent process dies (even by
+/// SIGKILL); an error when it is already gone.
+fn die_with_parent_process() -> Result<()> {
+    // SAFETY: prctl with PR_SET_PDEATHSIG only sets a flag of this process.
+    unsafe {
+        libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+    }
+    if std::os::unix::process::parent_id() == 1 {
+        bail!("the launcher is gone");
+    }
+    Ok(())
+}
+
+fn soak(a: SoakArgs) -> Result<()> {
+    if !(a.minutes > 0.0 && a.minutes <= 7.0 * 24.0 * 60.0) {
+        bail!("--minutes {} must be in (0, 10080]", a.minutes);
+    }
+    if !(a.mean_fault_interval_s > 0.0 && a.mean_fault_interval_s <= 86_400.0) {
+        bail!(
+            "--mean-fault-interval-s {} must be in (0, 86400]",
+            a.mean_fault_interval_s
+        );
+    }
+    install_stop_handlers();
+    let cfg = fleet::soak::SoakConfig {
+        duration: std::time::Duration::from_secs_f64(a.minutes * 60.0),
+        seed: a.seed,
+        mean_fault_interval: std::time::Duration::from_secs_f64(a.mean_fault_interval_s),
+        ..fleet::soak::SoakConfig::default()
+    };
+    let exe = std::env::current_exe()?;
+    eprintln!(
+        "soak of {} for {} min, a fault every {} s on average (seed {}); Ctrl-C stops early",
+        a.config.display(),
+        a.minutes,
+        a.mean_fault_interval_s,
+        a.seed
+    );
+    let report = fleet::soak::soak(&a.config, &exe, &cfg, &STOP, |line| eprintln!("{line}"))?;
+    println!("{}", report.summary());
+    if report.covered_lost > 0 {
+        bail!(
+            "{} acknowledged steps that a checkpoint covered were lost",
+            report.covered_lost
+        );
+    }
+    Ok(())
+}
+
 fn replay_serve(a: ReplayServeArgs) -> Result<()> {
     use replay::grpc::runner::{run, ServeConfig};
+    if a.die_with_parent {
+        die_with_parent_process()?;
+    }
     let mut cfg: ServeConfig = match (&a.config, &a.experiment) {
         (_, Some(p)) => {
             let e = ExperimentArgs {
@@ -1333,6 +1408,13 @@ fn policy_serve(a: PolicyServeArgs) -> Result<()> {
         );
     }
     let grace = std::time::Duration::from_secs_f64(a.shutdown_grace_s);
+    if !(a.plan_time_limit_s > 0.0 && a.plan_time_limit_s <= replay::grpc::runner::MAX_WAIT_S) {
+        bail!(
+            "--plan-time-limit-s {} must be in (0, {}] s",
+            a.plan_time_limit_s,
+            replay::grpc::runner::MAX_WAIT_S
+        );
+    }
     let tls = match (&a.tls_cert_file, &a.tls_key_file) {
         (Some(c), Some(k)) => Some(replay::grpc::server::TlsIdentity {
             cert_pem: std::fs::read(c).with_context(|| format!("reading {}", c.display()))?,
@@ -1355,6 +1437,7 @@ fn policy_serve(a: PolicyServeArgs) -> Result<()> {
             max_message_bytes: 16 << 20,
             objects: a.objects.load()?,
             env: sim::EnvConfig::default(),
+            plan_time_limit: std::time::Duration::from_secs_f64(a.plan_time_limit_s),
         },
     };
     let rt = tokio::runtime::Builder::new_multi_thread()

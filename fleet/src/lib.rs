@@ -6,6 +6,7 @@
 pub mod bench;
 pub mod eval;
 pub mod plot;
+pub mod soak;
 
 use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
@@ -852,7 +853,7 @@ impl ReplayChild {
 
     fn spawn(exe: &Path, config: &Path) -> Result<(Child, String)> {
         let mut child = Command::new(exe)
-            .args(["replay", "serve", "--config"])
+            .args(["replay", "serve", "--die-with-parent", "--config"])
             .arg(config)
             .stdout(Stdio::piped())
             .spawn()

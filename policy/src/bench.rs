@@ -61,6 +61,7 @@ pub fn run(kind: ModelKind, per_level: Duration) -> Result<Vec<Level>> {
             max_message_bytes: 16 << 20,
             objects,
             env: sim::EnvConfig::default(),
+            plan_time_limit: crate::server::DEFAULT_PLAN_TIME_LIMIT,
         },
     );
     let listener = rt

@@ -23,6 +23,19 @@ pub enum PolicyError {
     /// The simulator failed while planning.
     #[error("plan: {0}")]
     Plan(String),
+    /// A Plan ran past the server's time limit or its call's deadline.
+    #[error(
+        "plan stopped after {steps} steps and {secs:.2} s: over the time limit of {limit_s:.2} s"
+    )]
+    PlanTimeLimit {
+        steps: usize,
+        secs: f64,
+        limit_s: f64,
+    },
+    /// The client went away (cancelled, or its deadline passed) while its
+    /// Plan ran.
+    #[error("plan cancelled by the client")]
+    Cancelled,
     /// A remote call failed (client side).
     #[error("policy service {code:?}: {message}")]
     Rpc { code: tonic::Code, message: String },
@@ -47,6 +60,8 @@ impl PolicyError {
             PolicyError::Rpc { code, message } => Status::new(*code, message.clone()),
             // The scene cannot be planned (no reachable grasp, classes unknown).
             PolicyError::Plan(_) => Status::failed_precondition(self.to_string()),
+            PolicyError::PlanTimeLimit { .. } => Status::deadline_exceeded(self.to_string()),
+            PolicyError::Cancelled => Status::cancelled(self.to_string()),
             _ => Status::internal(self.to_string()),
         }
     }

@@ -23,6 +23,9 @@ pub struct Metrics {
     plan: AtomicU64,
     info: AtomicU64,
     rejected: AtomicU64,
+    plans_over_time: AtomicU64,
+    plans_cancelled: AtomicU64,
+    plans_running: AtomicU64,
     bad_parameters: AtomicU64,
     batches: AtomicU64,
     batched_requests: AtomicU64,
@@ -42,6 +45,36 @@ impl Metrics {
 
     pub fn count_rejected(&self) {
         self.rejected.fetch_add(1, Relaxed);
+    }
+
+    /// Counts a Plan stopped at the time limit (`cancelled` false) or
+    /// because its client went away.
+    pub fn count_plan_stopped(&self, cancelled: bool) {
+        if cancelled {
+            &self.plans_cancelled
+        } else {
+            &self.plans_over_time
+        }
+        .fetch_add(1, Relaxed);
+    }
+
+    /// Marks a Plan as running until the returned guard is dropped.
+    pub fn plan_running(&self) -> PlanRunning<'_> {
+        self.plans_running.fetch_add(1, Relaxed);
+        PlanRunning(&self.plans_running)
+    }
+
+    /// Plans whose simulation is running now.
+    pub fn plans_running(&self) -> u64 {
+        self.plans_running.load(Relaxed)
+    }
+
+    /// (stopped at the time limit, cancelled by their client) so far.
+    pub fn plans_stopped(&self) -> (u64, u64) {
+        (
+            self.plans_over_time.load(Relaxed),
+            self.plans_cancelled.load(Relaxed),
+        )
     }
 
     pub fn count_bad_parameters(&self) {
@@ -98,6 +131,16 @@ impl Metrics {
                 c.load(Relaxed)
             ));
         }
+        s.push_str("# HELP safepicking_policy_plans_stopped_total Plans stopped before their end, by reason.\n# TYPE safepicking_policy_plans_stopped_total counter\n");
+        for (reason, c) in [
+            ("time_limit", &self.plans_over_time),
+            ("cancelled", &self.plans_cancelled),
+        ] {
+            s.push_str(&format!(
+                "safepicking_policy_plans_stopped_total{{reason=\"{reason}\"}} {}\n",
+                c.load(Relaxed)
+            ));
+        }
         let mut one = |name: &str, kind: &str, help: &str, v: f64| {
             s.push_str(&format!(
                 "# HELP {name} {help}\n# TYPE {name} {kind}\n{name} {v}\n"
@@ -108,6 +151,12 @@ impl Metrics {
             "counter",
             "Malformed requests refused.",
             self.rejected.load(Relaxed) as f64,
+        );
+        one(
+            "safepicking_policy_plans_running",
+            "gauge",
+            "Plans whose simulation is running now.",
+            self.plans_running.load(Relaxed) as f64,
         );
         one(
             "safepicking_policy_bad_parameters_total",
@@ -151,5 +200,14 @@ impl Metrics {
             h.sum, h.count
         ));
         s
+    }
+}
+
+/// Holds one Plan in [`Metrics::plans_running`] until dropped.
+pub struct PlanRunning<'a>(&'a AtomicU64);
+
+impl Drop for PlanRunning<'_> {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Relaxed);
     }
 }

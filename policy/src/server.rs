@@ -1,8 +1,9 @@
 //! The gRPC policy service: Act (batched inference), Plan (the greedy policy
 //! rolled in the simulator from given poses) and Info.
 
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use proto::policy as pb;
 use proto::policy::policy_server::{Policy, PolicyServer};
@@ -29,6 +30,23 @@ pub struct PolicyConfig {
     /// taken from the model).
     pub objects: ObjectSet,
     pub env: EnvConfig,
+    /// Longest a Plan may run (a call's own shorter deadline also stops it).
+    pub plan_time_limit: Duration,
+}
+
+/// Default of [`PolicyConfig::plan_time_limit`]: an 8-object plan of the
+/// paper's 5 steps takes well under a second.
+pub const DEFAULT_PLAN_TIME_LIMIT: Duration = Duration::from_secs(10);
+
+/// Sets a flag when dropped: the async Plan handler holds one, so that the
+/// simulation on its blocking thread stops when tonic drops the call (the
+/// client cancelled, disconnected or passed its deadline).
+struct CancelOnDrop(Arc<AtomicBool>);
+
+impl Drop for CancelOnDrop {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Relaxed);
+    }
 }
 
 /// The service over one inference worker.
@@ -318,7 +336,29 @@ impl PolicyService {
 
     /// Rolls the greedy policy (best action with an IK solution) from the
     /// scene of `r`. Blocking: runs the simulator and waits for inference.
-    fn plan_blocking(&self, r: pb::PlanRequest) -> Result<pb::PlanResponse> {
+    /// Stops with [`PolicyError::Cancelled`] once `cancelled` is set and with
+    /// [`PolicyError::PlanTimeLimit`] past the time limit (looked at before
+    /// every step, so it overruns by at most one step).
+    fn plan_blocking(
+        &self,
+        r: pb::PlanRequest,
+        cancelled: &AtomicBool,
+    ) -> Result<pb::PlanResponse> {
+        let started = Instant::now();
+        let limit = self.cfg.plan_time_limit;
+        let check = |steps: usize| -> Result<()> {
+            if cancelled.load(Ordering::Relaxed) {
+                return Err(PolicyError::Cancelled);
+            }
+            if started.elapsed() > limit {
+                return Err(PolicyError::PlanTimeLimit {
+                    steps,
+                    secs: started.elapsed().as_secs_f64(),
+                    limit_s: limit.as_secs_f64(),
+                });
+            }
+            Ok(())
+        };
         let info = self.worker.info();
         let net = info.net.ok_or(PolicyError::NoParameters)?;
         if net.num_classes != self.cfg.objects.len() {
@@ -350,6 +390,7 @@ impl PolicyService {
         let mut out = Vec::new();
         let mut version = info.version;
         for _ in 0..steps {
+            check(out.len())?;
             let (tx, rx) = tokio::sync::oneshot::channel();
             self.worker.submit(Job { obs, reply: tx })?;
             let (q, v) = rx.blocking_recv().map_err(|_| PolicyError::Stopped)??;
@@ -444,9 +485,22 @@ impl Policy for PolicyService {
         self.worker.metrics().count_request("plan");
         let me = self.clone();
         let r = req.into_inner();
-        let out = tokio::task::spawn_blocking(move || me.plan_blocking(r))
-            .await
-            .map_err(|e| Status::internal(e.to_string()))?;
+        let cancelled = Arc::new(AtomicBool::new(false));
+        let _cancel_on_drop = CancelOnDrop(cancelled.clone());
+        let out = tokio::task::spawn_blocking(move || {
+            let _running = me.worker.metrics().plan_running();
+            let out = me.plan_blocking(r, &cancelled);
+            match &out {
+                Err(PolicyError::Cancelled) => me.worker.metrics().count_plan_stopped(true),
+                Err(PolicyError::PlanTimeLimit { .. }) => {
+                    me.worker.metrics().count_plan_stopped(false)
+                }
+                _ => {}
+            }
+            out
+        })
+        .await
+        .map_err(|e| Status::internal(e.to_string()))?;
         out.map(Response::new).map_err(|e| self.refused(e))
     }
 

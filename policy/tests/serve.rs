@@ -32,6 +32,7 @@ fn config(token: Option<&str>) -> PolicyConfig {
         max_message_bytes: 1 << 20,
         objects: sim::objects::ObjectSetSpec::Ycb7.load().unwrap(),
         env: sim::EnvConfig::default(),
+        plan_time_limit: policy::server::DEFAULT_PLAN_TIME_LIMIT,
     }
 }
 
@@ -273,12 +274,12 @@ fn malformed_requests_are_refused_counted_and_serving_goes_on() {
         .contains("safepicking_policy_rejected_total 8"));
 }
 
-#[test]
-fn plan_rolls_the_policy_in_the_simulator_from_given_poses() {
+/// A scene the robot would see: the first evaluation pile with a reachable
+/// grasp, its target and grasp point as the simulator chose them; and the
+/// target object.
+fn plan_request() -> (pb::PlanRequest, sim::pile::PileObject) {
     let set = sim::objects::ObjectSetSpec::Ycb7.load().unwrap();
     let pcfg = sim::pile::PileConfig::default();
-    // A scene the robot would see: the first evaluation pile with a
-    // reachable grasp, its target and grasp point as the simulator chose them.
     let mut env = sim::PickingEnv::new(
         sim::PileSource::Generate(set.clone(), pcfg.clone()),
         sim::EnvConfig::default(),
@@ -290,13 +291,6 @@ fn plan_rolls_the_policy_in_the_simulator_from_given_poses() {
     let target = sim::Environment::episode_info(&env).unwrap().target;
     let grasp = env.tool_pose().unwrap().translation;
     let pile = sim::pile::generate_pile(&set, seed, &pcfg).unwrap();
-    let t = pile.objects[target];
-    let metrics = Arc::new(Metrics::default());
-    tch::manual_seed(5);
-    let net = QNet::new(net_config(), Device::Cpu);
-    let worker = Worker::start(Some(net), 7, "test".into(), 8, Device::Cpu, metrics);
-    let server = start(worker, config(None));
-    let mut c = PolicyClient::connect(&server.addr, None, None).unwrap();
     let objects: Vec<pb::PlanObject> = pile
         .objects
         .iter()
@@ -321,6 +315,19 @@ fn plan_rolls_the_policy_in_the_simulator_from_given_poses() {
         grasp_z: grasp.z,
         max_steps: 3,
     };
+    (req, pile.objects[target])
+}
+
+#[test]
+fn plan_rolls_the_policy_in_the_simulator_from_given_poses() {
+    let (req, t) = plan_request();
+    let grasp = [req.grasp_x, req.grasp_y, req.grasp_z];
+    let metrics = Arc::new(Metrics::default());
+    tch::manual_seed(5);
+    let net = QNet::new(net_config(), Device::Cpu);
+    let worker = Worker::start(Some(net), 7, "test".into(), 8, Device::Cpu, metrics);
+    let server = start(worker, config(None));
+    let mut c = PolicyClient::connect(&server.addr, None, None).unwrap();
     let plan = c.plan(req.clone()).unwrap();
     assert_eq!(plan.version, 7);
     let start = plan.start.unwrap();
@@ -355,7 +362,7 @@ fn plan_rolls_the_policy_in_the_simulator_from_given_poses() {
     assert_eq!(code_, tonic::Code::InvalidArgument, "{msg}");
     assert!(msg.contains("target"), "{msg}");
     let far_grasp = pb::PlanRequest {
-        grasp_x: grasp.x + 10.0,
+        grasp_x: grasp[0] + 10.0,
         ..req.clone()
     };
     let (code_, msg) = code(c.plan(far_grasp).unwrap_err());
@@ -454,4 +461,92 @@ fn reflection_lists_the_policy_service_only() {
     // Not the replay service or the learner's parameter source, which share
     // the descriptor set.
     assert_eq!(names, ["safepicking.policy.v1.Policy"]);
+}
+
+/// Waits up to 10 s for `done` (polled every 10 ms).
+fn eventually(done: impl Fn() -> bool) -> bool {
+    let t = Instant::now();
+    while t.elapsed() < Duration::from_secs(10) {
+        if done() {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    false
+}
+
+#[test]
+fn plan_stops_at_its_time_limit_and_when_its_call_goes() {
+    let (req, _) = plan_request();
+    tch::manual_seed(5);
+    let start_server = |limit: Duration| {
+        let net = QNet::new(net_config(), Device::Cpu);
+        let metrics = Arc::new(Metrics::default());
+        let worker = Worker::start(Some(net), 7, "test".into(), 8, Device::Cpu, metrics);
+        start(
+            worker,
+            PolicyConfig {
+                plan_time_limit: limit,
+                ..config(None)
+            },
+        )
+    };
+    // Past the server's limit: DEADLINE_EXCEEDED with the reason, counted.
+    let server = start_server(Duration::from_millis(1));
+    let mut c = PolicyClient::connect(&server.addr, None, None).unwrap();
+    let (code_, msg) = code(c.plan(req.clone()).unwrap_err());
+    assert_eq!(code_, tonic::Code::DeadlineExceeded, "{msg}");
+    assert!(msg.contains("time limit of 0.00 s"), "{msg}");
+    let m = server.worker.metrics();
+    assert_eq!(m.plans_stopped(), (1, 0));
+    assert!(m
+        .render()
+        .contains("safepicking_policy_plans_stopped_total{reason=\"time_limit\"} 1"));
+
+    // A call whose own deadline passes, and one its client abandons: the
+    // simulation stops (nothing runs after) and is counted as cancelled.
+    let server = start_server(policy::server::DEFAULT_PLAN_TIME_LIMIT);
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .unwrap();
+    let mut raw = rt
+        .block_on(pb::policy_client::PolicyClient::connect(
+            server.addr.clone(),
+        ))
+        .unwrap();
+    let mut short = tonic::Request::new(req.clone());
+    short.set_timeout(Duration::from_millis(1));
+    let err = rt.block_on(raw.plan(short)).unwrap_err();
+    assert!(
+        matches!(
+            err.code(),
+            tonic::Code::DeadlineExceeded | tonic::Code::Cancelled
+        ),
+        "{err}"
+    );
+    let m = server.worker.metrics();
+    assert!(
+        eventually(|| m.plans_stopped() == (0, 1)),
+        "{:?}",
+        m.plans_stopped()
+    );
+    assert!(eventually(|| m.plans_running() == 0));
+    let call = {
+        let (mut raw, req) = (raw.clone(), req.clone());
+        rt.spawn(async move { raw.plan(req).await })
+    };
+    assert!(eventually(|| m.plans_running() == 1));
+    call.abort();
+    assert!(
+        eventually(|| m.plans_stopped() == (0, 2)),
+        "{:?}",
+        m.plans_stopped()
+    );
+    assert!(eventually(|| m.plans_running() == 0));
+    // The server still plans.
+    let plan = rt.block_on(raw.plan(req)).unwrap().into_inner();
+    assert!(!plan.steps.is_empty());
+    assert_eq!(m.plans_stopped(), (0, 2));
 }

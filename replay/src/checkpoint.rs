@@ -70,3 +70,78 @@ pub fn restore_latest(dir: &Path, cfg: TableConfig) -> Result<Option<(PathBuf, T
         None => Ok(None),
     }
 }
+
+/// The file in a checkpoint directory that records the last key incarnation taken.
+pub const INCARNATION_FILE: &str = "incarnation";
+
+fn read_incarnation(dir: &Path) -> Result<Option<u64>> {
+    let path = dir.join(INCARNATION_FILE);
+    match std::fs::read_to_string(&path) {
+        Ok(text) => text
+            .trim()
+            .parse()
+            .map(Some)
+            .map_err(|e| ReplayError::Checkpoint {
+                path,
+                msg: format!("not a key incarnation ({e}): {text:?}"),
+            }),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(io(&path, e)),
+    }
+}
+
+/// Records `incarnation` in `dir` durably (a temporary file, fsynced, renamed, the directory fsynced).
+fn write_incarnation(dir: &Path, incarnation: u64) -> Result<()> {
+    use std::io::Write;
+    std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
+    let path = dir.join(INCARNATION_FILE);
+    let tmp = dir.join(format!(".{INCARNATION_FILE}.tmp"));
+    let mut f = std::fs::File::create(&tmp).map_err(|e| io(&tmp, e))?;
+    writeln!(f, "{incarnation}").map_err(|e| io(&tmp, e))?;
+    f.sync_all().map_err(|e| io(&tmp, e))?;
+    std::fs::rename(&tmp, &path).map_err(|e| io(&path, e))?;
+    std::fs::File::open(dir)
+        .and_then(|d| d.sync_all())
+        .map_err(|e| io(dir, e))
+}
+
+/// The incarnation after every one recorded in `dir`, at least `at_least`,
+/// recorded before it is returned.
+fn reserve(dir: &Path, at_least: u64) -> Result<u64> {
+    let n = match read_incarnation(dir)? {
+        Some(last) => (last + 1).max(at_least),
+        None => at_least,
+    };
+    write_incarnation(dir, n)?;
+    Ok(n)
+}
+
+/// Moves `table` to a key incarnation that no table serving from `dir`
+/// took before, and records it there, so that its keys are never ones an
+/// earlier process issued. Call before the table issues a key. Blocking
+/// (writes and fsyncs a small file). Returns the incarnation.
+pub fn claim_incarnation(dir: &Path, table: &Table) -> Result<u64> {
+    let n = reserve(dir, table.incarnation())?;
+    table.advance_to_incarnation(n);
+    Ok(n)
+}
+
+/// What a service serves from `dir`: the newest checkpoint that loads (see
+/// [`restore_latest`]) or an empty table, on a freshly claimed key
+/// incarnation ([`claim_incarnation`]). Returns the checkpoint restored.
+pub fn open(dir: &Path, cfg: TableConfig) -> Result<(Option<PathBuf>, Table)> {
+    let (path, table) = match restore_latest(dir, cfg)? {
+        Some((p, t)) => (Some(p), t),
+        None => (None, Table::new(cfg)?),
+    };
+    claim_incarnation(dir, &table)?;
+    Ok((path, table))
+}
+
+/// [`Table::reset`] for a table serving from `dir`: the new incarnation is
+/// recorded before the reset, so that no later process reuses it.
+pub fn reset(dir: &Path, table: &Table) -> Result<()> {
+    let n = reserve(dir, table.incarnation() + 1)?;
+    table.reset_into(n);
+    Ok(())
+}

@@ -253,8 +253,16 @@ impl Table {
     }
 
     /// Drops every item and episode and zeroes the counters (same
-    /// configuration); waiters re-check the limiter.
+    /// configuration); waiters re-check the limiter. Later keys come from
+    /// the next key incarnation.
     pub fn reset(&self) {
+        self.reset_into(0);
+    }
+
+    /// [`Table::reset`] into key incarnation `incarnation` when that is past
+    /// the next one (for a service that records its incarnations, see
+    /// [`crate::checkpoint::reset`]).
+    pub fn reset_into(&self, incarnation: u64) {
         let mut st = self.lock();
         let cfg = st.cfg;
         st.episodes.clear();
@@ -263,7 +271,7 @@ impl Table {
         st.limiter = RateLimiter::new(cfg.limiter);
         st.rng = ChaCha8Rng::seed_from_u64(cfg.seed);
         // Keys of the wiped items may still be in flight: never issue them again.
-        st.next_key = next_incarnation(st.next_key);
+        st.next_key = next_incarnation(st.next_key).max(incarnation << KEY_INCARNATION_SHIFT);
         st.evictions = 0;
         st.bytes = 0;
         st.rejected = 0;
@@ -494,6 +502,21 @@ impl Table {
             bytes: st.bytes,
             rejected: st.rejected,
             unknown_keys: st.unknown_keys,
+        }
+    }
+
+    /// The key incarnation new keys come from (a key's bits above
+    /// [`KEY_INCARNATION_SHIFT`]).
+    pub fn incarnation(&self) -> u64 {
+        self.lock().next_key >> KEY_INCARNATION_SHIFT
+    }
+
+    /// Moves the issuing of keys forward to the start of `incarnation`
+    /// (nothing when the table is at or past it already).
+    pub fn advance_to_incarnation(&self, incarnation: u64) {
+        let mut st = self.lock();
+        if incarnation > st.next_key >> KEY_INCARNATION_SHIFT {
+            st.next_key = incarnation << KEY_INCARNATION_SHIFT;
         }
     }
 

@@ -303,13 +303,13 @@ pub async fn run(
     cfg.validate()?;
     let dir = (!cfg.checkpoint_dir.is_empty()).then(|| PathBuf::from(&cfg.checkpoint_dir));
     let table = match &dir {
-        Some(d) => match checkpoint::restore_latest(d, cfg.table)? {
-            Some((path, t)) => {
-                tracing::info!(path = %path.display(), size = t.info().size, "restored replay checkpoint");
-                t
+        Some(d) => {
+            let (path, t) = checkpoint::open(d, cfg.table)?;
+            if let Some(path) = path {
+                tracing::info!(path = %path.display(), size = t.info().size, incarnation = t.incarnation(), "restored replay checkpoint");
             }
-            None => Table::new(cfg.table)?,
-        },
+            t
+        }
         None => Table::new(cfg.table)?,
     };
     let table = Arc::new(table);

@@ -310,7 +310,17 @@ impl Replay for ReplayService {
         &self,
         _req: Request<pb::ResetRequest>,
     ) -> Result<Response<pb::ResetResponse>, Status> {
-        self.table.reset();
+        match self.cfg.checkpoint_dir.clone() {
+            // Record the new key incarnation first (a small fsynced write).
+            Some(dir) => {
+                let table = self.table.clone();
+                tokio::task::spawn_blocking(move || checkpoint::reset(&dir, &table))
+                    .await
+                    .map_err(|e| Status::internal(e.to_string()))?
+                    .map_err(|e| to_status(&e))?
+            }
+            None => self.table.reset(),
+        }
         Ok(Response::new(pb::ResetResponse {}))
     }
 }

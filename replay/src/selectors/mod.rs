@@ -29,7 +29,10 @@ pub struct Selected {
 
 /// The role of a selector, as the table uses it.
 pub trait Selector: Send {
-    /// Adds an item with a priority (ignored by selectors without priorities).
+    /// Adds an item with a priority (ignored by selectors without
+    /// priorities); NaN asks for the selector's default for new items. A
+    /// given priority is kept as it is, 0 included (a restored checkpoint
+    /// must get back what it saved).
     fn insert(&mut self, key: u64, priority: f64);
     /// Removes an item; returns whether it was there.
     fn remove(&mut self, key: u64) -> bool;

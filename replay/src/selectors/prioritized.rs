@@ -47,10 +47,10 @@ impl Prioritized {
 
 impl Selector for Prioritized {
     fn insert(&mut self, key: u64, priority: f64) {
-        let p = if priority.is_finite() && priority > 0.0 {
-            priority
-        } else {
+        let p = if priority.is_nan() {
             self.max_priority
+        } else {
+            priority.max(0.0)
         };
         if self.slot_of.contains_key(&key) {
             self.update(key, p);
@@ -64,7 +64,9 @@ impl Selector for Prioritized {
         self.slot_of.insert(key, slot);
         self.key_of[slot] = Some(key);
         self.prio[slot] = p;
-        self.max_priority = self.max_priority.max(p);
+        if p.is_finite() {
+            self.max_priority = self.max_priority.max(p);
+        }
         self.tree.set(slot, self.weight(p));
     }
 
