@@ -259,6 +259,28 @@ struct SoakArgs {
     /// Mean seconds between faults (exponentially distributed).
     #[arg(long, default_value_t = 60.0)]
     mean_fault_interval_s: f64,
+    /// Relative weights of the victims: the replay service, an actor, the
+    /// launcher (with the learner).
+    #[arg(long, default_value = "2,2,1", value_parser = parse_weights)]
+    weights: [f64; 3],
+    /// Seconds between the probe's checkpoint requests.
+    #[arg(long, default_value_t = 20.0)]
+    probe_checkpoint_s: f64,
+}
+
+fn parse_weights(s: &str) -> std::result::Result<[f64; 3], String> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|w| w.trim().parse::<f64>().map_err(|e| format!("{w:?}: {e}")))
+        .collect::<std::result::Result<_, _>>()?;
+    match v[..] {
+        [a, b, c] if v.iter().all(|w| w.is_finite() && *w >= 0.0) && a + b + c > 0.0 => {
+            Ok([a, b, c])
+        }
+        _ => Err(format!(
+            "{s:?}: expected three weights >= 0 (replay, actor, launcher), not all 0"
+        )),
+    }
 }
 
 #[derive(Subcommand)]
@@ -1129,6 +1151,8 @@ fn soak(a: SoakArgs) -> Result<()> {
         duration: std::time::Duration::from_secs_f64(a.minutes * 60.0),
         seed: a.seed,
         mean_fault_interval: std::time::Duration::from_secs_f64(a.mean_fault_interval_s),
+        weights: a.weights,
+        probe_checkpoint_s: a.probe_checkpoint_s,
         ..fleet::soak::SoakConfig::default()
     };
     let exe = std::env::current_exe()?;

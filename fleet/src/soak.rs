@@ -7,9 +7,9 @@
 //! Counting uses a probe writer beside the actors: it inserts its own
 //! episodes (about one step a second), keeps every acknowledged key, and
 //! asks for a checkpoint every `probe_checkpoint_s`; every key acknowledged
-//! before such a call returns is covered by a checkpoint. After each
-//! reconnection (the service came back) it looks its keys up with one
-//! priority update each (`updated` = still stored): the covered keys of the
+//! before such a call returns is covered by a checkpoint. When a new key
+//! comes from a new key incarnation (a restored service), it first looks
+//! its earlier keys up with one priority update each (`updated` = still stored): the covered keys of the
 //! last `window_s` before the last covering checkpoint must all be there
 //! (older ones may have been evicted by capacity), and the ones acknowledged
 //! after it are either there (a later periodic checkpoint covered them) or
@@ -64,6 +64,35 @@ impl Default for SoakConfig {
     }
 }
 
+impl SoakConfig {
+    /// Refuses values that cannot make a soak, with the field and why.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(FleetError::Config(format!("soak: {m}")));
+        for (name, v) in [
+            ("probe_per_s", self.probe_per_s),
+            ("probe_checkpoint_s", self.probe_checkpoint_s),
+            ("window_s", self.window_s),
+            (
+                "mean_fault_interval",
+                self.mean_fault_interval.as_secs_f64(),
+            ),
+        ] {
+            if !(v > 0.0 && v <= 86_400.0) {
+                return bad(format!("{name} {v} must be positive and at most a day"));
+            }
+        }
+        if !(self.weights.iter().all(|w| w.is_finite() && *w >= 0.0)
+            && self.weights.iter().sum::<f64>() > 0.0)
+        {
+            return bad(format!(
+                "weights {:?} must be >= 0 and not all 0",
+                self.weights
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// What is killed.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
@@ -83,12 +112,22 @@ pub struct Fault {
     pub pid: u32,
     /// Learner iteration last printed before the fault.
     pub iteration_before: u64,
+    /// For faults that stop the replay service: its insert counter read
+    /// just before the kill, the counter of the checkpoint the next service
+    /// restored, and the difference (inserts of all writers lost, but for
+    /// the few in the milliseconds between the read and the kill).
+    pub replay_inserts_before: Option<u64>,
+    pub replay_inserts_restored: Option<u64>,
+    pub replay_inserts_lost: Option<u64>,
 }
 
-/// The probe's look at its keys after one reconnection.
+/// The probe's look at its keys after one restart of the service.
 #[derive(Clone, Debug, Default, serde::Serialize)]
 pub struct RestartCheck {
     pub at_s: f64,
+    /// The last fault before it (a launcher kill stops the replay service
+    /// cleanly, with a final checkpoint: nothing may be lost then).
+    pub after: Option<Victim>,
     /// Key incarnation before and after.
     pub incarnation_before: u64,
     pub incarnation_after: u64,
@@ -100,10 +139,6 @@ pub struct RestartCheck {
     /// (a periodic checkpoint took them), or lost.
     pub uncovered_kept: u64,
     pub uncovered_lost: u64,
-    /// The service's insert counter last seen before and first seen after
-    /// (the difference: inserts of every writer lost, at least).
-    pub inserts_before: u64,
-    pub inserts_after: u64,
 }
 
 /// The soak's result (written to `RUN/soak.json`).
@@ -119,8 +154,11 @@ pub struct SoakReport {
     pub covered_lost: u64,
     pub uncovered_kept: u64,
     pub uncovered_lost: u64,
-    /// Inserts of all writers lost at restarts (sum of the lower bounds).
-    pub inserts_lost_at_least: u64,
+    /// Probe steps lost at restarts after a launcher kill, whose replay
+    /// service stops cleanly (must be 0).
+    pub lost_after_clean_stops: u64,
+    /// Inserts of all writers lost at restarts ([`Fault::replay_inserts_lost`] summed).
+    pub inserts_lost: u64,
     /// Launcher starts (1 + restarts after a fault or an exit).
     pub launcher_starts: u64,
     /// Launcher exits that were not a fault of ours (with their status).
@@ -140,8 +178,8 @@ impl SoakReport {
         let count = |v: Victim| self.faults.iter().filter(|f| f.victim == v).count();
         format!(
             "soak: {:.0} s, {} faults (replay {}, actor {}, launcher {}), {} launcher starts, learner iterations {} -> {} ({} redone)\n\
-             probe: {} steps acknowledged, {} checkpoints, {} errors; at {} reconnections: covered keys {} checked, {} lost; \
-             after the last checkpoint {} kept, {} lost; all writers lost at least {} inserts",
+             probe: {} steps acknowledged, {} checkpoints, {} errors; at {} service restarts: covered keys {} checked, {} lost; \
+             after the last checkpoint {} kept, {} lost ({} after clean stops); all writers lost {} inserts since the last checkpoint",
             self.seconds,
             self.faults.len(),
             count(Victim::Replay),
@@ -159,7 +197,8 @@ impl SoakReport {
             self.covered_lost,
             self.uncovered_kept,
             self.uncovered_lost,
-            self.inserts_lost_at_least,
+            self.lost_after_clean_stops,
+            self.inserts_lost,
         )
     }
 }
@@ -196,7 +235,29 @@ struct Seen {
     replay_pid: Option<u32>,
     actor_pids: Vec<u32>,
     iteration: Option<u64>,
+    /// The iteration the learner resumed at (from its checkpoint).
+    resumed: Option<u64>,
+    /// The insert counter of every checkpoint a replay service restored.
+    restored_inserts: Vec<u64>,
     progress: String,
+}
+
+/// `line` without ANSI colour sequences (`ESC [ ... m`).
+fn plain(line: &str) -> String {
+    let mut out = String::with_capacity(line.len());
+    let mut chars = line.chars();
+    while let Some(c) = chars.next() {
+        if c == '\x1b' {
+            for d in chars.by_ref() {
+                if d.is_ascii_alphabetic() {
+                    break;
+                }
+            }
+        } else {
+            out.push(c);
+        }
+    }
+    out
 }
 
 /// Starts `exe train --config config` and follows its output.
@@ -225,13 +286,25 @@ fn launch(exe: &Path, config: &Path, log: &Path, seen: &Arc<Mutex<Seen>>) -> Res
         std::thread::spawn(move || {
             for line in BufReader::new(stream).lines() {
                 let Ok(line) = line else { break };
+                let line = plain(&line);
                 let _ = writeln!(log, "[{name}] {line}");
                 let mut s = seen.lock().unwrap_or_else(|e| e.into_inner());
                 let pid = |rest: &str| {
                     rest.split_once("(pid ")
                         .and_then(|(_, p)| p.trim_end_matches(')').parse::<u32>().ok())
                 };
-                if line.starts_with("replay service started") {
+                if line.contains("restored replay checkpoint") {
+                    if let Some(n) = line
+                        .split_once("inserts=")
+                        .and_then(|(_, n)| n.split_whitespace().next()?.parse().ok())
+                    {
+                        s.restored_inserts.push(n);
+                    }
+                } else if line.contains("learner resumed") {
+                    s.resumed = line
+                        .split_once("iteration=")
+                        .and_then(|(_, n)| n.split_whitespace().next()?.parse().ok());
+                } else if line.starts_with("replay service started") {
                     s.replay_pid = pid(&line);
                 } else if line.starts_with("actor ") && line.contains(" started (pid ") {
                     if let Some(p) = pid(&line) {
@@ -261,6 +334,20 @@ fn alive(pid: u32) -> bool {
         .unwrap_or(false)
 }
 
+/// The replay service's insert counter, if it answers now (the connection
+/// is not kept: an idle one would hold the service's graceful stop).
+fn replay_inserts(addr: &str) -> Option<u64> {
+    let cfg = ClientConfig {
+        max_retries: 0,
+        ..ClientConfig::default()
+    };
+    BlockingClient::connect(addr, cfg)
+        .ok()?
+        .info()
+        .ok()
+        .map(|i| i.inserts)
+}
+
 fn kill(pid: u32, signal: i32) {
     // SAFETY: sending a signal to a process id; no memory is touched.
     unsafe {
@@ -276,12 +363,11 @@ struct Probe {
     /// Acks before this index are covered; the time the covering call began.
     covered: usize,
     covered_at: f64,
-    /// Acks before this index were looked up at an earlier reconnection.
+    /// Acks before this index were looked up at an earlier restart.
     checked: usize,
     checkpoints: u64,
     errors: u64,
     checks: Vec<RestartCheck>,
-    last_inserts: u64,
 }
 
 /// A probe step: a synthetic observation of the table's shape.
@@ -307,7 +393,7 @@ fn probe_step(
     }
 }
 
-/// Looks up the probe's unchecked keys after a reconnection; `None` when
+/// Looks up the probe's unchecked keys after a restart; `None` when
 /// the service went away again meanwhile (nothing is marked checked).
 fn check_keys(
     c: &mut BlockingClient,
@@ -317,7 +403,6 @@ fn check_keys(
 ) -> Option<RestartCheck> {
     let mut r = RestartCheck {
         at_s: now,
-        inserts_before: p.last_inserts,
         ..RestartCheck::default()
     };
     r.incarnation_before = p.acks.last().map_or(0, |(k, _)| k >> KEY_INCARNATION_SHIFT);
@@ -343,9 +428,6 @@ fn check_keys(
             }
         }
     }
-    let i = c.info().ok()?;
-    r.inserts_after = i.inserts;
-    p.last_inserts = i.inserts;
     p.checked = p.acks.len();
     Some(r)
 }
@@ -364,9 +446,7 @@ fn probe_loop(
     // Probe episodes are numbered far from any actor's.
     let mut episode = (1u64 << 62) + cfg.seed * (1 << 32);
     let mut step: Option<u32> = None;
-    let mut reconnected = false;
     let mut last_checkpoint = Instant::now();
-    let mut last_info = Instant::now();
     let pause = Duration::from_secs_f64(1.0 / cfg.probe_per_s.max(0.01));
     while !stop.load(Ordering::Relaxed) {
         let now = || started.elapsed().as_secs_f64();
@@ -385,26 +465,6 @@ fn probe_loop(
             }
             continue;
         };
-        if reconnected {
-            // Only once the service answers: it restores before it listens.
-            if c.info().is_err() {
-                client = None;
-                std::thread::sleep(Duration::from_millis(200));
-                continue;
-            }
-            let mut p = lock();
-            match check_keys(c, &mut p, now(), cfg.window_s) {
-                Some(r) => {
-                    p.checks.push(r);
-                    reconnected = false;
-                }
-                None => {
-                    drop(p);
-                    client = None;
-                    continue;
-                }
-            }
-        }
         let s = step.map_or(0, |s| s + 1);
         if s == 0 {
             episode += 1;
@@ -414,10 +474,26 @@ fn probe_loop(
             Ok(acks) => match acks.first() {
                 Some(Ok(key)) => {
                     let mut p = lock();
-                    p.acks.push((*key, now()));
-                    if let Some(c) = p.checks.last_mut().filter(|c| c.incarnation_after == 0) {
-                        c.incarnation_after = key >> KEY_INCARNATION_SHIFT;
+                    let incarnation = key >> KEY_INCARNATION_SHIFT;
+                    let before = p.acks.last().map(|(k, _)| k >> KEY_INCARNATION_SHIFT);
+                    if before.is_some_and(|b| b != incarnation) {
+                        // A new service process (restored) or a reset:
+                        // look the earlier keys up before going on.
+                        match check_keys(c, &mut p, now(), cfg.window_s) {
+                            Some(mut r) => {
+                                r.incarnation_after = incarnation;
+                                p.checks.push(r);
+                            }
+                            None => {
+                                // Gone again; the check comes with the next key.
+                                drop(p);
+                                client = None;
+                                step = None;
+                                continue;
+                            }
+                        }
                     }
+                    p.acks.push((*key, now()));
                     drop(p);
                     // Episodes of 20 steps (the table keeps open episodes cheaply).
                     step = (s < 19).then_some(s);
@@ -431,14 +507,7 @@ fn probe_loop(
                 lock().errors += 1;
                 step = None;
                 client = None;
-                reconnected = true;
                 continue;
-            }
-        }
-        if last_info.elapsed() >= Duration::from_secs(1) {
-            last_info = Instant::now();
-            if let Ok(i) = c.info() {
-                lock().last_inserts = i.inserts;
             }
         }
         if last_checkpoint.elapsed().as_secs_f64() >= cfg.probe_checkpoint_s {
@@ -469,11 +538,7 @@ pub fn soak(
     let train = TrainConfig::load(config)?.resolved();
     train.validate()?;
     let addr = check_fleet(&train)?;
-    if !(cfg.probe_per_s > 0.0 && cfg.window_s > 0.0 && cfg.probe_checkpoint_s > 0.0) {
-        return Err(FleetError::Config(
-            "soak: probe rate, window and checkpoint interval must be positive".into(),
-        ));
-    }
+    cfg.validate()?;
     let run = train.run_dir.clone();
     std::fs::create_dir_all(&run).map_err(io(format!("creating {}", run.display())))?;
     let log = run.join("soak-launcher.log");
@@ -498,6 +563,8 @@ pub fn soak(
     };
     let mut fault_at = started + next_fault(&mut rng);
     let mut reported_checks = 0;
+    // (fault index, restores seen before it) waiting for their restore.
+    let mut pending_restores: Vec<(usize, usize)> = Vec::new();
     let total: f64 = cfg.weights.iter().sum();
     while started.elapsed() < cfg.duration && !stop.load(Ordering::Relaxed) {
         std::thread::sleep(Duration::from_millis(100));
@@ -510,19 +577,28 @@ pub fn soak(
                 report.last_iteration = report.last_iteration.max(it);
             }
             s.actor_pids.retain(|p| alive(*p));
+            pending_restores.retain(|&(f, before)| {
+                let Some(&restored) = s.restored_inserts.get(before) else {
+                    return true;
+                };
+                let fault = &mut report.faults[f];
+                fault.replay_inserts_restored = Some(restored);
+                fault.replay_inserts_lost = fault
+                    .replay_inserts_before
+                    .map(|b| b.saturating_sub(restored));
+                false
+            });
         }
         {
             let p = probe.lock().unwrap_or_else(|e| e.into_inner());
             for c in &p.checks[reported_checks..] {
                 on_event(&format!(
-                    "{:7.1} s  reconnected: covered keys {} checked / {} lost, after the last checkpoint {} kept / {} lost, service inserts {} -> {}",
+                    "{:7.1} s  service back: covered keys {} checked / {} lost, after the last checkpoint {} kept / {} lost",
                     c.at_s,
                     c.covered_checked,
                     c.covered_lost,
                     c.uncovered_kept,
                     c.uncovered_lost,
-                    c.inserts_before,
-                    c.inserts_after
                 ));
             }
             reported_checks = p.checks.len();
@@ -565,6 +641,18 @@ pub fn soak(
             on_event(&format!("no {victim:?} process to kill now; skipped"));
             continue;
         };
+        // What the replay service holds just before it goes, and how many
+        // restores came before (the next one is this fault's).
+        let (inserts_before, restores_before) = if victim == Victim::Actor {
+            (None, 0)
+        } else {
+            let n = seen
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .restored_inserts
+                .len();
+            (replay_inserts(&addr), n)
+        };
         kill(pid, libc::SIGKILL);
         let at = started.elapsed().as_secs_f64();
         on_event(&format!(
@@ -575,7 +663,13 @@ pub fn soak(
             victim,
             pid,
             iteration_before: iteration,
+            replay_inserts_before: inserts_before,
+            replay_inserts_restored: None,
+            replay_inserts_lost: None,
         });
+        if inserts_before.is_some() {
+            pending_restores.push((report.faults.len() - 1, restores_before));
+        }
         if victim == Victim::Launcher {
             let _ = launcher.wait();
             // Its replay service checkpoints and exits on its own (it dies
@@ -585,15 +679,22 @@ pub fn soak(
             while replay.is_some_and(alive) && t.elapsed() < Duration::from_secs(120) {
                 std::thread::sleep(Duration::from_millis(100));
             }
-            seen.lock().unwrap_or_else(|e| e.into_inner()).iteration = None;
+            {
+                let mut s = seen.lock().unwrap_or_else(|e| e.into_inner());
+                s.iteration = None;
+                s.resumed = None;
+            }
             launcher = relaunch(exe, config, &log, &seen, &mut report)?;
-            // The learner resumes from its checkpoint: count what it redoes.
+            // The learner resumes from its checkpoint: count what it redoes
+            // (all of it when it starts afresh, without one).
             let t = Instant::now();
             loop {
-                if let Some(it) = seen.lock().unwrap_or_else(|e| e.into_inner()).iteration {
+                let s = seen.lock().unwrap_or_else(|e| e.into_inner());
+                if let Some(it) = s.resumed.or(s.iteration.map(|_| 0)) {
                     report.iterations_redone += iteration.saturating_sub(it);
                     break;
                 }
+                drop(s);
                 if t.elapsed() > Duration::from_secs(300) || stop.load(Ordering::Relaxed) {
                     break;
                 }
@@ -616,12 +717,27 @@ pub fn soak(
     report.probe_acked = p.acks.len() as u64;
     report.probe_checkpoints = p.checkpoints;
     report.probe_errors = p.errors;
+    for c in &mut report.checks {
+        c.after = report
+            .faults
+            .iter()
+            .rev()
+            .find(|f| f.at_s <= c.at_s)
+            .map(|f| f.victim);
+    }
+    report.inserts_lost = report
+        .faults
+        .iter()
+        .filter_map(|f| f.replay_inserts_lost)
+        .sum();
     for c in &report.checks {
+        if c.after == Some(Victim::Launcher) {
+            report.lost_after_clean_stops += c.uncovered_lost + c.covered_lost;
+        }
         report.covered_checked += c.covered_checked;
         report.covered_lost += c.covered_lost;
         report.uncovered_kept += c.uncovered_kept;
         report.uncovered_lost += c.uncovered_lost;
-        report.inserts_lost_at_least += c.inserts_before.saturating_sub(c.inserts_after);
     }
     report.last_progress = seen
         .lock()

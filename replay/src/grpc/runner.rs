@@ -306,7 +306,8 @@ pub async fn run(
         Some(d) => {
             let (path, t) = checkpoint::open(d, cfg.table)?;
             if let Some(path) = path {
-                tracing::info!(path = %path.display(), size = t.info().size, incarnation = t.incarnation(), "restored replay checkpoint");
+                let i = t.info();
+                tracing::info!(path = %path.display(), size = i.size, inserts = i.inserts, incarnation = t.incarnation(), "restored replay checkpoint");
             }
             t
         }
