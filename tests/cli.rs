@@ -374,27 +374,21 @@ fn every_shipped_policy_loads_and_evaluates() {
 
 #[test]
 fn serve_stops_after_its_grace_period_while_a_client_holds_an_idle_connection() {
-    use std::io::{BufRead, BufReader};
     use std::time::{Duration, Instant};
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
-    let mut child = bin()
-        .args(["serve", "--checkpoint"])
+    let mut cmd = bin();
+    cmd.args(["serve", "--checkpoint"])
         .arg(root.join("policies/fusion-lite"))
         .args(["--listen", "127.0.0.1:0", "--metrics-listen", ""])
         .args(["--shutdown-grace-s", "1"])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut out = BufReader::new(child.stdout.take().unwrap());
-    let mut line = String::new();
-    let addr = loop {
-        line.clear();
-        assert!(out.read_line(&mut line).unwrap() > 0, "server exited early");
-        if let Some(a) = line.trim().strip_prefix("policy listening on ") {
-            break format!("http://{a}");
-        }
-    };
+        .stderr(std::process::Stdio::null());
+    // Its stdout stays open (`_out`) for what it prints at shutdown.
+    let testkit::Announced {
+        mut child,
+        out: _out,
+        values,
+    } = testkit::spawn_announcing(cmd, &["policy listening on "]);
+    let addr = format!("http://{}", values[0]);
     // A client that connects, asks once, and then keeps its connection idle.
     let mut client = policy::client::PolicyClient::connect(&addr, None, None).unwrap();
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);

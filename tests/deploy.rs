@@ -189,14 +189,6 @@ fn docker_available() -> Result<(), String> {
     Ok(())
 }
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
 /// `docker-compose` for one project; torn down (containers, network,
 /// volumes) when dropped.
 struct Fleet {
@@ -355,13 +347,16 @@ fn a_compose_fleet_trains_is_scraped_survives_an_actor_crash_and_resumes() {
 
     let dir = tempfile::tempdir().unwrap();
     let exp = tiny_experiment(dir.path());
-    let prom = free_port();
+    let prom = testkit::free_port();
     let fleet = Fleet {
         project: format!("sptest{}", std::process::id()),
         env: vec![
             ("SAFEPICKING_EXPERIMENT".into(), exp.display().to_string()),
             ("SAFEPICKING_PROMETHEUS_PORT".into(), prom.to_string()),
-            ("SAFEPICKING_POLICY_PORT".into(), free_port().to_string()),
+            (
+                "SAFEPICKING_POLICY_PORT".into(),
+                testkit::free_port().to_string(),
+            ),
         ],
         overlays: vec![],
     };

@@ -3,7 +3,7 @@
 //! which `make test` runs): same Q-values and action as the network itself;
 //! the example script plans a pile; a bad checkpoint is a clear error.
 
-use std::io::{BufRead, BufReader};
+use std::io::BufRead;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 
@@ -41,22 +41,12 @@ impl Drop for Served {
 }
 
 fn serve(checkpoint: &Path) -> Served {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_safepicking"))
-        .args(["serve", "--checkpoint", checkpoint.to_str().unwrap()])
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_safepicking"));
+    cmd.args(["serve", "--checkpoint", checkpoint.to_str().unwrap()])
         .args(["--listen", "127.0.0.1:0", "--metrics-listen", ""])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut out = BufReader::new(child.stdout.take().unwrap());
-    let mut line = String::new();
-    let addr = loop {
-        line.clear();
-        assert!(out.read_line(&mut line).unwrap() > 0, "server exited early");
-        if let Some(a) = line.trim().strip_prefix("policy listening on ") {
-            break a.to_string();
-        }
-    };
+        .stderr(Stdio::null());
+    let a = testkit::spawn_announcing(cmd, &["policy listening on "]);
+    let (child, mut out, addr) = (a.child, a.out, a.values[0].clone());
     std::thread::spawn(move || {
         let mut sink = String::new();
         while out.read_line(&mut sink).map(|n| n > 0).unwrap_or(false) {

@@ -1,34 +1,17 @@
 //! `safepicking replay serve` as a process: token, metrics, SIGTERM
 //! checkpoint, restore on restart, bad configuration.
 
-use std::io::{BufRead, BufReader, Read, Write};
+use std::io::{BufReader, Read};
 use std::process::{Child, Command, Stdio};
-use std::sync::Arc;
 use std::time::Duration;
 
 use replay::grpc::client::{BlockingClient, ClientConfig};
 use replay::table::InsertStep;
 use replay::PackedObservation;
 use replay::ReplayError;
-use sim::Observation;
 
 fn obs() -> PackedObservation {
-    let n = 128 * 128;
-    let mut hm = vec![0.02f32; 2 * n];
-    hm[n..].iter_mut().for_each(|v| *v = 0.0);
-    let mut objects = vec![0.0; 8 * 15];
-    objects[0] = 1.0;
-    objects[1] = 1.0;
-    let mut mask = vec![false; 8];
-    mask[0] = true;
-    PackedObservation::pack(&Observation {
-        heightmap: Arc::from(hm),
-        objects,
-        object_mask: mask,
-        ee_history: vec![0.0; 35],
-        num_classes: 7,
-        grasp_xy: [0.5, 0.0],
-    })
+    PackedObservation::pack(&testkit::observation(0.02, 0.0))
 }
 
 fn steps(episode: u64) -> Vec<InsertStep> {
@@ -54,40 +37,16 @@ struct Proc {
 }
 
 fn spawn(config: &std::path::Path) -> Proc {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_safepicking"))
-        .args(["replay", "serve", "--config", config.to_str().unwrap()])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut out = BufReader::new(child.stdout.take().unwrap());
-    let (mut grpc, mut metrics) = (String::new(), String::new());
-    while grpc.is_empty() || metrics.is_empty() {
-        let mut line = String::new();
-        assert!(out.read_line(&mut line).unwrap() > 0, "server exited early");
-        if let Some(a) = line.trim().strip_prefix("replay listening on ") {
-            grpc = format!("http://{a}");
-        }
-        if let Some(m) = line.trim().strip_prefix("metrics on http://") {
-            metrics = m.trim_end_matches("/metrics").to_string();
-        }
-    }
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_safepicking"));
+    cmd.args(["replay", "serve", "--config", config.to_str().unwrap()])
+        .stderr(Stdio::null());
+    let a = testkit::spawn_announcing(cmd, &["replay listening on ", "metrics on "]);
     Proc {
-        child,
-        grpc,
-        metrics,
-        out,
+        child: a.child,
+        grpc: format!("http://{}", a.values[0]),
+        metrics: a.values[1].clone(),
+        out: a.out,
     }
-}
-
-fn scrape(addr: &str) -> String {
-    let mut s = std::net::TcpStream::connect(addr).unwrap();
-    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
-    s.write_all(b"GET /metrics HTTP/1.1\r\nHost: x\r\n\r\n")
-        .unwrap();
-    let mut body = String::new();
-    s.read_to_string(&mut body).unwrap();
-    body
 }
 
 fn sigterm_and_wait(mut p: Proc) -> String {
@@ -136,7 +95,7 @@ fn serve_with_token_metrics_and_checkpoint_on_sigterm() {
     assert!(c.insert(&steps(1)).unwrap().iter().all(|r| r.is_ok()));
     assert_eq!(c.sample(4, Duration::from_secs(5)).unwrap().len(), 4);
     drop(anon);
-    let m = scrape(&p.metrics);
+    let m = testkit::scrape(&p.metrics);
     assert!(m.contains("safepicking_replay_inserts_total 3"), "{m}");
     // The client's open sample stream draws ahead (a few batches this small).
     let samples: u64 = m

@@ -2,7 +2,7 @@
 //! with SIGKILL mid-stream, and a replay service process killed under a
 //! writer, then restarted.
 
-use std::io::{BufRead, BufReader};
+use std::io::BufRead;
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::Ordering::{self, Relaxed};
 use std::sync::Arc;
@@ -128,22 +128,14 @@ impl Drop for Server {
 }
 
 fn serve(config: &std::path::Path) -> Server {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_safepicking"))
-        .args(["replay", "serve", "--config", config.to_str().unwrap()])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut out = BufReader::new(child.stdout.take().unwrap());
-    let (mut grpc, mut shm) = (String::new(), false);
-    while grpc.is_empty() || !shm {
-        let mut line = String::new();
-        assert!(out.read_line(&mut line).unwrap() > 0, "server exited early");
-        if let Some(a) = line.trim().strip_prefix("replay listening on ") {
-            grpc = format!("http://{a}");
-        }
-        shm |= line.starts_with("shm ingest on iceoryx2 service");
-    }
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_safepicking"));
+    cmd.args(["replay", "serve", "--config", config.to_str().unwrap()])
+        .stderr(Stdio::null());
+    let a = testkit::spawn_announcing(
+        cmd,
+        &["replay listening on ", "shm ingest on iceoryx2 service"],
+    );
+    let (child, mut out, grpc) = (a.child, a.out, format!("http://{}", a.values[0]));
     std::thread::spawn(move || {
         // Keep draining stdout so the server never blocks on it.
         let mut sink = String::new();

@@ -28,11 +28,7 @@ fn config(dir: &Path, port: u16) -> std::path::PathBuf {
 #[test]
 fn a_soak_with_faults_loses_no_covered_step_and_training_goes_on() {
     let dir = tempfile::tempdir().unwrap();
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
+    let port = testkit::free_port();
     let cfg = config(dir.path(), port);
     let out = Command::new(env!("CARGO_BIN_EXE_safepicking"))
         .args(["soak", "--config", cfg.to_str().unwrap()])
@@ -71,6 +67,7 @@ fn a_soak_with_faults_loses_no_covered_step_and_training_goes_on() {
     // checkpoint: nothing acknowledged is lost then.
     assert_eq!(r["lost_after_clean_stops"], 0, "{stderr}");
     assert!(r["probe_acked"].as_u64().unwrap() > 30, "{stderr}");
+    assert_eq!(r["keys_reused"], 0, "{stderr}");
     assert!(r["launcher_starts"].as_u64().unwrap() >= 2);
     assert!(
         r["last_iteration"].as_u64().unwrap() > r["first_iteration"].as_u64().unwrap(),

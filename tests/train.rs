@@ -2,7 +2,7 @@
 //! the learner in one process and one actor process, a tiny config, a few
 //! hundred iterations; then a restart from the checkpoints.
 
-use std::io::{BufRead, BufReader, Read, Write};
+use std::io::{BufRead, BufReader, Read};
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::Duration;
@@ -63,19 +63,6 @@ pile_dir = "{eval_piles}"
     p
 }
 
-fn scrape(url: &str) -> String {
-    let addr = url
-        .trim_start_matches("http://")
-        .trim_end_matches("/metrics");
-    let mut s = std::net::TcpStream::connect(addr).unwrap();
-    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
-    s.write_all(b"GET /metrics HTTP/1.1\r\nHost: x\r\n\r\n")
-        .unwrap();
-    let mut body = String::new();
-    s.read_to_string(&mut body).unwrap();
-    body
-}
-
 /// Runs `train`; scrapes the replay metrics once the learner is running.
 /// Returns (stdout, the scraped metrics).
 fn train(cfg: &Path, iterations: u64) -> (String, String) {
@@ -102,7 +89,7 @@ fn train(cfg: &Path, iterations: u64) -> (String, String) {
             && urls.len() >= 3
         {
             for u in &urls {
-                scraped.push_str(&scrape(u));
+                scraped.push_str(&testkit::scrape(u));
             }
         }
         log.push(line);
@@ -392,11 +379,7 @@ fn a_replay_service_killed_with_sigkill_comes_back_from_its_checkpoint() {
 fn replay_learner_and_actor_as_three_processes_over_grpc() {
     let dir = tempfile::tempdir().unwrap();
     // A fixed parameter port, so that a restarted learner is found again.
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
+    let port = testkit::free_port();
     let cfg = config_with(dir.path(), 30, "transport = \"grpc\"");
     let text = std::fs::read_to_string(&cfg)
         .unwrap()

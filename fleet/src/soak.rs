@@ -7,7 +7,8 @@
 //! Counting uses a probe writer beside the actors: it inserts its own
 //! episodes (about one step a second), keeps every acknowledged key, and
 //! asks for a checkpoint every `probe_checkpoint_s`; every key acknowledged
-//! before such a call returns is covered by a checkpoint. When a new key
+//! before such a call returns is covered by a checkpoint (once the next key
+//! shows that the same service process answered it). When a new key
 //! comes from a new key incarnation (a restored service), it first looks
 //! its earlier keys up with one priority update each (`updated` = still stored): the covered keys of the
 //! last `window_s` before the last covering checkpoint must all be there
@@ -148,6 +149,8 @@ pub struct SoakReport {
     pub faults: Vec<Fault>,
     pub checks: Vec<RestartCheck>,
     pub probe_acked: u64,
+    /// Probe keys acknowledged more than once (keys must never be reused).
+    pub keys_reused: u64,
     pub probe_checkpoints: u64,
     pub probe_errors: u64,
     pub covered_checked: u64,
@@ -178,7 +181,7 @@ impl SoakReport {
         let count = |v: Victim| self.faults.iter().filter(|f| f.victim == v).count();
         format!(
             "soak: {:.0} s, {} faults (replay {}, actor {}, launcher {}), {} launcher starts, learner iterations {} -> {} ({} redone)\n\
-             probe: {} steps acknowledged, {} checkpoints, {} errors; at {} service restarts: covered keys {} checked, {} lost; \
+             probe: {} steps acknowledged ({} keys reused), {} checkpoints, {} errors; at {} service restarts: covered keys {} checked, {} lost; \
              after the last checkpoint {} kept, {} lost ({} after clean stops); all writers lost {} inserts since the last checkpoint",
             self.seconds,
             self.faults.len(),
@@ -190,6 +193,7 @@ impl SoakReport {
             self.last_iteration,
             self.iterations_redone,
             self.probe_acked,
+            self.keys_reused,
             self.probe_checkpoints,
             self.probe_errors,
             self.checks.len(),
@@ -447,6 +451,8 @@ fn probe_loop(
     let mut episode = (1u64 << 62) + cfg.seed * (1 << 32);
     let mut step: Option<u32> = None;
     let mut last_checkpoint = Instant::now();
+    // A checkpoint call that returned OK: (acks it covers, when, incarnation).
+    let mut pending: Option<(usize, f64, u64)> = None;
     let pause = Duration::from_secs_f64(1.0 / cfg.probe_per_s.max(0.01));
     while !stop.load(Ordering::Relaxed) {
         let now = || started.elapsed().as_secs_f64();
@@ -476,6 +482,13 @@ fn probe_loop(
                     let mut p = lock();
                     let incarnation = key >> KEY_INCARNATION_SHIFT;
                     let before = p.acks.last().map(|(k, _)| k >> KEY_INCARNATION_SHIFT);
+                    if let Some((n, at, inc)) = pending.take() {
+                        if inc == incarnation {
+                            p.covered = p.covered.max(n);
+                            p.covered_at = at;
+                            p.checkpoints += 1;
+                        }
+                    }
                     if before.is_some_and(|b| b != incarnation) {
                         // A new service process (restored) or a reset:
                         // look the earlier keys up before going on.
@@ -512,12 +525,17 @@ fn probe_loop(
         }
         if last_checkpoint.elapsed().as_secs_f64() >= cfg.probe_checkpoint_s {
             last_checkpoint = Instant::now();
-            let (n, at) = (lock().acks.len(), now());
-            if c.checkpoint().is_ok() {
-                let mut p = lock();
-                p.covered = p.covered.max(n);
-                p.covered_at = at;
-                p.checkpoints += 1;
+            let (n, at, incarnation) = {
+                let p = lock();
+                let inc = p.acks.last().map(|(k, _)| k >> KEY_INCARNATION_SHIFT);
+                (p.acks.len(), now(), inc)
+            };
+            // The client retries a failed call once on a new connection, so
+            // an OK may come from the next service process, which never held
+            // these keys: the checkpoint counts once the next key shows the
+            // same process (incarnation) answered.
+            if let (Ok(_), Some(inc)) = (c.checkpoint(), incarnation) {
+                pending = Some((n, at, inc));
             }
         }
         std::thread::sleep(pause);
@@ -715,6 +733,10 @@ pub fn soak(
     report.seconds = started.elapsed().as_secs_f64();
     report.checks = p.checks.clone();
     report.probe_acked = p.acks.len() as u64;
+    let mut keys: Vec<u64> = p.acks.iter().map(|(k, _)| *k).collect();
+    keys.sort_unstable();
+    keys.dedup();
+    report.keys_reused = p.acks.len() as u64 - keys.len() as u64;
     report.probe_checkpoints = p.checkpoints;
     report.probe_errors = p.errors;
     for c in &mut report.checks {

@@ -4,7 +4,7 @@
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use sim::Observation;
+use types::Observation;
 
 use crate::packed::PackedObservation;
 use crate::shm::{ShmConfig, ShmWriter};

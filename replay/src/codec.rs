@@ -14,7 +14,7 @@
 //! ```
 
 use bytes::Bytes;
-use sim::observation::{EE_HISTORY, MAX_OBJECTS, POSE_DIM};
+use types::{EE_HISTORY, MAX_OBJECTS, POSE_DIM};
 
 use crate::error::{ReplayError, Result};
 use crate::packed::{PackedObservation, PIXELS as N};

@@ -8,8 +8,8 @@
 use std::sync::Arc;
 
 use bytes::Bytes;
-use sim::observation::{EE_HISTORY, HEIGHTMAP_SIZE, MAX_OBJECTS, POSE_DIM};
-use sim::Observation;
+use types::Observation;
+use types::{EE_HISTORY, HEIGHTMAP_SIZE, MAX_OBJECTS, POSE_DIM};
 
 use crate::error::{ReplayError, Result};
 

@@ -10,27 +10,10 @@ use replay::limiter::RateLimiterConfig;
 use replay::table::{InsertStep, Table, TableConfig};
 use replay::PackedObservation;
 use replay::ReplayError;
-use sim::Observation;
+use types::Observation;
 
 fn obs(tag: f32) -> PackedObservation {
-    let n = 128 * 128;
-    let mut hm = vec![0.05f32; 2 * n];
-    hm[n..].iter_mut().for_each(|v| *v = 0.0);
-    hm[n + 7] = 1.0;
-    let mut objects = vec![0.0; 8 * 15];
-    objects[0] = 1.0;
-    objects[2] = 1.0;
-    objects[8] = tag;
-    let mut mask = vec![false; 8];
-    mask[0] = true;
-    PackedObservation::pack(&Observation {
-        heightmap: Arc::from(hm),
-        objects,
-        object_mask: mask,
-        ee_history: vec![0.01; 35],
-        num_classes: 7,
-        grasp_xy: [0.5, -0.1],
-    })
+    PackedObservation::pack(&testkit::observation(0.05, tag))
 }
 
 fn episode(id: u64, len: u32) -> Vec<InsertStep> {

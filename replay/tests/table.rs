@@ -10,27 +10,11 @@ use replay::selectors::{Prioritized, Selector, SelectorConfig, Uniform};
 use replay::table::{InsertStep, Table, TableConfig};
 use replay::PackedObservation;
 use replay::{ReplayError, Side};
-use sim::Observation;
+use types::Observation;
 
 /// An observation whose heightmap is `h` everywhere and whose first object row holds `tag`.
 fn obs(h: f32, tag: f32) -> PackedObservation {
-    let n = 128 * 128;
-    let mut hm = vec![h; 2 * n];
-    hm[n..].iter_mut().for_each(|v| *v = 0.0);
-    let mut objects = vec![0.0; 8 * 15];
-    objects[0] = 1.0;
-    objects[1] = 1.0;
-    objects[8] = tag;
-    let mut mask = vec![false; 8];
-    mask[0] = true;
-    PackedObservation::pack(&Observation {
-        heightmap: Arc::from(hm),
-        objects,
-        object_mask: mask,
-        ee_history: vec![0.0; 35],
-        num_classes: 7,
-        grasp_xy: [0.5, 0.0],
-    })
+    PackedObservation::pack(&testkit::observation(h, tag))
 }
 
 /// Steps of one episode of `len` steps (the last terminal); object tag = step.

@@ -38,25 +38,11 @@ fn config() -> TableConfig {
 
 /// An observation that carries `tag` in its first object row.
 fn obs(tag: u32) -> PackedObservation {
-    let n = 128 * 128;
-    let mut objects = vec![0.0; 8 * 15];
-    objects[0] = 1.0;
-    objects[1] = 1.0;
-    objects[8] = tag as f32;
-    let mut mask = vec![false; 8];
-    mask[0] = true;
-    PackedObservation::pack(&sim::Observation {
-        heightmap: Arc::from(vec![0.0f32; 2 * n]),
-        objects,
-        object_mask: mask,
-        ee_history: vec![0.0; 35],
-        num_classes: 7,
-        grasp_xy: [0.5, 0.0],
-    })
+    PackedObservation::pack(&testkit::observation(0.0, tag as f32))
 }
 
 fn tag_of(o: &PackedObservation) -> u32 {
-    o.unpack().objects[8] as u32
+    testkit::tag_of(&o.unpack()) as u32
 }
 
 /// The observation tag of step `t` of episode `e` (exact in f32).

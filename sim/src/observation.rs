@@ -2,8 +2,6 @@
 //! heightmap around the grasp point, the object-level pose observation, the
 //! end-effector history, and the pose noise model.
 
-use std::sync::Arc;
-
 use rand::Rng;
 use rand_distr::{Distribution, Normal};
 use rapier3d::prelude::*;
@@ -11,50 +9,12 @@ use rapier3d::prelude::*;
 use crate::raycast::RayScene;
 use crate::world::PhysicsWorld;
 
-/// Heightmap side in pixels.
-pub const HEIGHTMAP_SIZE: usize = 128;
-/// Heightmap pixel size (m); the map spans +-0.256 m.
-pub const HEIGHTMAP_RESOLUTION: f32 = 0.004;
-/// Object rows in the pose observation (O).
-pub const MAX_OBJECTS: usize = 8;
-/// Tool poses in the end-effector history.
-pub const EE_HISTORY: usize = 5;
-/// Position (3) + quaternion xyzw (4).
-pub const POSE_DIM: usize = 7;
+pub use types::{
+    Observation, EE_HISTORY, HEIGHTMAP_RESOLUTION, HEIGHTMAP_SIZE, MAX_OBJECTS, POSE_DIM,
+};
+
 /// Height of the virtual camera's ray origins (m).
 const RAY_TOP: f32 = 1.5;
-
-/// One observation. Cheap to clone: the heightmap is shared.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Observation {
-    /// `2 x H x W`, channel-major: channel 0 = surface height above the ground
-    /// (m), channel 1 = target mask (1 where the target is the visible
-    /// surface). Pixel (row r, column c) looks down at
-    /// x = gx + (c + 0.5 - W/2) * res, y = gy - (r + 0.5 - H/2) * res,
-    /// so columns run along +x and rows along -y (image convention).
-    pub heightmap: Arc<[f32]>,
-    /// `O x (1 + C + 7)` rows: target flag, class one-hot (C classes),
-    /// position with the grasp xy subtracted (m), quaternion (x, y, z, w).
-    /// Missing objects are zero rows.
-    pub objects: Vec<f32>,
-    /// `O` flags: which rows hold an object.
-    pub object_mask: Vec<bool>,
-    /// `EE_HISTORY x 7`, oldest first: tool tip position (grasp xy
-    /// subtracted) and orientation quaternion (x, y, z, w). Before the first
-    /// steps the older rows are zero (as in the reference code).
-    pub ee_history: Vec<f32>,
-    /// Number of classes C (width of the one-hot).
-    pub num_classes: usize,
-    /// The grasp point's xy (m), the origin of the relative positions.
-    pub grasp_xy: [f32; 2],
-}
-
-impl Observation {
-    /// Width of one object row (1 + C + 7).
-    pub fn object_row_len(&self) -> usize {
-        1 + self.num_classes + POSE_DIM
-    }
-}
 
 /// Pose noise ranges; per episode the scale and the miss threshold are drawn
 /// uniformly from these ranges (equal ends mean a fixed value).

@@ -1,0 +1,103 @@
+//! Fixtures that the test suites of several crates share (a dev-dependency
+//! only). Everything panics on failure, as tests want.
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::process::{Child, ChildStdout, Command, Stdio};
+use std::sync::Arc;
+use std::time::Duration;
+
+use types::{Observation, EE_HISTORY, HEIGHTMAP_SIZE, MAX_OBJECTS, POSE_DIM};
+
+/// An observation of the SafePicking shapes with 7 classes: heights `h`
+/// everywhere, a target mask with one pixel set, and one object (the
+/// target, class 0) whose x position holds `tag`, so that tests can tell
+/// observations apart after a round trip.
+pub fn observation(h: f32, tag: f32) -> Observation {
+    let n = HEIGHTMAP_SIZE * HEIGHTMAP_SIZE;
+    let classes = 7;
+    let mut heightmap = vec![h; 2 * n];
+    heightmap[n..].iter_mut().for_each(|v| *v = 0.0);
+    heightmap[n + 7] = 1.0;
+    let row = 1 + classes + POSE_DIM;
+    let mut objects = vec![0.0; MAX_OBJECTS * row];
+    objects[0] = 1.0;
+    objects[1] = 1.0;
+    objects[1 + classes] = tag;
+    let mut object_mask = vec![false; MAX_OBJECTS];
+    object_mask[0] = true;
+    Observation {
+        heightmap: Arc::from(heightmap),
+        objects,
+        object_mask,
+        ee_history: vec![0.0; EE_HISTORY * POSE_DIM],
+        num_classes: classes,
+        grasp_xy: [0.5, 0.0],
+    }
+}
+
+/// The tag [`observation`] put in.
+pub fn tag_of(o: &Observation) -> f32 {
+    o.objects[1 + o.num_classes]
+}
+
+/// A TCP port on 127.0.0.1 that was free a moment ago.
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// The body of `GET /metrics` from `addr` (`host:port`, or an `http://`
+/// URL, with or without `/metrics`).
+pub fn scrape(addr: &str) -> String {
+    let addr = addr
+        .trim_start_matches("http://")
+        .trim_end_matches("/metrics");
+    let mut s = std::net::TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    s.write_all(b"GET /metrics HTTP/1.1\r\nHost: x\r\n\r\n")
+        .unwrap();
+    let mut body = String::new();
+    s.read_to_string(&mut body).unwrap();
+    body
+}
+
+/// A child process that printed what it serves.
+pub struct Announced {
+    pub child: Child,
+    /// The rest of its standard output.
+    pub out: BufReader<ChildStdout>,
+    /// For each prefix asked for, what followed it on its line.
+    pub values: Vec<String>,
+}
+
+/// Spawns `cmd` with its standard output piped and reads lines until a
+/// line starting with each of `prefixes` was seen; panics, with the lines
+/// read, if it exits first.
+pub fn spawn_announcing(mut cmd: Command, prefixes: &[&str]) -> Announced {
+    let mut child = cmd.stdout(Stdio::piped()).spawn().unwrap();
+    let mut out = BufReader::new(child.stdout.take().unwrap());
+    let mut values: Vec<Option<String>> = vec![None; prefixes.len()];
+    let mut seen = Vec::new();
+    while values.iter().any(Option::is_none) {
+        let mut line = String::new();
+        if out.read_line(&mut line).unwrap() == 0 {
+            let status = child.wait().unwrap();
+            panic!("the process exited ({status}) before announcing {prefixes:?}: {seen:?}");
+        }
+        let line = line.trim().to_string();
+        for (p, v) in prefixes.iter().zip(values.iter_mut()) {
+            if let Some(rest) = line.strip_prefix(p) {
+                *v = Some(rest.trim().to_string());
+            }
+        }
+        seen.push(line);
+    }
+    Announced {
+        child,
+        out,
+        values: values.into_iter().map(Option::unwrap).collect(),
+    }
+}
