@@ -1,0 +1,251 @@
+//! Pieces the subcommands share: the experiment config and its overrides,
+//! the object set argument, pile ranges, progress bars, signal handling.
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use sim::objects::{ObjectSet, ObjectSetSpec};
+use sim::pile::PileConfig;
+
+/// The experiment config and the overrides every fleet command takes (flags
+/// or environment variables).
+#[derive(Args, Clone)]
+pub(crate) struct ExperimentArgs {
+    /// Experiment config (TOML; config/train.toml documents every field).
+    #[arg(long, env = "SAFEPICKING_CONFIG")]
+    pub(crate) config: Option<PathBuf>,
+    /// Override `learner.iterations`.
+    #[arg(long, env = "SAFEPICKING_ITERATIONS")]
+    pub(crate) iterations: Option<u64>,
+    /// Override `run_dir`.
+    #[arg(long, env = "SAFEPICKING_RUN_DIR")]
+    pub(crate) run_dir: Option<PathBuf>,
+    /// Override `transport` (`shm` or `grpc`).
+    #[arg(long, env = "SAFEPICKING_TRANSPORT")]
+    pub(crate) transport: Option<String>,
+    /// Override `learner.device`.
+    #[arg(long, env = "SAFEPICKING_DEVICE")]
+    pub(crate) device: Option<String>,
+}
+
+impl ExperimentArgs {
+    /// The config file (or the defaults) with the overrides applied and resolved.
+    pub(crate) fn load(&self) -> Result<fleet::TrainConfig> {
+        let mut cfg = match &self.config {
+            Some(p) => fleet::TrainConfig::load(p)?,
+            None => fleet::TrainConfig::default(),
+        };
+        if let Some(i) = self.iterations {
+            cfg.learner.iterations = i;
+        }
+        if let Some(d) = &self.run_dir {
+            cfg.run_dir = d.clone();
+        }
+        if let Some(t) = &self.transport {
+            cfg.transport = match t.as_str() {
+                "shm" => fleet::Transport::Shm,
+                "grpc" => fleet::Transport::Grpc,
+                other => bail!("--transport {other:?}: expected shm or grpc"),
+            };
+        }
+        if let Some(d) = &self.device {
+            cfg.learner.device = d.clone();
+        }
+        Ok(cfg.resolved())
+    }
+}
+
+#[derive(Args)]
+pub(crate) struct ObjectsArg {
+    /// Object set: `ycb7` (built-in) or a directory of NAME/model.urdf (optionally `DIR:A,B,C`).
+    #[arg(long, default_value = "ycb7")]
+    pub(crate) objects: String,
+}
+
+impl ObjectsArg {
+    pub(crate) fn load(&self) -> Result<ObjectSet> {
+        let spec = ObjectSetSpec::parse(&self.objects)?;
+        spec.load()
+            .with_context(|| format!("loading object set {spec}"))
+    }
+}
+
+/// glibc reads its tunables only when a program starts, so processes that
+/// move gigabytes of observations re-execute themselves once with
+/// `glibc.malloc.hugetlb=1`: malloc then asks for transparent huge pages,
+/// and the kernel's clearing of fresh 4 KiB pages, which was most of the
+/// replay service's time, shrinks (BENCHMARKS.md, replay section).
+/// `SAFEPICKING_HUGEPAGES=0` turns this off; other tunables are kept.
+pub(crate) fn reexec_with_huge_pages() {
+    use std::os::unix::process::CommandExt;
+    const TUNABLE: &str = "glibc.malloc.hugetlb=1";
+    let current = std::env::var("GLIBC_TUNABLES").unwrap_or_default();
+    if current.contains("glibc.malloc.hugetlb")
+        || std::env::var("SAFEPICKING_HUGEPAGES").is_ok_and(|v| v == "0")
+    {
+        return;
+    }
+    let Ok(exe) = std::env::current_exe() else {
+        return;
+    };
+    let tunables = if current.is_empty() {
+        TUNABLE.to_string()
+    } else {
+        format!("{current}:{TUNABLE}")
+    };
+    let mut args = std::env::args_os();
+    let mut cmd = std::process::Command::new(exe);
+    if let Some(arg0) = args.next() {
+        cmd.arg0(arg0);
+    }
+    // `exec` returns only if it failed; then go on without huge pages.
+    let err = cmd.args(args).env("GLIBC_TUNABLES", tunables).exec();
+    eprintln!("note: could not re-execute with huge pages ({err}); continuing without");
+}
+
+pub(crate) fn thread_pool(threads: Option<usize>) -> Result<rayon::ThreadPool> {
+    let mut b = rayon::ThreadPoolBuilder::new();
+    if let Some(n) = threads {
+        if n == 0 {
+            bail!("--threads must be at least 1");
+        }
+        b = b.num_threads(n);
+    }
+    Ok(b.build()?)
+}
+
+pub(crate) fn progress_bar(len: u64, what: &str) -> ProgressBar {
+    let pb = ProgressBar::new(len);
+    pb.set_style(
+        ProgressStyle::with_template(&format!(
+            "{what} {{bar:40}} {{pos}}/{{len}} [{{elapsed_precise}} < {{eta_precise}}] {{per_sec}}"
+        ))
+        .expect("valid template"),
+    );
+    pb
+}
+
+/// `START..END` (end exclusive) as a list of seeds.
+pub(crate) fn parse_range(s: &str) -> Result<Vec<u64>> {
+    let (a, b) = s.split_once("..").with_context(|| {
+        format!("pile range {s:?}: expected START..END, for example 9000..9600")
+    })?;
+    let a: u64 = a
+        .trim()
+        .parse()
+        .with_context(|| format!("pile range {s:?}: bad start"))?;
+    let b: u64 = b
+        .trim()
+        .parse()
+        .with_context(|| format!("pile range {s:?}: bad end"))?;
+    if b <= a {
+        bail!("pile range {s:?} is empty");
+    }
+    if b > sim::pile::MAX_SEED {
+        bail!(
+            "pile range {s:?} out of range: seeds must be below {}",
+            sim::pile::MAX_SEED
+        );
+    }
+    Ok((a..b).collect())
+}
+
+pub(crate) fn default_cache(set: &ObjectSet) -> PathBuf {
+    let fp = sim::pile::pile_fingerprint(set, &PileConfig::default());
+    Path::new(".cache/piles").join(format!("{fp:016x}"))
+}
+
+/// Asks the kernel for a SIGTERM when the parent process dies (even by
+/// SIGKILL); an error when it is already gone.
+pub(crate) fn die_with_parent_process() -> Result<()> {
+    // SAFETY: prctl with PR_SET_PDEATHSIG only sets a flag of this process.
+    unsafe {
+        libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+    }
+    if std::os::unix::process::parent_id() == 1 {
+        bail!("the launcher is gone");
+    }
+    Ok(())
+}
+
+pub(crate) fn read_token(path: &Option<PathBuf>) -> Result<Option<String>> {
+    let Some(p) = path else { return Ok(None) };
+    let t = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+    let t = t.trim().to_string();
+    if t.is_empty() {
+        bail!("token file {} is empty", p.display());
+    }
+    Ok(Some(t))
+}
+
+/// Set by SIGINT / SIGTERM (see [`install_stop_handlers`]).
+pub(crate) static STOP: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+extern "C" fn on_stop_signal(_: libc::c_int) {
+    STOP.store(true, std::sync::atomic::Ordering::SeqCst);
+}
+
+/// Makes SIGINT and SIGTERM set [`STOP`] (the loops stop cleanly).
+pub(crate) fn install_stop_handlers() {
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        libc::signal(
+            libc::SIGINT,
+            on_stop_signal as *const () as libc::sighandler_t,
+        );
+        libc::signal(
+            libc::SIGTERM,
+            on_stop_signal as *const () as libc::sighandler_t,
+        );
+    }
+}
+
+/// `--id`: a number, or `auto` (a hash of the host name: container replicas
+/// get distinct ids from one command line).
+pub(crate) fn actor_id(id: &str) -> Result<u64> {
+    if id != "auto" {
+        return id
+            .parse()
+            .with_context(|| format!("--id {id:?}: expected a number or auto"));
+    }
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .context("reading the host name for --id auto")?;
+    // FNV-1a, kept small so that seeds stay readable.
+    let h = host.trim().bytes().fold(0xcbf29ce484222325u64, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x100000001b3)
+    });
+    let id = h % 1_000_000;
+    eprintln!("actor id {id} (from host name {:?})", host.trim());
+    Ok(id)
+}
+
+/// `probe URL`: an HTTP/1.0 GET of a plain `http://host:port/path`; Ok when
+/// the status is 200 within 3 s.
+pub(crate) fn probe(url: &str) -> Result<()> {
+    use std::io::{Read, Write};
+    let rest = url
+        .strip_prefix("http://")
+        .with_context(|| format!("{url}: expected http://host:port/path"))?;
+    let (host, path) = rest.split_once('/').unwrap_or((rest, ""));
+    let addr = std::net::ToSocketAddrs::to_socket_addrs(host)
+        .with_context(|| format!("resolving {host}"))?
+        .next()
+        .with_context(|| format!("{host} has no address"))?;
+    let timeout = Duration::from_secs(3);
+    let mut s = std::net::TcpStream::connect_timeout(&addr, timeout)
+        .with_context(|| format!("connecting to {host}"))?;
+    s.set_read_timeout(Some(timeout))?;
+    s.set_write_timeout(Some(timeout))?;
+    write!(s, "GET /{path} HTTP/1.0\r\nHost: {host}\r\n\r\n")?;
+    let mut head = [0u8; 12];
+    s.read_exact(&mut head)
+        .with_context(|| format!("reading the answer of {url}"))?;
+    let line = String::from_utf8_lossy(&head);
+    if !line.starts_with("HTTP/1.") || &line[9..12] != "200" {
+        bail!("{url} answered {line:?}");
+    }
+    Ok(())
+}

@@ -1,0 +1,227 @@
+//! `safepicking eval`: the paper's Table I over methods on the same valid piles.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use sim::actions::ActionSetKind;
+use sim::baselines::Baseline;
+use sim::eval::{evaluate, markdown_table, EvalSummary};
+use sim::observation::NoiseConfig;
+use sim::pile::{PileCache, PileConfig};
+use sim::{EnvConfig, PileSource};
+
+use crate::commands::common::*;
+
+#[derive(Args)]
+pub(crate) struct EvalArgs {
+    /// Methods, comma-separated: naive, heuristic, rrt-connect, learned.
+    #[arg(long, default_value = "naive,heuristic")]
+    method: String,
+    /// For `learned`: checkpoints, comma-separated (a `ckpt-*` directory or
+    /// a folder of them, such as the shipped policies/fusion-lite); one row each.
+    #[arg(long, value_delimiter = ',', default_value = "policies/fusion-lite")]
+    checkpoint: Vec<PathBuf>,
+    /// Pile seeds as START..END (end exclusive).
+    #[arg(long, default_value = "9000..9600")]
+    piles: String,
+    /// Instead: the first N valid piles (a target and a reachable grasp)
+    /// from the start of `--piles` on; the same set for every method.
+    #[arg(long)]
+    valid: Option<usize>,
+    #[command(flatten)]
+    objects: ObjectsArg,
+    /// Pile cache directory (default: .cache/piles/<pile fingerprint>).
+    #[arg(long)]
+    piles_dir: Option<PathBuf>,
+    /// Action set: paper or reference.
+    #[arg(long, default_value = "paper")]
+    actions: ActionSetKind,
+    /// Evaluate with the reference pose noise (scale 0.3, miss thresholds 0.2-0.5).
+    #[arg(long)]
+    noise: bool,
+    /// Write the summaries (with every episode) as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Write a bar chart (translation and velocity, mean +- 95 % interval) here (PNG).
+    #[arg(long)]
+    png: Option<PathBuf>,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+/// One row of `eval`.
+pub(crate) enum EvalMethod {
+    Baseline(Baseline),
+    Learned {
+        label: String,
+        net: Box<std::sync::Mutex<qnet::QNet>>,
+    },
+}
+
+pub(crate) fn eval(a: EvalArgs) -> Result<()> {
+    let set = a.objects.load()?;
+    let range = parse_range(&a.piles)?;
+    let mut methods: Vec<EvalMethod> = Vec::new();
+    for m in a.method.split(',').map(str::trim) {
+        if m == "learned" {
+            for dir in &a.checkpoint {
+                let (net, iteration) = policy::model::load_checkpoint(dir, tch::Device::Cpu)
+                    .with_context(|| format!("--checkpoint {}", dir.display()))?;
+                // policies/NAME, or RUN/checkpoints: the run's name.
+                let named = if dir.file_name().is_some_and(|n| n == "checkpoints") {
+                    dir.parent().unwrap_or(dir)
+                } else {
+                    dir.as_path()
+                };
+                let name = named.file_name().map_or_else(
+                    || dir.display().to_string(),
+                    |n| n.to_string_lossy().into_owned(),
+                );
+                methods.push(EvalMethod::Learned {
+                    label: format!("learned:{name}@{iteration}"),
+                    net: Box::new(std::sync::Mutex::new(net)),
+                });
+            }
+        } else {
+            methods.push(EvalMethod::Baseline(m.parse::<Baseline>().with_context(
+                || format!("--method {m}: expected naive, heuristic, rrt-connect or learned"),
+            )?));
+        }
+    }
+    // One libtorch thread per evaluation thread.
+    tch::set_num_threads(1);
+    let dir = a.piles_dir.clone().unwrap_or_else(|| default_cache(&set));
+    let cache = PileCache::new(&dir, set, PileConfig::default())?;
+    let source = PileSource::Cache(cache);
+    let cfg = EnvConfig {
+        action_set: a.actions,
+        noise: a.noise.then_some(NoiseConfig::EVALUATION),
+        ..EnvConfig::default()
+    };
+    if a.valid == Some(0) {
+        bail!("--valid 0: the evaluation needs at least one pile");
+    }
+    let pool = thread_pool(a.threads)?;
+    let first = *range.first().context("--piles is empty")?;
+    let find_valid = |from: u64, n: usize| -> Result<Vec<u64>> {
+        let pb = progress_bar(n as u64, "valid piles");
+        let s = pool.install(|| sim::eval::valid_seeds(&source, &cfg, from, n, &|| pb.inc(1)))?;
+        pb.finish_and_clear();
+        Ok(s)
+    };
+    let mut batch = match a.valid {
+        Some(n) => find_valid(first, n)?,
+        None => range.clone(),
+    };
+    // Every method runs on the same piles; a pile on which one of them gives
+    // no episode (a motion timeout, say) is left out of every method's
+    // means, and with --valid more piles are drawn until N are common.
+    let mut summaries: Vec<EvalSummary> = Vec::new();
+    let mut tried = 0usize;
+    loop {
+        for (i, m) in methods.iter().enumerate() {
+            let name = match m {
+                EvalMethod::Baseline(b) => b.to_string(),
+                EvalMethod::Learned { label, .. } => label.clone(),
+            };
+            let pb = progress_bar(batch.len() as u64, &format!("{name:>11}"));
+            let s = pool.install(|| {
+                evaluate(
+                    &name,
+                    &source,
+                    &cfg,
+                    &batch,
+                    |env, seed| match m {
+                        EvalMethod::Baseline(b) => b.run(env, seed),
+                        EvalMethod::Learned { net, .. } => {
+                            fleet::eval::greedy_episode(env, seed, net)
+                        }
+                    },
+                    &|| pb.inc(1),
+                )
+            })?;
+            pb.finish_and_clear();
+            eprintln!(
+                "{name}: {} piles in {:.1} s ({:.3} s per episode)",
+                batch.len(),
+                s.seconds,
+                s.seconds_per_episode
+            );
+            match summaries.get_mut(i) {
+                Some(earlier) => earlier.merge(s),
+                None => summaries.push(s),
+            }
+        }
+        tried += batch.len();
+        let common = sim::eval::common_seeds(&summaries).len();
+        let Some(n) = a.valid else { break };
+        if common >= n || tried > 4 * n + 100 {
+            break;
+        }
+        let last = *batch.last().expect("non-empty batch");
+        eprintln!("{common} of {n} piles common to every method; evaluating more");
+        batch = find_valid(last + 1, n - common)?;
+    }
+    let seeds = sim::eval::restrict_to_common(&mut summaries, a.valid);
+    if seeds.is_empty() {
+        anyhow::bail!("no pile gave an episode for every method");
+    }
+    if let Some(n) = a.valid {
+        if seeds.len() < n {
+            eprintln!(
+                "warning: only {} piles are common to every method (asked for {n})",
+                seeds.len()
+            );
+        }
+    }
+    eprintln!(
+        "evaluation set: {} piles common to every method ({}..={})",
+        seeds.len(),
+        seeds[0],
+        seeds[seeds.len() - 1]
+    );
+    println!(
+        "Object set {}, piles {} ({}), action set {}, noise {}\n",
+        source.object_set().name(),
+        match a.valid {
+            Some(_) => format!("first {} common valid from {first}", seeds.len()),
+            None => format!("{} common to every method", a.piles),
+        },
+        seeds.len(),
+        a.actions,
+        if a.noise { "on" } else { "off" }
+    );
+    print!("{}", markdown_table(&summaries));
+    if let Some(path) = a.json {
+        std::fs::write(&path, serde_json::to_string_pretty(&summaries)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+        println!("\nwrote {}", path.display());
+    }
+    if let Some(path) = a.png {
+        let panel = |f: &dyn Fn(&EvalSummary) -> (f64, f64)| summaries.iter().map(f).collect();
+        fleet::plot::bar_chart(
+            &path,
+            &[
+                panel(&|s| (s.translation.mean, s.translation.ci95)),
+                panel(&|s| (s.velocity.mean, s.velocity.ci95)),
+            ],
+        )
+        .with_context(|| format!("writing {}", path.display()))?;
+        let legend: Vec<String> = summaries
+            .iter()
+            .enumerate()
+            .map(|(i, s)| {
+                let [r, g, b] = fleet::plot::PALETTE[i % fleet::plot::PALETTE.len()];
+                format!("{} #{r:02x}{g:02x}{b:02x}", s.method)
+            })
+            .collect();
+        println!(
+            "wrote {} (left: translation (m), right: velocity (m/s); bars: {})",
+            path.display(),
+            legend.join(", ")
+        );
+    }
+    Ok(())
+}

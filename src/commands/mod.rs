@@ -1,0 +1,10 @@
+//! One module per subcommand: its arguments and what it runs.
+
+pub(crate) mod bench;
+pub(crate) mod common;
+pub(crate) mod eval;
+pub(crate) mod piles;
+pub(crate) mod policy_serve;
+pub(crate) mod processes;
+pub(crate) mod replay_serve;
+pub(crate) mod train;
