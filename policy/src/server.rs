@@ -34,8 +34,8 @@ pub struct PolicyConfig {
     pub plan_time_limit: Duration,
 }
 
-/// Default of [`PolicyConfig::plan_time_limit`]: an 8-object plan of the
-/// paper's 5 steps takes well under a second.
+/// Default of [`PolicyConfig::plan_time_limit`]: generous for the paper's
+/// 5-step plans over 8 objects, a bound for scenes that would take far longer.
 pub const DEFAULT_PLAN_TIME_LIMIT: Duration = Duration::from_secs(10);
 
 /// Sets a flag when dropped: the async Plan handler holds one, so that the
