@@ -541,7 +541,7 @@ pub(crate) fn bench_fleet(a: BenchFleetArgs) -> Result<()> {
         }
     };
     base.validate()?;
-    install_stop_handlers();
+    install_stop_handlers()?;
     let exe = std::env::current_exe()?;
     eprintln!(
         "benchmarking the fleet ({}, batch {}, ratio {}) for {} s per size",

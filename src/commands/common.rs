@@ -181,26 +181,18 @@ pub(crate) fn read_token(path: &Option<PathBuf>) -> Result<Option<String>> {
     Ok(Some(t))
 }
 
-/// Set by SIGINT / SIGTERM (see [`install_stop_handlers`]).
-pub(crate) static STOP: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+/// Set by SIGINT / SIGTERM once [`install_stop_handlers`] ran (the loops
+/// stop cleanly).
+pub(crate) static STOP: std::sync::LazyLock<std::sync::Arc<std::sync::atomic::AtomicBool>> =
+    std::sync::LazyLock::new(Default::default);
 
-extern "C" fn on_stop_signal(_: libc::c_int) {
-    STOP.store(true, std::sync::atomic::Ordering::SeqCst);
-}
-
-/// Makes SIGINT and SIGTERM set [`STOP`] (the loops stop cleanly).
-pub(crate) fn install_stop_handlers() {
-    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
-    unsafe {
-        libc::signal(
-            libc::SIGINT,
-            on_stop_signal as *const () as libc::sighandler_t,
-        );
-        libc::signal(
-            libc::SIGTERM,
-            on_stop_signal as *const () as libc::sighandler_t,
-        );
+/// Makes SIGINT and SIGTERM set [`STOP`].
+pub(crate) fn install_stop_handlers() -> Result<()> {
+    for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(signal, STOP.clone())
+            .with_context(|| format!("installing the handler of signal {signal}"))?;
     }
+    Ok(())
 }
 
 /// `--id`: a number, or `auto` (a hash of the host name: container replicas

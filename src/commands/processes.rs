@@ -70,7 +70,7 @@ pub(crate) fn run_learner(a: LearnerArgs) -> Result<()> {
     if let Some(l) = a.metrics_listen {
         cfg.metrics_listen = l;
     }
-    install_stop_handlers();
+    install_stop_handlers()?;
     let st = fleet::learner_process(&cfg, &a.replay, &STOP)?;
     eprintln!("learner stopped at iteration {}", st.iteration);
     Ok(())
@@ -83,7 +83,7 @@ pub(crate) fn run_actor(a: ActorArgs) -> Result<()> {
     }
     cfg.validate()?;
     let id = actor_id(&a.id)?;
-    install_stop_handlers();
+    install_stop_handlers()?;
     if a.die_with_parent {
         // An actor never outlives its launcher (even one killed with SIGKILL).
         die_with_parent_process()?;
@@ -95,7 +95,7 @@ pub(crate) fn run_actor(a: ActorArgs) -> Result<()> {
 pub(crate) fn run_evaluator(a: EvaluatorArgs) -> Result<()> {
     let cfg = a.experiment.load()?;
     cfg.validate()?;
-    install_stop_handlers();
+    install_stop_handlers()?;
     fleet::evaluator_process(&cfg, &a.params, &a.metrics_listen, &STOP)?;
     Ok(())
 }

@@ -64,7 +64,7 @@ pub(crate) fn soak(a: SoakArgs) -> Result<()> {
             a.mean_fault_interval_s
         );
     }
-    install_stop_handlers();
+    install_stop_handlers()?;
     let cfg = fleet::soak::SoakConfig {
         duration: std::time::Duration::from_secs_f64(a.minutes * 60.0),
         seed: a.seed,
@@ -98,7 +98,7 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
         cfg.actors = n;
     }
     cfg.validate()?;
-    install_stop_handlers();
+    install_stop_handlers()?;
     let exe = std::env::current_exe()?;
     eprintln!(
         "training {} ({} actors over {:?}) into {}; Ctrl-C stops with checkpoints",

@@ -418,9 +418,11 @@ pub fn check_token(want: Option<&str>, req: &Request<()>) -> Result<(), Status> 
         .get("authorization")
         .and_then(|v| v.to_str().ok())
         .unwrap_or("");
-    let (a, b) = (got.as_bytes(), want.as_bytes());
-    let same = a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0;
-    if same {
+    // Constant time in the token's content (its length is not secret).
+    if bool::from(subtle::ConstantTimeEq::ct_eq(
+        got.as_bytes(),
+        want.as_bytes(),
+    )) {
         Ok(())
     } else {
         Err(Status::unauthenticated("missing or wrong bearer token"))
