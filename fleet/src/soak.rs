@@ -8,16 +8,18 @@
 //! episodes (about one step a second), keeps every acknowledged key, and
 //! asks for a checkpoint every `probe_checkpoint_s`; every key acknowledged
 //! before such a call returns is covered by a checkpoint (once the next key
-//! shows that the same service process answered it). When a new key
-//! comes from a new key incarnation (a restored service), it first looks
-//! its earlier keys up with one priority update each (`updated` = still stored): the covered keys of the
-//! last `window_s` before the last covering checkpoint must all be there
-//! (older ones may have been evicted by capacity), and the ones acknowledged
-//! after it are either there (a later periodic checkpoint covered them) or
-//! lost since the last checkpoint. It also reads the service's insert
-//! counter every second, so that the loss of all writers since the last
-//! checkpoint is known too (a lower bound: inserts in the last second before
-//! a kill are not seen).
+//! shows that the same service process answered it). When a new key comes
+//! from a new key incarnation (a restored service), it first looks its
+//! earlier keys up with one priority update each (`updated` = still
+//! stored): the covered keys of the last `window_s` before the last
+//! covering checkpoint must all be there (older ones may have been evicted
+//! by capacity), and the ones acknowledged after it are either there (a
+//! later periodic checkpoint covered them) or lost since the last
+//! checkpoint. Before each kill that stops the replay service the soak reads
+//! its insert counter and compares it with the counter of the checkpoint
+//! the next service restored (from its log line): what all writers lost
+//! since the last checkpoint, but for the inserts of the milliseconds
+//! between the read and the kill.
 
 use std::io::{BufRead, BufReader, Write};
 use std::path::Path;
