@@ -9,7 +9,7 @@
 use std::path::{Path, PathBuf};
 
 use crate::error::{ReplayError, Result};
-use crate::table::{Table, TableConfig};
+use crate::table::{Table, TableConfig, KEY_INCARNATION_SHIFT};
 
 fn io(path: &Path, e: std::io::Error) -> ReplayError {
     ReplayError::Io {
@@ -105,13 +105,25 @@ fn write_incarnation(dir: &Path, incarnation: u64) -> Result<()> {
         .map_err(|e| io(dir, e))
 }
 
+/// The largest key incarnation (the key bits above [`KEY_INCARNATION_SHIFT`]).
+pub const MAX_INCARNATION: u64 = (1 << (64 - KEY_INCARNATION_SHIFT)) - 1;
+
 /// The incarnation after every one recorded in `dir`, at least `at_least`,
 /// recorded before it is returned.
 fn reserve(dir: &Path, at_least: u64) -> Result<u64> {
     let n = match read_incarnation(dir)? {
-        Some(last) => (last + 1).max(at_least),
+        Some(last) => last.saturating_add(1).max(at_least),
         None => at_least,
     };
+    if n > MAX_INCARNATION {
+        return Err(ReplayError::Checkpoint {
+            path: dir.join(INCARNATION_FILE),
+            msg: format!(
+                "key incarnation {n} is past the last one ({MAX_INCARNATION}): keys would repeat; \
+                 start a fresh checkpoint directory"
+            ),
+        });
+    }
     write_incarnation(dir, n)?;
     Ok(n)
 }

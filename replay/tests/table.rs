@@ -571,3 +571,22 @@ fn memory_is_bounded_by_capacity_for_an_episode_that_never_ends() {
     .unwrap();
     assert_eq!(back.info().size, 20);
 }
+
+#[test]
+fn a_corrupt_or_exhausted_incarnation_record_is_a_clear_error() {
+    use replay::checkpoint;
+    let cfg = no_limit(10, SelectorConfig::Uniform);
+    let dir = tempfile::tempdir().unwrap();
+    let (_, t) = checkpoint::open(dir.path(), cfg).unwrap();
+    assert_eq!(t.incarnation(), 0);
+    // Each open takes the next incarnation.
+    let (_, t) = checkpoint::open(dir.path(), cfg).unwrap();
+    assert_eq!(t.incarnation(), 1);
+    let file = dir.path().join(checkpoint::INCARNATION_FILE);
+    std::fs::write(&file, "twelve\n").unwrap();
+    let e = checkpoint::open(dir.path(), cfg).err().unwrap().to_string();
+    assert!(e.contains("not a key incarnation"), "{e}");
+    std::fs::write(&file, format!("{}\n", checkpoint::MAX_INCARNATION)).unwrap();
+    let e = checkpoint::open(dir.path(), cfg).err().unwrap().to_string();
+    assert!(e.contains("keys would repeat"), "{e}");
+}
