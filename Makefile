@@ -48,7 +48,7 @@ fmt:
 	$(CARGO) fmt --all -- --check
 
 lint: setup
-	$(CARGO) clippy --all-targets -- -D warnings
+	$(CARGO) clippy --workspace --all-targets -- -D warnings
 
 # One libtorch thread per test process: the runner already runs tests in
 # parallel, and OpenMP threads spinning on an oversubscribed machine made the

@@ -10,7 +10,6 @@ use replay::limiter::RateLimiterConfig;
 use replay::table::{InsertStep, Table, TableConfig};
 use replay::PackedObservation;
 use replay::ReplayError;
-use types::Observation;
 
 fn obs(tag: f32) -> PackedObservation {
     PackedObservation::pack(&testkit::observation(0.05, tag))

@@ -10,7 +10,6 @@ use replay::selectors::{Prioritized, Selector, SelectorConfig, Uniform};
 use replay::table::{InsertStep, Table, TableConfig};
 use replay::PackedObservation;
 use replay::{ReplayError, Side};
-use types::Observation;
 
 /// An observation whose heightmap is `h` everywhere and whose first object row holds `tag`.
 fn obs(h: f32, tag: f32) -> PackedObservation {

@@ -8,7 +8,6 @@
 //! own data, the rate limiter's rule, and the counters.
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::sync::Arc;
 
 use proptest::prelude::*;
 use replay::limiter::RateLimiterConfig;
@@ -130,7 +129,7 @@ impl Model {
     /// the episode has a live item (its latest step's item is live, as items
     /// leave oldest first) that is not terminal.
     fn next_step(&self, e: u64) -> Option<u32> {
-        let last = self.items.values().filter(|i| i.episode == e).last()?;
+        let last = self.items.values().rev().find(|i| i.episode == e)?;
         (!last.terminal).then_some(last.step + 1)
     }
 
