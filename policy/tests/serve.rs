@@ -527,11 +527,19 @@ fn plan_stops_at_its_time_limit_and_when_its_call_goes() {
         "{err}"
     );
     let m = server.worker.metrics();
-    assert!(
-        eventually(|| m.plans_stopped() == (0, 1)),
-        "{:?}",
-        m.plans_stopped()
-    );
+    // Under load the deadline can pass before the handler runs at all; once
+    // it has run, its simulation must stop and be counted.
+    let first = if eventually(|| m.plans_stopped() == (0, 1)) {
+        1
+    } else {
+        assert!(
+            m.render()
+                .contains("safepicking_policy_requests_total{rpc=\"plan\"} 0"),
+            "a Plan ran past its call's deadline: {:?}",
+            m.plans_stopped()
+        );
+        0
+    };
     assert!(eventually(|| m.plans_running() == 0));
     let call = {
         let (mut raw, req) = (raw.clone(), req.clone());
@@ -540,7 +548,7 @@ fn plan_stops_at_its_time_limit_and_when_its_call_goes() {
     assert!(eventually(|| m.plans_running() == 1));
     call.abort();
     assert!(
-        eventually(|| m.plans_stopped() == (0, 2)),
+        eventually(|| m.plans_stopped() == (0, first + 1)),
         "{:?}",
         m.plans_stopped()
     );
@@ -548,5 +556,5 @@ fn plan_stops_at_its_time_limit_and_when_its_call_goes() {
     // The server still plans.
     let plan = rt.block_on(raw.plan(req)).unwrap().into_inner();
     assert!(!plan.steps.is_empty());
-    assert_eq!(m.plans_stopped(), (0, 2));
+    assert_eq!(m.plans_stopped(), (0, first + 1));
 }
