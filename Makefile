@@ -52,14 +52,13 @@ lint: setup
 
 # One libtorch thread per test process: the runner already runs tests in
 # parallel, and OpenMP threads spinning on an oversubscribed machine made the
-# suite 14x slower (measured: 257 s against 18 s).
+# suite 14x slower (measured: 257 s against 18 s). The runner is nextest (one
+# process per test: tests that read the process's metrics recorder rely on
+# it); it is installed from crates.io when missing (once, a few minutes).
 unit: setup python-setup deploy-tools
 	OMP_NUM_THREADS=1 $(CARGO) test --workspace --doc
-	@if $(CARGO) nextest --version >/dev/null 2>&1; then \
-		OMP_NUM_THREADS=1 $(CARGO) nextest run --workspace --no-fail-fast; \
-	else \
-		OMP_NUM_THREADS=1 $(CARGO) test --workspace --no-fail-fast; \
-	fi
+	@$(CARGO) nextest --version >/dev/null 2>&1 || $(CARGO) install --locked cargo-nextest
+	OMP_NUM_THREADS=1 $(CARGO) nextest run --workspace --no-fail-fast
 
 test: fmt lint unit
 

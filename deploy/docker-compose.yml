@@ -45,7 +45,7 @@ services:
       - ${SAFEPICKING_EXPERIMENT:-../config/train.toml}:/config/experiment.toml:ro
       - replay-checkpoints:/data/replay
     healthcheck:
-      test: ["CMD", "safepicking", "probe", "http://127.0.0.1:9101/metrics"]
+      test: ["CMD", "safepicking", "probe", "http://127.0.0.1:9101/ready"]
       interval: 5s
       timeout: 5s
       retries: 5
@@ -65,7 +65,7 @@ services:
       replay:
         condition: service_healthy
     healthcheck:
-      test: ["CMD", "safepicking", "probe", "http://127.0.0.1:9100/metrics"]
+      test: ["CMD", "safepicking", "probe", "http://127.0.0.1:9100/ready"]
       interval: 5s
       timeout: 5s
       retries: 5
@@ -86,7 +86,7 @@ services:
       learner:
         condition: service_started
     healthcheck:
-      test: ["CMD", "safepicking", "probe", "http://127.0.0.1:9104/metrics"]
+      test: ["CMD", "safepicking", "probe", "http://127.0.0.1:9104/ready"]
       interval: 5s
       timeout: 5s
       retries: 5
@@ -106,7 +106,7 @@ services:
       learner:
         condition: service_started
     healthcheck:
-      test: ["CMD", "safepicking", "probe", "http://127.0.0.1:9103/metrics"]
+      test: ["CMD", "safepicking", "probe", "http://127.0.0.1:9103/ready"]
       interval: 5s
       timeout: 5s
       retries: 5
@@ -128,7 +128,7 @@ services:
       learner:
         condition: service_started
     healthcheck:
-      test: ["CMD", "safepicking", "probe", "http://127.0.0.1:9102/metrics"]
+      test: ["CMD", "safepicking", "probe", "http://127.0.0.1:9102/ready"]
       interval: 5s
       timeout: 5s
       retries: 5

@@ -96,7 +96,11 @@ fn serve_with_token_metrics_and_checkpoint_on_sigterm() {
     assert_eq!(c.sample(4, Duration::from_secs(5)).unwrap().len(), 4);
     drop(anon);
     let m = testkit::scrape(&p.metrics);
+    testkit::promtool_check(&m);
     assert!(m.contains("safepicking_replay_inserts_total 3"), "{m}");
+    let ready = format!("{}/ready", p.metrics.trim_end_matches("/metrics"));
+    let (code, _) = svc::telemetry::get(&ready, Duration::from_secs(5)).unwrap();
+    assert_eq!(code, 200, "{ready}");
     // The client's open sample stream draws ahead (a few batches this small).
     let samples: u64 = m
         .lines()

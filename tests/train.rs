@@ -63,9 +63,10 @@ pile_dir = "{eval_piles}"
     p
 }
 
-/// Runs `train`; scrapes the replay metrics once the learner is running.
-/// Returns (stdout, the scraped metrics).
-fn train(cfg: &Path, iterations: u64) -> (String, String) {
+/// Runs `train`; scrapes every metrics endpoint it announces once the
+/// learner is running. Returns (stdout, each endpoint's announcement and
+/// scrape).
+fn train(cfg: &Path, iterations: u64) -> (String, Vec<(String, String)>) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_safepicking"))
         .args(["train", "--config", cfg.to_str().unwrap()])
         .args(["--iterations", &iterations.to_string()])
@@ -75,12 +76,12 @@ fn train(cfg: &Path, iterations: u64) -> (String, String) {
         .unwrap();
     let err = BufReader::new(child.stderr.take().unwrap());
     let mut urls = Vec::new();
-    let mut scraped = String::new();
+    let mut scraped = Vec::new();
     let mut log = Vec::new();
     for line in err.lines() {
         let line = line.unwrap();
-        if let Some((_, u)) = line.split_once(" metrics on ") {
-            urls.push(u.trim().to_string());
+        if let Some((what, u)) = line.split_once(" metrics on ") {
+            urls.push((what.to_string(), u.trim().to_string()));
         }
         // Every process's endpoint, once the learner is training.
         if scraped.is_empty()
@@ -88,8 +89,8 @@ fn train(cfg: &Path, iterations: u64) -> (String, String) {
             && !line.starts_with("it 0 ")
             && urls.len() >= 3
         {
-            for u in &urls {
-                scraped.push_str(&testkit::scrape(u));
+            for (what, u) in &urls {
+                scraped.push((what.clone(), testkit::scrape(u)));
             }
         }
         log.push(line);
@@ -118,9 +119,48 @@ fn a_learner_and_an_actor_process_train_and_resume() {
     let (out, metrics) = train(&cfg, 200);
     assert!(out.contains("it 200 "), "{out}");
     assert!(out.contains("| v200 |"), "{out}");
-    assert!(
-        metrics.contains("safepicking_replay_inserts_total"),
-        "{metrics}"
+    // Each endpoint's text passes Prometheus's own linter and carries its
+    // families (the replay service runs in the launcher's process, behind
+    // its own endpoint).
+    let mut seen = Vec::new();
+    for (what, text) in &metrics {
+        testkit::promtool_check(text);
+        let (family, present) = match what.as_str() {
+            "replay" => ("safepicking_replay_", "safepicking_replay_inserts_total"),
+            "learner" => (
+                "safepicking_learner_",
+                "safepicking_fleet_actor_restarts_total",
+            ),
+            w if w.starts_with("actor") => {
+                ("safepicking_actor_", "safepicking_actor_env_steps_total")
+            }
+            w => panic!("unexpected endpoint {w}"),
+        };
+        assert!(
+            text.contains(family) && text.contains(present),
+            "{what}:\n{text}"
+        );
+        for other in [
+            "safepicking_replay_",
+            "safepicking_learner_",
+            "safepicking_actor_",
+        ] {
+            assert!(
+                other == family || !text.contains(other),
+                "{what} serves {other}:\n{text}"
+            );
+        }
+        seen.push(family);
+    }
+    seen.sort();
+    assert_eq!(
+        seen,
+        [
+            "safepicking_actor_",
+            "safepicking_learner_",
+            "safepicking_replay_"
+        ],
+        "{metrics:?}"
     );
     let run = dir.path().join("run");
     assert!(run.join("config.toml").is_file());

@@ -250,94 +250,71 @@ pub struct ActorStatus {
 }
 
 impl ActorStatus {
-    /// Prometheus text exposition (`safepicking_actor_*`).
-    pub fn prometheus(&self) -> String {
-        let mut s = String::new();
-        for (name, kind, help, v) in [
-            (
-                "safepicking_actor_env_steps_total",
-                "counter",
-                "Environment steps.",
-                self.env_steps as f64,
-            ),
-            (
-                "safepicking_actor_episodes_total",
-                "counter",
-                "Episodes finished.",
-                self.episodes as f64,
-            ),
-            (
-                "safepicking_actor_parameter_version",
-                "gauge",
-                "Parameter version acted with (-1: none yet).",
-                self.version.map_or(-1.0, |v| v as f64),
-            ),
-            (
-                "safepicking_actor_policy_lag_versions",
-                "gauge",
-                "Newest published version minus the version acted with.",
-                self.policy_lag as f64,
-            ),
-            (
-                "safepicking_actor_epsilon",
-                "gauge",
-                "Exploration rate.",
-                self.epsilon,
-            ),
-            (
-                "safepicking_actor_steps_sent_total",
-                "counter",
-                "Steps the replay service stored.",
-                self.steps_sent as f64,
-            ),
-            (
-                "safepicking_actor_steps_refused_total",
-                "counter",
-                "Steps the replay service refused.",
-                self.steps_refused as f64,
-            ),
-            (
-                "safepicking_actor_steps_dropped_total",
-                "counter",
-                "Steps dropped while the replay service was away.",
-                self.steps_dropped as f64,
-            ),
-            (
-                "safepicking_actor_buffered_steps",
-                "gauge",
-                "Steps waiting to be sent.",
-                self.buffered as f64,
-            ),
-            (
-                "safepicking_actor_episode_return",
-                "gauge",
-                "Mean return of the last 100 episodes.",
-                self.mean_return,
-            ),
-            (
-                "safepicking_actor_episode_translation_meters",
-                "gauge",
-                "Mean translation of the other objects, last 100 episodes.",
-                self.mean_translation,
-            ),
-            (
-                "safepicking_actor_target_out_ratio",
-                "gauge",
-                "Share of the last 100 episodes with the target out.",
-                self.target_out_rate,
-            ),
-            (
-                "safepicking_actor_env_steps_per_second",
-                "gauge",
-                "Environment steps per second since start.",
-                self.env_steps_per_s,
-            ),
-        ] {
-            s.push_str(&format!(
-                "# HELP {name} {help}\n# TYPE {name} {kind}\n{name} {v}\n"
-            ));
-        }
-        s
+    /// Describes the `safepicking_actor_*` families (once the process's
+    /// recorder is installed).
+    pub fn describe() {
+        ::metrics::describe_counter!("safepicking_actor_env_steps_total", "Environment steps.");
+        ::metrics::describe_counter!("safepicking_actor_episodes_total", "Episodes finished.");
+        ::metrics::describe_gauge!(
+            "safepicking_actor_parameter_version",
+            "Parameter version acted with (-1: none yet)."
+        );
+        ::metrics::describe_gauge!(
+            "safepicking_actor_policy_lag_versions",
+            "Newest published version minus the version acted with."
+        );
+        ::metrics::describe_gauge!("safepicking_actor_epsilon", "Exploration rate.");
+        ::metrics::describe_counter!(
+            "safepicking_actor_steps_sent_total",
+            "Steps the replay service stored."
+        );
+        ::metrics::describe_counter!(
+            "safepicking_actor_steps_refused_total",
+            "Steps the replay service refused."
+        );
+        ::metrics::describe_counter!(
+            "safepicking_actor_steps_dropped_total",
+            "Steps dropped while the replay service was away."
+        );
+        ::metrics::describe_gauge!(
+            "safepicking_actor_buffered_steps",
+            "Steps waiting to be sent."
+        );
+        ::metrics::describe_gauge!(
+            "safepicking_actor_episode_return",
+            "Mean return of the last 100 episodes."
+        );
+        ::metrics::describe_gauge!(
+            "safepicking_actor_episode_translation_meters",
+            "Mean translation of the other objects, last 100 episodes."
+        );
+        ::metrics::describe_gauge!(
+            "safepicking_actor_target_out_ratio",
+            "Share of the last 100 episodes with the target out."
+        );
+        ::metrics::describe_gauge!(
+            "safepicking_actor_env_steps_per_second",
+            "Environment steps per second since start."
+        );
+    }
+
+    /// Records this status as the `safepicking_actor_*` families.
+    pub fn record(&self) {
+        ::metrics::counter!("safepicking_actor_env_steps_total").absolute(self.env_steps);
+        ::metrics::counter!("safepicking_actor_episodes_total").absolute(self.episodes);
+        ::metrics::gauge!("safepicking_actor_parameter_version")
+            .set(self.version.map_or(-1.0, |v| v as f64));
+        ::metrics::gauge!("safepicking_actor_policy_lag_versions").set(self.policy_lag as f64);
+        ::metrics::gauge!("safepicking_actor_epsilon").set(self.epsilon);
+        ::metrics::counter!("safepicking_actor_steps_sent_total").absolute(self.steps_sent);
+        ::metrics::counter!("safepicking_actor_steps_refused_total").absolute(self.steps_refused);
+        ::metrics::counter!("safepicking_actor_steps_dropped_total").absolute(self.steps_dropped);
+        ::metrics::gauge!("safepicking_actor_buffered_steps").set(self.buffered as f64);
+        ::metrics::gauge!("safepicking_actor_episode_return").set(self.mean_return);
+        ::metrics::gauge!("safepicking_actor_episode_translation_meters")
+            .set(self.mean_translation);
+        ::metrics::gauge!("safepicking_actor_target_out_ratio").set(self.target_out_rate);
+        ::metrics::gauge!("safepicking_actor_env_steps_per_second").set(self.env_steps_per_s);
     }
 }
 

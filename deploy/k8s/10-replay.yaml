@@ -46,10 +46,10 @@ spec:
             - {name: grpc, containerPort: 50051}
             - {name: metrics, containerPort: 9101}
           readinessProbe:
-            exec: {command: [safepicking, probe, "http://127.0.0.1:9101/metrics"]}
+            exec: {command: [safepicking, probe, "http://127.0.0.1:9101/ready"]}
             periodSeconds: 10
           livenessProbe:
-            exec: {command: [safepicking, probe, "http://127.0.0.1:9101/metrics"]}
+            exec: {command: [safepicking, probe, "http://127.0.0.1:9101/live"]}
             initialDelaySeconds: 120
             periodSeconds: 20
           resources:

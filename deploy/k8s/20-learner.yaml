@@ -64,10 +64,10 @@ spec:
             - {name: params, containerPort: 50070}
             - {name: metrics, containerPort: 9100}
           readinessProbe:
-            exec: {command: [safepicking, probe, "http://127.0.0.1:9100/metrics"]}
+            exec: {command: [safepicking, probe, "http://127.0.0.1:9100/ready"]}
             periodSeconds: 10
           livenessProbe:
-            exec: {command: [safepicking, probe, "http://127.0.0.1:9100/metrics"]}
+            exec: {command: [safepicking, probe, "http://127.0.0.1:9100/live"]}
             initialDelaySeconds: 120
             periodSeconds: 20
           resources:

@@ -46,7 +46,7 @@ spec:
           ports:
             - {name: metrics, containerPort: 9104}
           livenessProbe:
-            exec: {command: [safepicking, probe, "http://127.0.0.1:9104/metrics"]}
+            exec: {command: [safepicking, probe, "http://127.0.0.1:9104/live"]}
             initialDelaySeconds: 120
             periodSeconds: 20
           resources:

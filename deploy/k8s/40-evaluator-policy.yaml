@@ -107,7 +107,7 @@ spec:
             - {name: grpc, containerPort: 50061}
             - {name: metrics, containerPort: 9102}
           readinessProbe:
-            exec: {command: [safepicking, probe, "http://127.0.0.1:9102/metrics"]}
+            exec: {command: [safepicking, probe, "http://127.0.0.1:9102/ready"]}
             periodSeconds: 10
           resources:
             requests: {cpu: "1", memory: 1Gi}

@@ -48,46 +48,43 @@ pub struct EvalPoint {
 }
 
 impl EvalPoint {
-    /// Prometheus text exposition (`safepicking_eval_*` gauges of this point).
-    pub fn prometheus(&self) -> String {
-        let mut s = String::new();
-        for (name, help, v) in [
-            (
-                "safepicking_eval_iteration",
-                "Learner iteration (parameter version) of the latest evaluation.",
-                self.iteration as f64,
-            ),
-            (
-                "safepicking_eval_episodes",
-                "Episodes in the latest evaluation.",
-                self.episodes as f64,
-            ),
-            (
-                "safepicking_eval_translation_meters",
-                "Mean translation of the other objects, latest evaluation.",
-                self.translation,
-            ),
-            (
-                "safepicking_eval_velocity_meters_per_second",
-                "Mean velocity of the other objects, latest evaluation.",
-                self.velocity,
-            ),
-            (
-                "safepicking_eval_target_out_ratio",
-                "Share of episodes that took the target out, latest evaluation.",
-                self.target_out_rate,
-            ),
-            (
-                "safepicking_eval_failures",
-                "Failed episodes in the latest evaluation.",
-                self.failures as f64,
-            ),
-        ] {
-            s.push_str(&format!(
-                "# HELP {name} {help}\n# TYPE {name} gauge\n{name} {v}\n"
-            ));
-        }
-        s
+    /// Describes the `safepicking_eval_*` families (once the process's recorder is
+    /// installed).
+    pub fn describe() {
+        ::metrics::describe_gauge!(
+            "safepicking_eval_iteration",
+            "Learner iteration (parameter version) of the latest evaluation."
+        );
+        ::metrics::describe_gauge!(
+            "safepicking_eval_episodes",
+            "Episodes in the latest evaluation."
+        );
+        ::metrics::describe_gauge!(
+            "safepicking_eval_translation_meters",
+            "Mean translation of the other objects, latest evaluation."
+        );
+        ::metrics::describe_gauge!(
+            "safepicking_eval_velocity_meters_per_second",
+            "Mean velocity of the other objects, latest evaluation."
+        );
+        ::metrics::describe_gauge!(
+            "safepicking_eval_target_out_ratio",
+            "Share of episodes that took the target out, latest evaluation."
+        );
+        ::metrics::describe_gauge!(
+            "safepicking_eval_failures",
+            "Failed episodes in the latest evaluation."
+        );
+    }
+
+    /// Records this status as the `safepicking_eval_*` families.
+    pub fn record(&self) {
+        ::metrics::gauge!("safepicking_eval_iteration").set(self.iteration as f64);
+        ::metrics::gauge!("safepicking_eval_episodes").set(self.episodes as f64);
+        ::metrics::gauge!("safepicking_eval_translation_meters").set(self.translation);
+        ::metrics::gauge!("safepicking_eval_velocity_meters_per_second").set(self.velocity);
+        ::metrics::gauge!("safepicking_eval_target_out_ratio").set(self.target_out_rate);
+        ::metrics::gauge!("safepicking_eval_failures").set(self.failures as f64);
     }
 }
 

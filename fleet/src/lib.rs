@@ -37,6 +37,8 @@ pub enum FleetError {
     Replay(#[from] replay::ReplayError),
     #[error("actor: {0}")]
     Actor(#[from] actor::ActorError),
+    #[error("metrics: {0}")]
+    Telemetry(#[from] svc::telemetry::Error),
 }
 
 pub type Result<T, E = FleetError> = std::result::Result<T, E>;
@@ -56,51 +58,20 @@ pub enum Transport {
     Grpc,
 }
 
-/// Serves `render()` as Prometheus text at `/metrics` on `listener`, on a
-/// thread of its own (each scrape is one short connection).
-pub fn serve_metrics(
-    listener: std::net::TcpListener,
-    render: impl Fn() -> String + Send + 'static,
-) {
-    std::thread::Builder::new()
-        .name("metrics".into())
-        .spawn(move || {
-            for conn in listener.incoming() {
-                let Ok(mut sock) = conn else { continue };
-                let _ = sock.set_read_timeout(Some(Duration::from_secs(5)));
-                let mut buf = [0u8; 2048];
-                let n = std::io::Read::read(&mut sock, &mut buf).unwrap_or(0);
-                let (status, body) = if buf[..n].starts_with(b"GET /metrics") {
-                    ("200 OK", render())
-                } else {
-                    ("404 Not Found", "try /metrics\n".to_string())
-                };
-                let _ = write!(
-                    sock,
-                    "HTTP/1.1 {status}\r\nContent-Type: text/plain; version=0.0.4\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
-                    body.len()
-                );
-            }
-        })
-        .expect("spawning the metrics thread");
-}
-
-/// Binds `listen` and serves `render()` there (see [`serve_metrics`]),
-/// printing `{what} metrics on http://ADDR/metrics`; "" serves nothing.
+/// Binds `listen` ("" for none) and serves the process's metrics there (see
+/// `svc::telemetry::serve_at`), after `describe` named the families.
 fn serve_metrics_at(
     listen: &str,
     what: &str,
-    render: impl Fn() -> String + Send + 'static,
+    describe: impl FnOnce(),
+    endpoint: svc::telemetry::Endpoint,
 ) -> Result<()> {
     if listen.is_empty() {
         return Ok(());
     }
-    let l = std::net::TcpListener::bind(listen).map_err(io(format!("binding {listen}")))?;
-    if let Ok(a) = l.local_addr() {
-        eprintln!("{what} metrics on http://{a}/metrics");
-    }
-    serve_metrics(l, render);
-    Ok(())
+    svc::telemetry::install()?;
+    describe();
+    Ok(svc::telemetry::serve_at(listen, what, endpoint)?)
 }
 
 /// The experiment config (`config/train.toml` documents every field).
@@ -283,6 +254,36 @@ impl Progress {
         self.retired_env_steps += last.map_or(0, |s| s.env_steps);
         if self.status_incarnation.get(id) == Some(&incarnation) {
             self.actors[id] = None;
+        }
+    }
+
+    /// Describes the families that [`Progress::record`] records.
+    pub fn describe() {
+        LearnerStatus::describe();
+        eval::EvalPoint::describe();
+        metrics::describe_counter!(
+            "safepicking_fleet_actor_restarts_total",
+            "Actor processes restarted."
+        );
+        metrics::describe_gauge!(
+            "safepicking_fleet_actor_policy_lag_versions",
+            "Policy lag by actor."
+        );
+    }
+
+    /// Records the learner's status, the fleet's actor restarts and policy
+    /// lags and the latest evaluation (the launcher's metrics endpoint).
+    pub fn record(&self) {
+        self.learner.record();
+        metrics::counter!("safepicking_fleet_actor_restarts_total").absolute(self.actor_restarts);
+        for (i, a) in self.actors.iter().enumerate() {
+            if let Some(a) = a {
+                metrics::gauge!("safepicking_fleet_actor_policy_lag_versions", "actor" => i.to_string())
+                    .set(a.policy_lag as f64);
+            }
+        }
+        if let Some(e) = &self.eval {
+            e.record();
         }
     }
 
@@ -545,28 +546,13 @@ pub fn train(
 
     {
         let p = progress.clone();
-        serve_metrics_at(&cfg.metrics_listen, "learner", move || {
-            let g = p.lock().unwrap_or_else(|e| e.into_inner());
-            let mut s = g.learner.prometheus();
-            s.push_str("# HELP safepicking_fleet_actor_restarts_total Actor processes restarted.\n# TYPE safepicking_fleet_actor_restarts_total counter\n");
-            s.push_str(&format!(
-                "safepicking_fleet_actor_restarts_total {}\n",
-                g.actor_restarts
-            ));
-            s.push_str("# HELP safepicking_fleet_actor_policy_lag_versions Policy lag by actor.\n# TYPE safepicking_fleet_actor_policy_lag_versions gauge\n");
-            for (i, a) in g.actors.iter().enumerate() {
-                if let Some(a) = a {
-                    s.push_str(&format!(
-                        "safepicking_fleet_actor_policy_lag_versions{{actor=\"{i}\"}} {}\n",
-                        a.policy_lag
-                    ));
-                }
-            }
-            if let Some(e) = &g.eval {
-                s.push_str(&e.prometheus());
-            }
-            s
-        })?;
+        serve_metrics_at(
+            &cfg.metrics_listen,
+            "learner",
+            Progress::describe,
+            svc::telemetry::Endpoint::new(svc::telemetry::Scope::Process)
+                .collect(move || p.lock().unwrap_or_else(|e| e.into_inner()).record()),
+        )?;
     }
 
     // The actors, as processes (restarted when they die).
@@ -1012,20 +998,16 @@ pub fn evaluator_process(
             "eval.every is 0: the evaluator has nothing to do".into(),
         ));
     }
-    let latest_point: Arc<Mutex<Option<eval::EvalPoint>>> = Arc::default();
-    {
-        let lp = latest_point.clone();
-        serve_metrics_at(metrics_listen, "evaluator", move || {
-            let g = lp.lock().unwrap_or_else(|e| e.into_inner());
-            let mut s = String::from(
-                "# HELP safepicking_eval_up The evaluator is running.\n# TYPE safepicking_eval_up gauge\nsafepicking_eval_up 1\n",
-            );
-            if let Some(p) = g.as_ref() {
-                s.push_str(&p.prometheus());
-            }
-            s
-        })?;
-    }
+    serve_metrics_at(
+        metrics_listen,
+        "evaluator",
+        || {
+            eval::EvalPoint::describe();
+            metrics::describe_gauge!("safepicking_eval_up", "The evaluator is running.");
+            metrics::gauge!("safepicking_eval_up").set(1.0);
+        },
+        svc::telemetry::Endpoint::new(svc::telemetry::Scope::Process),
+    )?;
     // One libtorch thread: the evaluator shares cores with the fleet.
     tch::set_num_threads(1);
     let params = actor::Parameters::follow(params_addr.to_string());
@@ -1034,7 +1016,7 @@ pub fn evaluator_process(
         let mut o = out.lock();
         let _ = writeln!(o, "eval {}", serde_json::to_string(&p).unwrap_or_default());
         let _ = o.flush();
-        *latest_point.lock().unwrap_or_else(|e| e.into_inner()) = Some(p);
+        p.record();
     });
     Ok(())
 }
@@ -1070,11 +1052,12 @@ pub fn learner_process(
         (Transport::Shm, Some(s)) => Some(shm_param_thread(params_service(&s.service))),
         _ => None,
     };
-    let latest = Arc::new(Mutex::new(LearnerStatus::default()));
-    let l2 = latest.clone();
-    serve_metrics_at(&cfg.metrics_listen, "learner", move || {
-        l2.lock().unwrap_or_else(|e| e.into_inner()).prometheus()
-    })?;
+    serve_metrics_at(
+        &cfg.metrics_listen,
+        "learner",
+        LearnerStatus::describe,
+        svc::telemetry::Endpoint::new(svc::telemetry::Scope::Process),
+    )?;
     let sink = Sinks { grpc: source, shm };
     let out = std::io::stdout();
     let mut last = Instant::now() - Duration::from_secs(1);
@@ -1086,7 +1069,7 @@ pub fn learner_process(
         &sink,
         stop,
         |s| {
-            *latest.lock().unwrap_or_else(|e| e.into_inner()) = s.clone();
+            s.record();
             if last.elapsed() >= Duration::from_secs(1) {
                 last = Instant::now();
                 let mut o = out.lock();
@@ -1128,16 +1111,15 @@ pub fn actor_process(
         (Transport::Shm, Some(s)) => actor::Parameters::follow_shm(params_service(&s.service)),
         _ => actor::Parameters::follow(params_addr.to_string()),
     };
-    let latest = Arc::new(Mutex::new(ActorStatus::default()));
-    let l2 = latest.clone();
     serve_metrics_at(
         &cfg.actor_metrics_listen,
         &format!("actor {id}"),
-        move || l2.lock().unwrap_or_else(|e| e.into_inner()).prometheus(),
+        ActorStatus::describe,
+        svc::telemetry::Endpoint::new(svc::telemetry::Scope::Process),
     )?;
     let out = std::io::stdout();
     actor::run(&acfg, writer, &params, stop, |s| {
-        *latest.lock().unwrap_or_else(|e| e.into_inner()) = s.clone();
+        s.record();
         let mut o = out.lock();
         let _ = writeln!(o, "status {}", serde_json::to_string(s).unwrap_or_default());
         let _ = o.flush();

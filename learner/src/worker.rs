@@ -114,58 +114,39 @@ pub struct LearnerStatus {
 }
 
 impl LearnerStatus {
-    /// Prometheus text exposition (`safepicking_learner_*`).
-    pub fn prometheus(&self) -> String {
-        let mut s = String::new();
-        for (name, kind, help, v) in [
-            (
-                "safepicking_learner_iterations_total",
-                "counter",
-                "Updates done.",
-                self.iteration as f64,
-            ),
-            (
-                "safepicking_learner_parameter_version",
-                "gauge",
-                "Last published parameter version.",
-                self.version as f64,
-            ),
-            (
-                "safepicking_learner_loss",
-                "gauge",
-                "Loss of the last update.",
-                self.loss,
-            ),
-            (
-                "safepicking_learner_q_mean",
-                "gauge",
-                "Mean Q of the taken actions, last batch.",
-                self.q_mean,
-            ),
-            (
-                "safepicking_learner_td_error_mean",
-                "gauge",
-                "Mean new priority of the last batch (sqrt of the per-transition Huber loss of the TD error).",
-                self.priority_mean,
-            ),
-            (
-                "safepicking_learner_updates_per_second",
-                "gauge",
-                "Updates per second since start.",
-                self.updates_per_s,
-            ),
-            (
-                "safepicking_learner_started_at_iteration",
-                "gauge",
-                "Iteration this process started (resumed) from.",
-                self.started_at as f64,
-            ),
-        ] {
-            s.push_str(&format!(
-                "# HELP {name} {help}\n# TYPE {name} {kind}\n{name} {v}\n"
-            ));
-        }
-        s
+    /// Describes the `safepicking_learner_*` families (once the process's recorder is
+    /// installed).
+    pub fn describe() {
+        ::metrics::describe_counter!("safepicking_learner_iterations_total", "Updates done.");
+        ::metrics::describe_gauge!(
+            "safepicking_learner_parameter_version",
+            "Last published parameter version."
+        );
+        ::metrics::describe_gauge!("safepicking_learner_loss", "Loss of the last update.");
+        ::metrics::describe_gauge!(
+            "safepicking_learner_q_mean",
+            "Mean Q of the taken actions, last batch."
+        );
+        ::metrics::describe_gauge!("safepicking_learner_td_error_mean", "Mean new priority of the last batch (sqrt of the per-transition Huber loss of the TD error).");
+        ::metrics::describe_gauge!(
+            "safepicking_learner_updates_per_second",
+            "Updates per second since start."
+        );
+        ::metrics::describe_gauge!(
+            "safepicking_learner_started_at_iteration",
+            "Iteration this process started (resumed) from."
+        );
+    }
+
+    /// Records this status as the `safepicking_learner_*` families.
+    pub fn record(&self) {
+        ::metrics::counter!("safepicking_learner_iterations_total").absolute(self.iteration);
+        ::metrics::gauge!("safepicking_learner_parameter_version").set(self.version as f64);
+        ::metrics::gauge!("safepicking_learner_loss").set(self.loss);
+        ::metrics::gauge!("safepicking_learner_q_mean").set(self.q_mean);
+        ::metrics::gauge!("safepicking_learner_td_error_mean").set(self.priority_mean);
+        ::metrics::gauge!("safepicking_learner_updates_per_second").set(self.updates_per_s);
+        ::metrics::gauge!("safepicking_learner_started_at_iteration").set(self.started_at as f64);
     }
 }
 

@@ -1,7 +1,6 @@
 //! `safepicking bench serve`: Act requests/s and latency percentiles of an
 //! in-process server on 127.0.0.1:0, with 1 and 8 concurrent clients.
 
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use qnet::{ModelKind, NetConfig, QNet};
@@ -10,7 +9,6 @@ use sim::actions::ActionSetKind;
 
 use crate::client::PolicyClient;
 use crate::error::{PolicyError, Result};
-use crate::metrics::Metrics;
 use crate::model::Worker;
 use crate::server::{serve, PolicyConfig, PolicyService};
 
@@ -41,15 +39,7 @@ pub fn run(kind: ModelKind, per_level: Duration) -> Result<Vec<Level>> {
         .build()
         .map_err(|e| PolicyError::Load(e.to_string()))?;
     let net = QNet::new(NetConfig::new(kind, ActionSetKind::Paper), tch::Device::Cpu);
-    let stats = Arc::new(Metrics::default());
-    let worker = Worker::start(
-        Some(net),
-        1,
-        "bench".into(),
-        32,
-        tch::Device::Cpu,
-        stats.clone(),
-    );
+    let worker = Worker::start(Some(net), 1, "bench".into(), 32, tch::Device::Cpu);
     let objects = sim::objects::ObjectSetSpec::Ycb7
         .load()
         .map_err(|e| PolicyError::Load(e.to_string()))?;
@@ -76,7 +66,7 @@ pub fn run(kind: ModelKind, per_level: Duration) -> Result<Vec<Level>> {
     let obs = qnet::batch::synthetic_observation(&mut rng, 8, 7);
     let mut out = Vec::new();
     for clients in [1usize, 8] {
-        let before = stats.batch_counts();
+        let before = worker.batch_counts();
         let start = Instant::now();
         let threads: Vec<_> = (0..clients)
             .map(|_| {
@@ -101,7 +91,7 @@ pub fn run(kind: ModelKind, per_level: Duration) -> Result<Vec<Level>> {
         }
         let secs = start.elapsed().as_secs_f64();
         lat.sort_by(f64::total_cmp);
-        let after = stats.batch_counts();
+        let after = worker.batch_counts();
         let (batches, requests) = (after.0 - before.0, after.1 - before.1);
         out.push(Level {
             clients,

@@ -7,8 +7,7 @@
 //! ```no_run
 //! # async fn demo(listener: tokio::net::TcpListener, cfg: policy::server::PolicyConfig) -> anyhow_free::Result {
 //! let (net, version) = policy::model::load_checkpoint("run/ckpt".as_ref(), tch::Device::Cpu)?;
-//! let metrics = std::sync::Arc::new(policy::metrics::Metrics::default());
-//! let worker = policy::model::Worker::start(Some(net), version, "run/ckpt".into(), 32, tch::Device::Cpu, metrics);
+//! let worker = policy::model::Worker::start(Some(net), version, "run/ckpt".into(), 32, tch::Device::Cpu);
 //! let service = policy::server::PolicyService::new(worker, cfg);
 //! policy::server::serve(service, listener, std::future::pending()).await?;
 //! # Ok(()) }
@@ -18,9 +17,9 @@
 pub mod bench;
 pub mod client;
 pub mod error;
-pub mod metrics;
 pub mod model;
 pub mod run;
 pub mod server;
+pub mod telemetry;
 
 pub use error::{PolicyError, Result};

@@ -3,6 +3,7 @@
 //! versions between batches.
 
 use std::path::Path;
+use std::sync::atomic::{AtomicU64, Ordering::Relaxed};
 use std::sync::mpsc;
 use std::sync::{Arc, RwLock};
 
@@ -55,6 +56,13 @@ pub struct Job {
     pub reply: tokio::sync::oneshot::Sender<Result<(Vec<f32>, u64)>>,
 }
 
+/// Forward passes and the Act requests they answered.
+#[derive(Default)]
+struct BatchCounts {
+    passes: AtomicU64,
+    requests: AtomicU64,
+}
+
 enum Msg {
     Job(Job),
     Params(Vec<u8>),
@@ -65,7 +73,8 @@ enum Msg {
 pub struct Worker {
     tx: mpsc::Sender<Msg>,
     info: Arc<RwLock<ModelInfo>>,
-    stats: Arc<crate::metrics::Metrics>,
+    batches: Arc<BatchCounts>,
+    ready: svc::telemetry::Readiness,
 }
 
 impl Worker {
@@ -77,7 +86,6 @@ impl Worker {
         source: String,
         max_batch: usize,
         device: Device,
-        stats: Arc<crate::metrics::Metrics>,
     ) -> Self {
         let info = Arc::new(RwLock::new(ModelInfo {
             net: net.as_ref().map(|n| *n.config()),
@@ -85,16 +93,25 @@ impl Worker {
             version,
             source,
         }));
-        stats.set_version(version);
+        crate::telemetry::describe();
+        crate::telemetry::set_version(version);
+        let batches = Arc::new(BatchCounts::default());
+        let ready = svc::telemetry::Readiness::default();
+        ready.set(net.is_some());
         let (tx, rx) = mpsc::channel();
         {
-            let (info, stats) = (info.clone(), stats.clone());
+            let (info, batches, ready) = (info.clone(), batches.clone(), ready.clone());
             std::thread::Builder::new()
                 .name("policy-inference".into())
-                .spawn(move || run(net, rx, info, stats, max_batch.max(1), device))
+                .spawn(move || run(net, rx, info, batches, ready, max_batch.max(1), device))
                 .expect("spawning the inference thread");
         }
-        Self { tx, info, stats }
+        Self {
+            tx,
+            info,
+            batches,
+            ready,
+        }
     }
 
     /// What the worker answers with now.
@@ -117,8 +134,19 @@ impl Worker {
             .map_err(|_| PolicyError::Stopped)
     }
 
-    pub fn metrics(&self) -> &crate::metrics::Metrics {
-        &self.stats
+    /// Set once the worker has parameters to answer with (the `/ready`
+    /// answer of the metrics endpoint).
+    pub fn readiness(&self) -> svc::telemetry::Readiness {
+        self.ready.clone()
+    }
+
+    /// (forward passes, Act requests they answered) so far, for the
+    /// mean batch size of a benchmark.
+    pub fn batch_counts(&self) -> (u64, u64) {
+        (
+            self.batches.passes.load(Relaxed),
+            self.batches.requests.load(Relaxed),
+        )
     }
 }
 
@@ -126,7 +154,8 @@ fn run(
     mut net: Option<QNet>,
     rx: mpsc::Receiver<Msg>,
     info: Arc<RwLock<ModelInfo>>,
-    stats: Arc<crate::metrics::Metrics>,
+    batches: Arc<BatchCounts>,
+    ready: svc::telemetry::Readiness,
     max_batch: usize,
     device: Device,
 ) {
@@ -142,7 +171,8 @@ fn run(
         };
         match first {
             Msg::Params(bytes) => {
-                swap(&mut net, &bytes, &info, &stats, device);
+                swap(&mut net, &bytes, &info, device);
+                ready.set(net.is_some());
                 // Another network may batch differently: measure again.
                 batching = Batching::default();
             }
@@ -163,7 +193,7 @@ fn run(
                 }
                 let n = jobs.len();
                 let t = std::time::Instant::now();
-                answer(net.as_ref(), jobs, &info, &stats);
+                answer(net.as_ref(), jobs, &info, &batches);
                 batching.observe(n, t.elapsed().as_secs_f64());
             }
         }
@@ -210,13 +240,7 @@ impl Batching {
     }
 }
 
-fn swap(
-    net: &mut Option<QNet>,
-    bytes: &[u8],
-    info: &RwLock<ModelInfo>,
-    stats: &crate::metrics::Metrics,
-    device: Device,
-) {
+fn swap(net: &mut Option<QNet>, bytes: &[u8], info: &RwLock<ModelInfo>, device: Device) {
     // Same network: load in place; another network: build it from the blob.
     let loaded = match net.as_mut() {
         Some(n) if same_network(n, bytes) => blob::load_into(n, bytes)
@@ -236,11 +260,11 @@ fn swap(
             i.net = Some(*n.config());
             i.num_actions = n.num_actions();
             i.version = version;
-            stats.set_version(version);
+            crate::telemetry::set_version(version);
             tracing::info!(version, "policy parameters updated");
         }
         Err(e) => {
-            stats.count_bad_parameters();
+            crate::telemetry::count_bad_parameters();
             tracing::error!(error = %e, "new parameters refused; keeping the current ones");
         }
     }
@@ -254,12 +278,7 @@ fn same_network(net: &QNet, bytes: &[u8]) -> bool {
     (b.kind, b.action_set, b.num_classes) == (c.kind, c.action_set, c.num_classes)
 }
 
-fn answer(
-    net: Option<&QNet>,
-    jobs: Vec<Job>,
-    info: &RwLock<ModelInfo>,
-    stats: &crate::metrics::Metrics,
-) {
+fn answer(net: Option<&QNet>, jobs: Vec<Job>, info: &RwLock<ModelInfo>, batches: &BatchCounts) {
     let Some(net) = net else {
         for j in jobs {
             let _ = j.reply.send(Err(PolicyError::NoParameters));
@@ -267,7 +286,9 @@ fn answer(
         return;
     };
     let version = info.read().unwrap_or_else(|p| p.into_inner()).version;
-    stats.observe_batch(jobs.len());
+    crate::telemetry::observe_batch(jobs.len());
+    batches.passes.fetch_add(1, Relaxed);
+    batches.requests.fetch_add(jobs.len() as u64, Relaxed);
     let obs: Vec<&Observation> = jobs.iter().map(|j| &j.obs).collect();
     let result = qnet::ObsBatch::from_observations(&obs, net.config().num_classes, net.device())
         .map_err(|e| PolicyError::Input(e.to_string()))

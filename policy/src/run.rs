@@ -2,14 +2,12 @@
 //! metrics until shutdown.
 
 use std::path::PathBuf;
-use std::sync::Arc;
 
 use tokio::net::TcpListener;
 
 use crate::error::{PolicyError, Result};
-use crate::metrics::Metrics;
 use crate::model::{load_checkpoint, Worker};
-use crate::server::{serve, serve_metrics, PolicyConfig, PolicyService};
+use crate::server::{serve, PolicyConfig, PolicyService};
 
 /// Where the parameters come from.
 #[derive(Clone, Debug)]
@@ -33,7 +31,6 @@ pub struct ServeOptions {
 /// Starts the inference worker for `opts`: loads a checkpoint now (so a bad
 /// one fails here, with its reason), or starts following the learner.
 pub async fn start_worker(opts: &ServeOptions) -> Result<Worker> {
-    let stats = Arc::new(Metrics::default());
     Ok(match &opts.source {
         Source::Checkpoint(path) => {
             let (p, d) = (path.clone(), opts.device);
@@ -47,11 +44,10 @@ pub async fn start_worker(opts: &ServeOptions) -> Result<Worker> {
                 path.display().to_string(),
                 opts.max_batch,
                 opts.device,
-                stats,
             )
         }
         Source::Follow(addr) => {
-            let w = Worker::start(None, 0, addr.clone(), opts.max_batch, opts.device, stats);
+            let w = Worker::start(None, 0, addr.clone(), opts.max_batch, opts.device);
             let (w2, addr) = (w.clone(), addr.clone());
             tokio::spawn(async move {
                 tracing::info!(%addr, "following the learner's parameters");
@@ -81,7 +77,13 @@ pub async fn run(
     grace: std::time::Duration,
 ) -> Result<()> {
     if let Some(l) = metrics {
-        tokio::spawn(serve_metrics(l, worker.clone()));
+        let endpoint = svc::telemetry::Endpoint::new(svc::telemetry::Scope::Process)
+            .readiness(worker.readiness());
+        tokio::spawn(async move {
+            if let Err(e) = svc::telemetry::serve(l, endpoint).await {
+                tracing::error!(error = %e, "the metrics endpoint stopped");
+            }
+        });
     }
     let service = PolicyService::new(worker, service);
     let (stopping_tx, stopping_rx) = tokio::sync::oneshot::channel::<()>();

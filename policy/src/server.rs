@@ -459,7 +459,7 @@ impl PolicyService {
 
     fn refused(&self, e: PolicyError) -> Status {
         if matches!(e, PolicyError::Invalid { .. }) {
-            self.worker.metrics().count_rejected();
+            crate::telemetry::count_rejected();
         }
         e.to_status()
     }
@@ -469,12 +469,12 @@ impl PolicyService {
 impl Policy for PolicyService {
     async fn act(&self, req: Request<pb::ActRequest>) -> Result<Response<pb::ActResponse>, Status> {
         let t = Instant::now();
-        self.worker.metrics().count_request("act");
+        crate::telemetry::count_request("act");
         let r = self
             .act_inner(req.into_inner())
             .await
             .map_err(|e| self.refused(e))?;
-        self.worker.metrics().observe_latency(t.elapsed());
+        crate::telemetry::observe_latency(t.elapsed());
         Ok(Response::new(r))
     }
 
@@ -482,18 +482,18 @@ impl Policy for PolicyService {
         &self,
         req: Request<pb::PlanRequest>,
     ) -> Result<Response<pb::PlanResponse>, Status> {
-        self.worker.metrics().count_request("plan");
+        crate::telemetry::count_request("plan");
         let me = self.clone();
         let r = req.into_inner();
         let cancelled = Arc::new(AtomicBool::new(false));
         let _cancel_on_drop = CancelOnDrop(cancelled.clone());
         let out = tokio::task::spawn_blocking(move || {
-            let _running = me.worker.metrics().plan_running();
+            let _running = crate::telemetry::plan_running();
             let out = me.plan_blocking(r, &cancelled);
             match &out {
-                Err(PolicyError::Cancelled) => me.worker.metrics().count_plan_stopped(true),
+                Err(PolicyError::Cancelled) => crate::telemetry::count_plan_stopped(true),
                 Err(PolicyError::PlanTimeLimit { .. }) => {
-                    me.worker.metrics().count_plan_stopped(false)
+                    crate::telemetry::count_plan_stopped(false)
                 }
                 _ => {}
             }
@@ -508,7 +508,7 @@ impl Policy for PolicyService {
         &self,
         _req: Request<pb::InfoRequest>,
     ) -> Result<Response<pb::InfoResponse>, Status> {
-        self.worker.metrics().count_request("info");
+        crate::telemetry::count_request("info");
         Ok(Response::new(self.info_inner()))
     }
 }
@@ -554,9 +554,4 @@ pub async fn serve(
         .add_service(policy)
         .serve_with_incoming_shutdown(replay::grpc::server::incoming(listener), shutdown)
         .await
-}
-
-/// Serves Prometheus metrics of `worker` at `/metrics` on `listener` (runs forever).
-pub async fn serve_metrics(listener: TcpListener, worker: Worker) {
-    replay::grpc::runner::serve_text_metrics(listener, move || worker.metrics().render()).await
 }

@@ -2,12 +2,10 @@
 //! own, a followed learner's new version is picked up, Plan rolls the policy
 //! in the simulator, malformed requests are refused and counted.
 
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use learner::dqn::{Dqn, DqnConfig};
 use policy::client::{observation_to_proto, PolicyClient};
-use policy::metrics::Metrics;
 use policy::model::Worker;
 use policy::server::{serve, PolicyConfig, PolicyService};
 use policy::PolicyError;
@@ -20,7 +18,6 @@ use tch::Device;
 
 struct Server {
     addr: String,
-    worker: Worker,
     _rt: tokio::runtime::Runtime,
     _stop: tokio::sync::oneshot::Sender<()>,
 }
@@ -47,13 +44,12 @@ fn start(worker: Worker, cfg: PolicyConfig) -> Server {
         .unwrap();
     let addr = format!("http://{}", listener.local_addr().unwrap());
     let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-    let service = PolicyService::new(worker.clone(), cfg);
+    let service = PolicyService::new(worker, cfg);
     rt.spawn(serve(service, listener, async {
         let _ = rx.await;
     }));
     Server {
         addr,
-        worker,
         _rt: rt,
         _stop: tx,
     }
@@ -84,14 +80,12 @@ fn answers_equal_the_network_loaded_from_a_checkpoint() {
     // The checkpoint root works as well as the checkpoint itself.
     let (net, version) = policy::model::load_checkpoint(dir.path(), Device::Cpu).unwrap();
     assert_eq!(version, dqn.iteration);
-    let metrics = Arc::new(Metrics::default());
     let worker = Worker::start(
         Some(net),
         version,
         ckpt.display().to_string(),
         8,
         Device::Cpu,
-        metrics,
     );
     let server = start(worker, config(None));
     let mut c = PolicyClient::connect(&server.addr, None, None).unwrap();
@@ -182,11 +176,30 @@ fn a_followed_learner_s_new_version_is_picked_up() {
     let r = c.act(&obs, &[], true).unwrap();
     assert_eq!(r.version, 200);
     assert_eq!(r.q_values, b.q_values_one(&obs).unwrap());
-    assert!(server
-        .worker
-        .metrics()
-        .render()
-        .contains("safepicking_policy_parameter_version 200"));
+    assert_eq!(metric("safepicking_policy_parameter_version"), 200.0);
+}
+
+/// The value of one series (`name` or `name{labels}`) in this process's
+/// metrics (the servers of a test share the process's recorder).
+fn metric(series: &str) -> f64 {
+    let text = svc::telemetry::install()
+        .unwrap()
+        .render(svc::telemetry::Scope::Process);
+    testkit::metric(&text, series).unwrap_or_else(|| panic!("no {series} in\n{text}"))
+}
+
+/// Plans stopped (at the time limit, cancelled by their client) so far.
+fn plans_stopped() -> (u64, u64) {
+    let n = |r: &str| {
+        metric(&format!(
+            "safepicking_policy_plans_stopped_total{{reason=\"{r}\"}}"
+        )) as u64
+    };
+    (n("time_limit"), n("cancelled"))
+}
+
+fn plans_running() -> u64 {
+    metric("safepicking_policy_plans_running") as u64
 }
 
 fn code(e: PolicyError) -> (tonic::Code, String) {
@@ -198,10 +211,9 @@ fn code(e: PolicyError) -> (tonic::Code, String) {
 
 #[test]
 fn malformed_requests_are_refused_counted_and_serving_goes_on() {
-    let metrics = Arc::new(Metrics::default());
     tch::manual_seed(4);
     let net = QNet::new(net_config(), Device::Cpu);
-    let worker = Worker::start(Some(net), 1, "test".into(), 8, Device::Cpu, metrics.clone());
+    let worker = Worker::start(Some(net), 1, "test".into(), 8, Device::Cpu);
     let server = start(worker, config(Some("tok")));
     // Without the token: refused.
     let mut anon = PolicyClient::connect(&server.addr, None, None).unwrap();
@@ -255,7 +267,8 @@ fn malformed_requests_are_refused_counted_and_serving_goes_on() {
         assert_eq!(code, tonic::Code::InvalidArgument, "{msg}");
         assert!(msg.contains(want), "{want}: {msg}");
     }
-    assert_eq!(metrics.rejected(), n);
+    let rejected = metric("safepicking_policy_rejected_total");
+    assert_eq!(rejected, n as f64);
     // Oversized: refused by the transport limit, with its own status.
     let mut big = good.clone();
     big.ee_history = vec![0.0; 400_000];
@@ -269,9 +282,7 @@ fn malformed_requests_are_refused_counted_and_serving_goes_on() {
     );
     // Still serving.
     assert!(c.act_raw(req(good, vec![])).is_ok());
-    assert!(metrics
-        .render()
-        .contains("safepicking_policy_rejected_total 8"));
+    assert_eq!(metric("safepicking_policy_rejected_total"), rejected);
 }
 
 /// A scene the robot would see: the first evaluation pile with a reachable
@@ -322,10 +333,9 @@ fn plan_request() -> (pb::PlanRequest, sim::pile::PileObject) {
 fn plan_rolls_the_policy_in_the_simulator_from_given_poses() {
     let (req, t) = plan_request();
     let grasp = [req.grasp_x, req.grasp_y, req.grasp_z];
-    let metrics = Arc::new(Metrics::default());
     tch::manual_seed(5);
     let net = QNet::new(net_config(), Device::Cpu);
-    let worker = Worker::start(Some(net), 7, "test".into(), 8, Device::Cpu, metrics);
+    let worker = Worker::start(Some(net), 7, "test".into(), 8, Device::Cpu);
     let server = start(worker, config(None));
     let mut c = PolicyClient::connect(&server.addr, None, None).unwrap();
     let plan = c.plan(req.clone()).unwrap();
@@ -393,10 +403,9 @@ fn plan_rolls_the_policy_in_the_simulator_from_given_poses() {
 fn tls_and_token_together() {
     let ck = rcgen::generate_simple_self_signed(vec!["localhost".to_string()]).unwrap();
     let cert = ck.cert.pem().into_bytes();
-    let metrics = Arc::new(Metrics::default());
     tch::manual_seed(6);
     let net = QNet::new(net_config(), Device::Cpu);
-    let worker = Worker::start(Some(net), 1, "test".into(), 8, Device::Cpu, metrics);
+    let worker = Worker::start(Some(net), 1, "test".into(), 8, Device::Cpu);
     let cfg = PolicyConfig {
         tls: Some(replay::grpc::server::TlsIdentity {
             cert_pem: cert.clone(),
@@ -434,8 +443,7 @@ fn reflection_lists_the_policy_service_only() {
     use tonic_reflection::pb::v1::ServerReflectionRequest;
     tch::manual_seed(1);
     let net = QNet::new(net_config(), Device::Cpu);
-    let metrics = Arc::new(Metrics::default());
-    let worker = Worker::start(Some(net), 1, "test".into(), 8, Device::Cpu, metrics);
+    let worker = Worker::start(Some(net), 1, "test".into(), 8, Device::Cpu);
     let server = start(worker, config(None));
     let names = server._rt.block_on(async {
         let ch = tonic::transport::Endpoint::from_shared(server.addr.clone())
@@ -481,8 +489,7 @@ fn plan_stops_at_its_time_limit_and_when_its_call_goes() {
     tch::manual_seed(5);
     let start_server = |limit: Duration| {
         let net = QNet::new(net_config(), Device::Cpu);
-        let metrics = Arc::new(Metrics::default());
-        let worker = Worker::start(Some(net), 7, "test".into(), 8, Device::Cpu, metrics);
+        let worker = Worker::start(Some(net), 7, "test".into(), 8, Device::Cpu);
         start(
             worker,
             PolicyConfig {
@@ -497,11 +504,7 @@ fn plan_stops_at_its_time_limit_and_when_its_call_goes() {
     let (code_, msg) = code(c.plan(req.clone()).unwrap_err());
     assert_eq!(code_, tonic::Code::DeadlineExceeded, "{msg}");
     assert!(msg.contains("time limit of 0.00 s"), "{msg}");
-    let m = server.worker.metrics();
-    assert_eq!(m.plans_stopped(), (1, 0));
-    assert!(m
-        .render()
-        .contains("safepicking_policy_plans_stopped_total{reason=\"time_limit\"} 1"));
+    assert_eq!(plans_stopped(), (1, 0));
 
     // A call whose own deadline passes, and one its client abandons: the
     // simulation stops (nothing runs after) and is counted as cancelled.
@@ -526,35 +529,35 @@ fn plan_stops_at_its_time_limit_and_when_its_call_goes() {
         ),
         "{err}"
     );
-    let m = server.worker.metrics();
+    let plans_before = metric("safepicking_policy_requests_total{rpc=\"plan\"}");
     // Under load the deadline can pass before the handler runs at all; once
     // it has run, its simulation must stop and be counted.
-    let first = if eventually(|| m.plans_stopped() == (0, 1)) {
+    let first = if eventually(|| plans_stopped() == (1, 1)) {
         1
     } else {
-        assert!(
-            m.render()
-                .contains("safepicking_policy_requests_total{rpc=\"plan\"} 0"),
+        assert_eq!(
+            metric("safepicking_policy_requests_total{rpc=\"plan\"}"),
+            plans_before,
             "a Plan ran past its call's deadline: {:?}",
-            m.plans_stopped()
+            plans_stopped()
         );
         0
     };
-    assert!(eventually(|| m.plans_running() == 0));
+    assert!(eventually(|| plans_running() == 0));
     let call = {
         let (mut raw, req) = (raw.clone(), req.clone());
         rt.spawn(async move { raw.plan(req).await })
     };
-    assert!(eventually(|| m.plans_running() == 1));
+    assert!(eventually(|| plans_running() == 1));
     call.abort();
     assert!(
-        eventually(|| m.plans_stopped() == (0, first + 1)),
+        eventually(|| plans_stopped() == (1, first + 1)),
         "{:?}",
-        m.plans_stopped()
+        plans_stopped()
     );
-    assert!(eventually(|| m.plans_running() == 0));
+    assert!(eventually(|| plans_running() == 0));
     // The server still plans.
     let plan = rt.block_on(raw.plan(req)).unwrap().into_inner();
     assert!(!plan.steps.is_empty());
-    assert_eq!(m.plans_stopped(), (0, first + 1));
+    assert_eq!(plans_stopped(), (1, first + 1));
 }

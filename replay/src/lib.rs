@@ -28,6 +28,7 @@ pub mod packed;
 pub mod selectors;
 pub mod shm;
 pub mod table;
+pub mod telemetry;
 
 pub use error::{ReplayError, Result, Side};
 pub use packed::PackedObservation;

@@ -214,30 +214,12 @@ pub(crate) fn actor_id(id: &str) -> Result<u64> {
     Ok(id)
 }
 
-/// `probe URL`: an HTTP/1.0 GET of a plain `http://host:port/path`; Ok when
-/// the status is 200 within 3 s.
+/// `probe URL`: a GET of `http://host:port/path`; Ok when it answers 200
+/// within 3 s (the containers' health checks).
 pub(crate) fn probe(url: &str) -> Result<()> {
-    use std::io::{Read, Write};
-    let rest = url
-        .strip_prefix("http://")
-        .with_context(|| format!("{url}: expected http://host:port/path"))?;
-    let (host, path) = rest.split_once('/').unwrap_or((rest, ""));
-    let addr = std::net::ToSocketAddrs::to_socket_addrs(host)
-        .with_context(|| format!("resolving {host}"))?
-        .next()
-        .with_context(|| format!("{host} has no address"))?;
-    let timeout = Duration::from_secs(3);
-    let mut s = std::net::TcpStream::connect_timeout(&addr, timeout)
-        .with_context(|| format!("connecting to {host}"))?;
-    s.set_read_timeout(Some(timeout))?;
-    s.set_write_timeout(Some(timeout))?;
-    write!(s, "GET /{path} HTTP/1.0\r\nHost: {host}\r\n\r\n")?;
-    let mut head = [0u8; 12];
-    s.read_exact(&mut head)
-        .with_context(|| format!("reading the answer of {url}"))?;
-    let line = String::from_utf8_lossy(&head);
-    if !line.starts_with("HTTP/1.") || &line[9..12] != "200" {
-        bail!("{url} answered {line:?}");
+    let (status, body) = svc::telemetry::get(url, Duration::from_secs(3))?;
+    if status != 200 {
+        bail!("{url} answered {status}: {}", body.trim());
     }
     Ok(())
 }

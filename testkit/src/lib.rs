@@ -1,7 +1,7 @@
 //! Fixtures that the test suites of several crates share (a dev-dependency
 //! only). Everything panics on failure, as tests want.
 
-use std::io::{BufRead, BufReader, Read, Write};
+use std::io::{BufRead, BufReader};
 use std::process::{Child, ChildStdout, Command, Stdio};
 use std::sync::Arc;
 use std::time::Duration;
@@ -50,18 +50,50 @@ pub fn free_port() -> u16 {
 }
 
 /// The body of `GET /metrics` from `addr` (`host:port`, or an `http://`
-/// URL, with or without `/metrics`).
+/// URL, with or without `/metrics`); panics unless it answers 200 within 5 s.
 pub fn scrape(addr: &str) -> String {
     let addr = addr
         .trim_start_matches("http://")
         .trim_end_matches("/metrics");
-    let mut s = std::net::TcpStream::connect(addr).unwrap();
-    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
-    s.write_all(b"GET /metrics HTTP/1.1\r\nHost: x\r\n\r\n")
-        .unwrap();
-    let mut body = String::new();
-    s.read_to_string(&mut body).unwrap();
+    let (status, body) =
+        svc::telemetry::get(&format!("http://{addr}/metrics"), Duration::from_secs(5)).unwrap();
+    assert_eq!(status, 200, "{addr}/metrics: {body}");
     body
+}
+
+/// The value of one series of a Prometheus text (`name`, or `name{labels}`
+/// exactly as the exporter writes the labels); None when absent.
+pub fn metric(text: &str, series: &str) -> Option<f64> {
+    text.lines()
+        .find_map(|l| l.strip_prefix(series)?.strip_prefix(' '))
+        .and_then(|v| v.trim().parse().ok())
+}
+
+/// Runs `promtool check metrics` (Prometheus's own parser and linter) on
+/// `text`; panics with its complaints, or when promtool is missing (`make
+/// deploy-tools` installs it).
+pub fn promtool_check(text: &str) {
+    use std::io::Write;
+    let mut child = Command::new("promtool")
+        .args(["check", "metrics"])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("promtool is missing: `make deploy-tools` installs Debian's prometheus package");
+    child
+        .stdin
+        .take()
+        .unwrap()
+        .write_all(text.as_bytes())
+        .unwrap();
+    let out = child.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "promtool check metrics: {}{}\n{text}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
 }
 
 /// A child process that printed what it serves.

@@ -1,18 +1,17 @@
 //! The replay server process: configuration, restore at start, periodic and
-//! final checkpoints, Prometheus metrics over HTTP, graceful shutdown.
+//! final checkpoints, Prometheus metrics (`crate::telemetry`), graceful shutdown.
 
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpListener;
 
 use super::server::{serve, with_shutdown_grace, ReplayService, ServiceConfig, TlsIdentity};
 use crate::checkpoint;
 use crate::error::{ReplayError, Result};
-use crate::shm::{ShmConfig, ShmIngest, ShmStats};
-use crate::table::{Table, TableConfig, TableInfo};
+use crate::shm::{ShmConfig, ShmIngest};
+use crate::table::{Table, TableConfig};
 
 /// The replay server's configuration file (TOML); every field has a default.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -136,157 +135,6 @@ impl ServeConfig {
     }
 }
 
-/// Prometheus text exposition of the table statistics (and of the
-/// shared-memory ingest, when it runs).
-pub fn render_metrics(i: &TableInfo, shm: Option<&ShmStats>) -> String {
-    let mut s = String::new();
-    let mut m = |name: &str, kind: &str, help: &str, v: f64| {
-        s.push_str(&format!(
-            "# HELP {name} {help}\n# TYPE {name} {kind}\n{name} {v}\n"
-        ));
-    };
-    m(
-        "safepicking_replay_size_items",
-        "gauge",
-        "Transitions stored.",
-        i.size as f64,
-    );
-    m(
-        "safepicking_replay_capacity_items",
-        "gauge",
-        "Capacity in transitions.",
-        i.capacity as f64,
-    );
-    m(
-        "safepicking_replay_episodes",
-        "gauge",
-        "Episodes with stored transitions.",
-        i.episodes as f64,
-    );
-    m(
-        "safepicking_replay_inserts_total",
-        "counter",
-        "Transitions inserted.",
-        i.inserts as f64,
-    );
-    m(
-        "safepicking_replay_samples_total",
-        "counter",
-        "Transitions sampled.",
-        i.samples as f64,
-    );
-    m(
-        "safepicking_replay_evictions_total",
-        "counter",
-        "Transitions evicted.",
-        i.evictions as f64,
-    );
-    m(
-        "safepicking_replay_rejected_total",
-        "counter",
-        "Malformed or refused requests.",
-        i.rejected as f64,
-    );
-    m(
-        "safepicking_replay_unknown_priority_keys_total",
-        "counter",
-        "Priority updates skipped: keys this service never issued (sampled before a restore or reset).",
-        i.unknown_keys as f64,
-    );
-    m(
-        "safepicking_replay_samples_per_insert_ratio",
-        "gauge",
-        "Achieved samples per insert.",
-        i.ratio,
-    );
-    m(
-        "safepicking_replay_insert_wait_seconds_total",
-        "counter",
-        "Time inserters waited for the rate limiter.",
-        i.insert_wait_s,
-    );
-    m(
-        "safepicking_replay_sample_wait_seconds_total",
-        "counter",
-        "Time samplers waited for the rate limiter.",
-        i.sample_wait_s,
-    );
-    m(
-        "safepicking_replay_stored_bytes",
-        "gauge",
-        "Bytes of stored observation data.",
-        i.bytes as f64,
-    );
-    if let Some(x) = shm {
-        use std::sync::atomic::Ordering::Relaxed;
-        m(
-            "safepicking_replay_shm_received_total",
-            "counter",
-            "Steps taken from shared memory.",
-            x.received.load(Relaxed) as f64,
-        );
-        m(
-            "safepicking_replay_shm_stored_total",
-            "counter",
-            "Steps from shared memory that the table stored.",
-            x.stored.load(Relaxed) as f64,
-        );
-        m(
-            "safepicking_replay_shm_rejected_total",
-            "counter",
-            "Steps from shared memory that were refused.",
-            x.rejected.load(Relaxed) as f64,
-        );
-        m(
-            "safepicking_replay_shm_dead_nodes_removed_total",
-            "counter",
-            "Dead iceoryx2 nodes whose resources were removed.",
-            x.dead_nodes_removed.load(Relaxed) as f64,
-        );
-        m(
-            "safepicking_replay_shm_writers",
-            "gauge",
-            "Shared-memory writers connected.",
-            x.publishers.load(Relaxed) as f64,
-        );
-    }
-    s
-}
-
-/// Serves `render()` as Prometheus text at `GET /metrics` on `listener`
-/// (one short HTTP/1.1 exchange a connection; runs until dropped). Shared by
-/// the project's async services.
-pub async fn serve_text_metrics(
-    listener: TcpListener,
-    render: impl Fn() -> String + Clone + Send + Sync + 'static,
-) {
-    loop {
-        let Ok((mut sock, _)) = listener.accept().await else {
-            continue;
-        };
-        let render = render.clone();
-        tokio::spawn(async move {
-            let mut buf = vec![0u8; 4096];
-            let n = tokio::time::timeout(Duration::from_secs(5), sock.read(&mut buf))
-                .await
-                .ok()
-                .and_then(|r| r.ok())
-                .unwrap_or(0);
-            let req = String::from_utf8_lossy(&buf[..n]);
-            let (status, body) = if req.starts_with("GET /metrics") {
-                ("200 OK", render())
-            } else {
-                ("404 Not Found", "try /metrics\n".to_string())
-            };
-            let resp = format!(
-                "HTTP/1.1 {status}\r\nContent-Type: text/plain; version=0.0.4\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
-                body.len()
-            );
-            let _ = sock.write_all(resp.as_bytes()).await;
-        });
-    }
-}
-
 /// Runs the server: restores the newest checkpoint (if any), calls `ready`
 /// (the moment to announce the service: the table is restored and requests
 /// are about to be served), serves gRPC on `grpc` and metrics on `metrics`,
@@ -331,12 +179,19 @@ pub async fn run(
         }
         None => None,
     };
+    let readiness = svc::telemetry::Readiness::default();
     if let Some(l) = metrics {
+        crate::telemetry::describe();
         let stats = ingest.as_ref().map(|i| i.stats());
         let table = table.clone();
-        tokio::spawn(serve_text_metrics(l, move || {
-            render_metrics(&table.info(), stats.as_deref())
-        }));
+        let endpoint = svc::telemetry::Endpoint::new(svc::telemetry::Scope::Replay)
+            .readiness(readiness.clone())
+            .collect(move || crate::telemetry::record(&table.info(), stats.as_deref()));
+        tokio::spawn(async move {
+            if let Err(e) = svc::telemetry::serve(l, endpoint).await {
+                tracing::error!(error = %e, "the metrics endpoint stopped");
+            }
+        });
     }
     if let (Some(d), true) = (dir.clone(), cfg.checkpoint_every_s > 0) {
         let (table, keep, every) = (table.clone(), cfg.keep_checkpoints, cfg.checkpoint_every_s);
@@ -375,6 +230,7 @@ pub async fn run(
         let _ = stopping_tx.send(());
     };
     ready();
+    readiness.set(true);
     let grace = Duration::from_secs_f64(cfg.shutdown_grace_s.max(0.0));
     with_shutdown_grace(serve(service, grpc, shutdown), stopping_rx, grace)
         .await
