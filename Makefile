@@ -16,9 +16,11 @@ DEMO_RANGE := 9000..9100
 
 all: build
 
-# libtorch 2.11.0 for tch, into .venv (once; about 1.3 GB from PyPI).
+# libtorch 2.11.0 for tch, into .venv (once; about 1.3 GB from PyPI), and
+# the plots' font (Debian's fonts-dejavu-core, when missing).
 setup:
 	@bash scripts/setup-libtorch.sh
+	@bash scripts/setup-fonts.sh
 
 # The Python client's virtualenv (.venv-py: grpcio, numpy) and its gRPC
 # stubs generated from proto/ (once; the stubs again when a .proto changes).

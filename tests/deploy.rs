@@ -4,7 +4,6 @@
 //! crashed actor comes back, `down` / `up` resumes from checkpoints, and the
 //! iceoryx2 overlay carries both actors' steps through shared memory.
 
-use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
@@ -244,16 +243,13 @@ fn inspect(container: &str, format: &str) -> String {
     String::from_utf8_lossy(&out.stdout).trim().to_string()
 }
 
+/// The body of `GET path` on 127.0.0.1:`port` when it answers 200.
 fn http_get(port: u16, path: &str) -> Option<String> {
-    let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).ok()?;
-    s.set_read_timeout(Some(Duration::from_secs(5))).ok()?;
-    write!(s, "GET {path} HTTP/1.0\r\nHost: localhost\r\n\r\n").ok()?;
-    let mut text = String::new();
-    s.read_to_string(&mut text).ok()?;
-    let (head, body) = text.split_once("\r\n\r\n")?;
-    head.starts_with("HTTP/1.1 200")
-        .then(|| body.to_string())
-        .or_else(|| head.starts_with("HTTP/1.0 200").then(|| body.to_string()))
+    let url = format!("http://127.0.0.1:{port}{path}");
+    match svc::telemetry::get(&url, Duration::from_secs(5)) {
+        Ok((200, body)) => Some(body),
+        _ => None,
+    }
 }
 
 fn encode(q: &str) -> String {

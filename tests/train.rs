@@ -107,9 +107,10 @@ fn train(cfg: &Path, iterations: u64) -> (String, Vec<(String, String)>) {
     (out, scraped)
 }
 
-fn column(rows: &[Vec<String>], name: &str) -> Vec<f64> {
-    let i = rows[0].iter().position(|h| h == name).unwrap();
-    rows[1..].iter().map(|r| r[i].parse().unwrap()).collect()
+fn column(rows: &[fleet::runlog::MetricsRow], name: &str) -> Vec<f64> {
+    rows.iter()
+        .map(|r| serde_json::to_value(r).unwrap()[name].as_f64().unwrap())
+        .collect()
 }
 
 #[test]

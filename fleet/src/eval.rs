@@ -37,7 +37,7 @@ impl Default for EvalConfig {
 }
 
 /// One point of the learning curve.
-#[derive(Clone, Debug, Default, serde::Serialize)]
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
 pub struct EvalPoint {
     pub iteration: u64,
     pub episodes: usize,

@@ -6,6 +6,7 @@
 pub mod bench;
 pub mod eval;
 pub mod plot;
+pub mod runlog;
 pub mod soak;
 
 use std::io::{BufRead, BufReader, Write};
@@ -39,6 +40,12 @@ pub enum FleetError {
     Actor(#[from] actor::ActorError),
     #[error("metrics: {0}")]
     Telemetry(#[from] svc::telemetry::Error),
+    #[error("{}: {source}", path.display())]
+    Csv {
+        path: PathBuf,
+        #[source]
+        source: csv::Error,
+    },
 }
 
 pub type Result<T, E = FleetError> = std::result::Result<T, E>;
@@ -342,68 +349,10 @@ impl Progress {
     }
 }
 
-const CSV_HEADER: &str = "elapsed_s,iteration,version,updates_per_s,loss,q_mean,env_steps,env_steps_per_s,replay_size,replay_inserts,replay_ratio,mean_return,mean_translation,target_out_rate,max_policy_lag,min_actor_version,actor_restarts,started_at";
-
-fn csv_row(p: &Progress) -> String {
-    let a: Vec<&ActorStatus> = p.actors.iter().flatten().collect();
-    let mean = |f: &dyn Fn(&ActorStatus) -> f64| {
-        if a.is_empty() {
-            0.0
-        } else {
-            a.iter().map(|s| f(s)).sum::<f64>() / a.len() as f64
-        }
-    };
-    format!(
-        "{:.1},{},{},{:.4},{:.6},{:.6},{},{:.3},{},{},{:.4},{:.5},{:.5},{:.4},{},{},{},{}",
-        p.elapsed_s,
-        p.learner.iteration,
-        p.learner.version,
-        p.learner.updates_per_s,
-        p.learner.loss,
-        p.learner.q_mean,
-        p.env_steps(),
-        p.env_steps_per_s(),
-        p.replay_size,
-        p.replay_inserts,
-        p.replay_ratio,
-        mean(&|s| s.mean_return),
-        mean(&|s| s.mean_translation),
-        mean(&|s| s.target_out_rate),
-        a.iter().map(|s| s.policy_lag).max().unwrap_or(0),
-        a.iter()
-            .map(|s| s.version.map_or(-1, |v| v as i64))
-            .min()
-            .unwrap_or(-1),
-        p.actor_restarts,
-        p.learner.started_at,
-    )
-}
-
 struct ActorProc {
     child: Option<Child>,
     restarts: u64,
     next_start: Instant,
-}
-
-/// `env_steps` of the last row of an existing metrics.csv (0 without one or
-/// with an unreadable last row): a resumed run counts on from there.
-fn last_env_steps(csv: &Path) -> u64 {
-    let Ok(text) = std::fs::read_to_string(csv) else {
-        return 0;
-    };
-    let col = CSV_HEADER.split(',').position(|c| c == "env_steps");
-    let last = text
-        .lines()
-        .rev()
-        .find(|l| !l.trim().is_empty() && !l.starts_with("elapsed_s"));
-    match (col, last) {
-        (Some(c), Some(l)) => l
-            .split(',')
-            .nth(c)
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(0),
-        _ => 0,
-    }
 }
 
 /// Runs the fleet until the learner reaches `learner.iterations` or `stop`
@@ -492,7 +441,7 @@ pub fn train(
     let progress = Arc::new(Mutex::new(Progress {
         actors: vec![None; cfg.actors],
         status_incarnation: vec![0; cfg.actors],
-        retired_env_steps: last_env_steps(&run.join("metrics.csv")),
+        retired_env_steps: runlog::last_env_steps(&run.join("metrics.csv")),
         ..Progress::default()
     }));
     let learner_stop = Arc::new(AtomicBool::new(false));
@@ -606,16 +555,7 @@ pub fn train(
         Ok(child)
     };
 
-    let csv_path = run.join("metrics.csv");
-    let fresh = !csv_path.exists();
-    let mut csv = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&csv_path)
-        .map_err(io(format!("opening {}", csv_path.display())))?;
-    if fresh {
-        writeln!(csv, "{CSV_HEADER}").map_err(io("writing metrics.csv"))?;
-    }
+    let mut csv = runlog::CsvLog::append(&run.join("metrics.csv"))?;
     let started = Instant::now();
     let mut last_csv = Instant::now();
     let mut last_show = Instant::now();
@@ -684,7 +624,9 @@ pub fn train(
             on_progress(&p);
             if last_csv.elapsed().as_secs_f64() >= cfg.metrics_every_s {
                 last_csv = Instant::now();
-                let _ = writeln!(csv, "{}", csv_row(&p));
+                if let Err(e) = csv.write(&runlog::MetricsRow::of(&p)) {
+                    tracing::error!(error = %e, "cannot log progress");
+                }
             }
         }
     };
@@ -707,7 +649,9 @@ pub fn train(
     let mut p = progress.lock().unwrap_or_else(|e| e.into_inner()).clone();
     p.learner = learner_result?;
     p.elapsed_s = started.elapsed().as_secs_f64();
-    let _ = writeln!(csv, "{}", csv_row(&p));
+    if let Err(e) = csv.write(&runlog::MetricsRow::of(&p)) {
+        tracing::error!(error = %e, "cannot log progress");
+    }
     drop(csv);
     match plot::plot_run(run) {
         Ok(files) => tracing::info!(n = files.len(), "training-curve plots written"),
@@ -918,21 +862,13 @@ fn eval_loop(
         tracing::error!(path = %cfg.run_dir.display(), error = %e, "cannot make the run directory");
         return;
     }
-    let fresh = !path.exists();
-    let Ok(mut f) = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&path)
-    else {
-        tracing::error!(path = %path.display(), "cannot open the evaluation log");
-        return;
+    let mut log = match runlog::CsvLog::<eval::EvalPoint>::append(&path) {
+        Ok(l) => l,
+        Err(e) => {
+            tracing::error!(error = %e, "cannot open the evaluation log");
+            return;
+        }
     };
-    if fresh {
-        let _ = writeln!(
-            f,
-            "iteration,episodes,translation,velocity,target_out_rate,failures"
-        );
-    }
     let mut done: Option<u64> = None;
     while !stop.load(Ordering::Relaxed) {
         std::thread::sleep(Duration::from_millis(200));
@@ -965,16 +901,9 @@ fn eval_loop(
                     secs = t.elapsed().as_secs_f64(),
                     "evaluation"
                 );
-                let _ = writeln!(
-                    f,
-                    "{},{},{:.5},{:.5},{:.4},{}",
-                    point.iteration,
-                    point.episodes,
-                    point.translation,
-                    point.velocity,
-                    point.target_out_rate,
-                    point.failures
-                );
+                if let Err(e) = log.write(&point) {
+                    tracing::error!(error = %e, "cannot log the evaluation");
+                }
                 on_point(point);
             }
             Err(e) => tracing::error!(error = %e, "evaluation failed"),
@@ -1127,12 +1056,4 @@ pub fn actor_process(
     Ok(())
 }
 
-/// The run directory's metrics CSV, for tests and plots.
-pub fn read_metrics(run_dir: &Path) -> Result<Vec<Vec<String>>> {
-    let p: PathBuf = run_dir.join("metrics.csv");
-    let text = std::fs::read_to_string(&p).map_err(io(format!("reading {}", p.display())))?;
-    Ok(text
-        .lines()
-        .map(|l| l.split(',').map(String::from).collect())
-        .collect())
-}
+pub use runlog::read_metrics;

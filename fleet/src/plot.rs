@@ -1,303 +1,344 @@
-//! Training-curve plots as PNG, without a plotting library: a line chart
-//! on a white canvas with axes, min/max tick labels (a built-in 3x5 digit
-//! font, scaled) and the data as a polyline. PNG written with stored
-//! (uncompressed) deflate blocks, CRC-32 and Adler-32.
+//! Plots as PNG through `plotters`: the training curves of a run directory
+//! (a line chart per column, with title, axis labels and units, legend) and
+//! the evaluation bar chart (a panel per metric, a bar per method with its
+//! 95 % interval as an error bar).
+//!
+//! Text is drawn with a TrueType font read once from the system (DejaVu
+//! Sans, Debian's `fonts-dejavu-core`, which `make setup` installs) or from
+//! the file `SAFEPICKING_FONT` names; without one, plotting fails with that
+//! advice rather than drawing a chart without words.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
 
-const W: usize = 640;
-const H: usize = 400;
-const LEFT: usize = 70;
-const RIGHT: usize = 20;
-const TOP: usize = 20;
-const BOTTOM: usize = 40;
+use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
 
-/// Glyphs 3 wide, 5 high, row-major bits (MSB first within each row of 3).
-fn glyph(c: char) -> Option<[u8; 5]> {
-    Some(match c {
-        '0' => [0b111, 0b101, 0b101, 0b101, 0b111],
-        '1' => [0b010, 0b110, 0b010, 0b010, 0b111],
-        '2' => [0b111, 0b001, 0b111, 0b100, 0b111],
-        '3' => [0b111, 0b001, 0b111, 0b001, 0b111],
-        '4' => [0b101, 0b101, 0b111, 0b001, 0b001],
-        '5' => [0b111, 0b100, 0b111, 0b001, 0b111],
-        '6' => [0b111, 0b100, 0b111, 0b101, 0b111],
-        '7' => [0b111, 0b001, 0b010, 0b010, 0b010],
-        '8' => [0b111, 0b101, 0b111, 0b101, 0b111],
-        '9' => [0b111, 0b101, 0b111, 0b001, 0b111],
-        '.' => [0b000, 0b000, 0b000, 0b000, 0b010],
-        '-' => [0b000, 0b000, 0b111, 0b000, 0b000],
-        _ => return None,
-    })
-}
+use crate::eval::EvalPoint;
+use crate::runlog::{self, MetricsRow};
 
-struct Canvas {
-    px: Vec<[u8; 3]>,
-}
+const SIZE: (u32, u32) = (800, 500);
 
-impl Canvas {
-    fn new() -> Self {
-        Self {
-            px: vec![[255, 255, 255]; W * H],
-        }
-    }
-
-    fn set(&mut self, x: i64, y: i64, c: [u8; 3]) {
-        if (0..W as i64).contains(&x) && (0..H as i64).contains(&y) {
-            self.px[y as usize * W + x as usize] = c;
-        }
-    }
-
-    fn line(&mut self, (x0, y0): (i64, i64), (x1, y1): (i64, i64), c: [u8; 3]) {
-        let (dx, dy) = ((x1 - x0).abs(), -(y1 - y0).abs());
-        let (sx, sy) = (if x0 < x1 { 1 } else { -1 }, if y0 < y1 { 1 } else { -1 });
-        let (mut x, mut y, mut err) = (x0, y0, dx + dy);
-        loop {
-            self.set(x, y, c);
-            self.set(x, y + 1, c);
-            if x == x1 && y == y1 {
-                break;
-            }
-            let e2 = 2 * err;
-            if e2 >= dy {
-                err += dy;
-                x += sx;
-            }
-            if e2 <= dx {
-                err += dx;
-                y += sy;
-            }
-        }
-    }
-
-    /// Digits, '.', '-' at (x, y) (top left), scale 2.
-    fn text(&mut self, x: i64, y: i64, s: &str) {
-        let mut cx = x;
-        for ch in s.chars() {
-            if let Some(g) = glyph(ch) {
-                for (r, bits) in g.iter().enumerate() {
-                    for col in 0..3 {
-                        if bits & (0b100 >> col) != 0 {
-                            for (ox, oy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
-                                self.set(cx + 2 * col + ox, y + 2 * r as i64 + oy, [0, 0, 0]);
-                            }
-                        }
-                    }
-                }
-            }
-            cx += 8;
-        }
-    }
-}
-
-fn label(v: f64) -> String {
-    if v.abs() >= 1000.0 || v == v.trunc() {
-        format!("{v:.0}")
-    } else {
-        format!("{v:.3}")
-    }
-}
-
-/// Draws `points` (x, y) as a line chart into `path` (PNG). Axes span the
-/// data; the corners carry the min and max of each axis.
-pub fn line_chart(path: &Path, points: &[(f64, f64)]) -> std::io::Result<()> {
-    let mut c = Canvas::new();
-    let (x0, y0) = (LEFT as i64, (H - BOTTOM) as i64);
-    let (x1, y1) = ((W - RIGHT) as i64, TOP as i64);
-    c.line((x0, y0), (x1, y0), [0, 0, 0]);
-    c.line((x0, y0), (x0, y1), [0, 0, 0]);
-    let pts: Vec<(f64, f64)> = points
-        .iter()
-        .copied()
-        .filter(|(x, y)| x.is_finite() && y.is_finite())
-        .collect();
-    if !pts.is_empty() {
-        let (mut xmin, mut xmax) = (f64::MAX, f64::MIN);
-        let (mut ymin, mut ymax) = (f64::MAX, f64::MIN);
-        for (x, y) in &pts {
-            xmin = xmin.min(*x);
-            xmax = xmax.max(*x);
-            ymin = ymin.min(*y);
-            ymax = ymax.max(*y);
-        }
-        if xmax - xmin < 1e-12 {
-            xmax = xmin + 1.0;
-        }
-        if ymax - ymin < 1e-12 {
-            ymax = ymin + 1.0;
-        }
-        let map = |(x, y): (f64, f64)| {
-            (
-                x0 + ((x - xmin) / (xmax - xmin) * (x1 - x0) as f64).round() as i64,
-                y0 - ((y - ymin) / (ymax - ymin) * (y0 - y1) as f64).round() as i64,
-            )
-        };
-        for w in pts.windows(2) {
-            c.line(map(w[0]), map(w[1]), [31, 119, 180]);
-        }
-        if pts.len() == 1 {
-            let (x, y) = map(pts[0]);
-            c.line((x - 2, y), (x + 2, y), [31, 119, 180]);
-        }
-        c.text(4, y0 - 10, &label(ymin));
-        c.text(4, y1, &label(ymax));
-        c.text(x0, y0 + 10, &label(xmin));
-        c.text(x1 - 8 * label(xmax).len() as i64, y0 + 10, &label(xmax));
-    }
-    std::fs::write(path, encode_png(&c.px))
-}
-
-/// Bar colours, one per method in order (the legend is the caller's list).
-pub const PALETTE: [[u8; 3]; 8] = [
-    [31, 119, 180],
-    [255, 127, 14],
-    [44, 160, 44],
-    [214, 39, 40],
-    [148, 103, 189],
-    [140, 86, 75],
-    [227, 119, 194],
-    [127, 127, 127],
+/// Where the font is looked for (after `SAFEPICKING_FONT`).
+pub const FONT_PATHS: [&str; 3] = [
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
 ];
 
-/// Draws grouped bars into `path` (PNG): one panel per metric side by
-/// side, in each one bar per method (colour `PALETTE[i]`, in order) of
-/// height `mean` with a whisker of +-`ci`, and the mean written above it.
-/// Each panel's axis starts at 0 and ends at its largest mean + ci.
-pub fn bar_chart(path: &Path, panels: &[Vec<(f64, f64)>]) -> std::io::Result<()> {
-    let mut c = Canvas::new();
-    let n = panels.len().max(1) as i64;
-    let (y0, y1) = ((H - BOTTOM) as i64, (TOP + 20) as i64);
-    let span = (W - LEFT / 2 - RIGHT) as i64 / n;
-    for (k, bars) in panels.iter().enumerate() {
-        let x0 = (LEFT / 2) as i64 + k as i64 * span;
-        let x1 = x0 + span - 20;
-        c.line((x0, y0), (x1, y0), [0, 0, 0]);
-        c.line((x0, y0), (x0, y1), [0, 0, 0]);
-        let top = bars
+/// Plotting failures.
+#[derive(Debug, thiserror::Error)]
+pub enum PlotError {
+    #[error(
+        "no font for the plots' text: install Debian's fonts-dejavu-core (`make setup` does) or set SAFEPICKING_FONT to a .ttf file (looked in {0})"
+    )]
+    NoFont(String),
+    #[error("drawing {}: {msg}", path.display())]
+    Draw { path: PathBuf, msg: String },
+    #[error(transparent)]
+    Log(#[from] Box<crate::FleetError>),
+}
+
+/// Bar colours, one per method in order.
+pub const PALETTE: [RGBColor; 8] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
+];
+
+/// Registers the font as "sans-serif" (once per process).
+fn font() -> Result<(), PlotError> {
+    static FONT: OnceLock<Result<(), String>> = OnceLock::new();
+    FONT.get_or_init(|| {
+        let mut tried: Vec<String> = std::env::var("SAFEPICKING_FONT").into_iter().collect();
+        tried.extend(FONT_PATHS.iter().map(|p| p.to_string()));
+        for p in &tried {
+            if let Ok(bytes) = std::fs::read(p) {
+                // Registered fonts live as long as the process.
+                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+                if plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok() {
+                    return Ok(());
+                }
+            }
+        }
+        Err(tried.join(", "))
+    })
+    .clone()
+    .map_err(PlotError::NoFont)
+}
+
+fn draw_error(path: &Path) -> impl Fn(String) -> PlotError + '_ {
+    move |msg| PlotError::Draw {
+        path: path.to_path_buf(),
+        msg,
+    }
+}
+
+/// Draws `series` (each a name and its (x, y) points) as lines into
+/// `path`, with `title` and axis labels `x_label` / `y_label` (units in the
+/// label, e.g. "translation (m)"). Axes span the finite data.
+pub fn line_chart(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    series: &[(&str, Vec<(f64, f64)>)],
+) -> Result<(), PlotError> {
+    font()?;
+    let e = draw_error(path);
+    let finite: Vec<(f64, f64)> = series
+        .iter()
+        .flat_map(|(_, p)| p.iter().copied())
+        .filter(|(x, y)| x.is_finite() && y.is_finite())
+        .collect();
+    let span = |v: &mut dyn Iterator<Item = f64>| {
+        let (lo, hi) = v.fold((f64::MAX, f64::MIN), |(a, b), x| (a.min(x), b.max(x)));
+        match (lo <= hi, hi - lo < 1e-12) {
+            (false, _) => (0.0, 1.0),
+            (true, true) => (lo - 0.5, hi + 0.5),
+            (true, false) => (lo, hi + (hi - lo) * 0.02),
+        }
+    };
+    let (x0, x1) = span(&mut finite.iter().map(|p| p.0));
+    let (y0, y1) = span(&mut finite.iter().map(|p| p.1));
+    let root = BitMapBackend::new(path, SIZE).into_drawing_area();
+    root.fill(&WHITE).map_err(|x| e(x.to_string()))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 24))
+        .margin(12)
+        .x_label_area_size(44)
+        .y_label_area_size(72)
+        .build_cartesian_2d(x0..x1, y0..y1)
+        .map_err(|x| e(x.to_string()))?;
+    chart
+        .configure_mesh()
+        .max_light_lines(2)
+        .x_label_formatter(&|v| format!("{v:.0}"))
+        .x_desc(x_label)
+        .y_desc(y_label)
+        .label_style(("sans-serif", 14))
+        .axis_desc_style(("sans-serif", 16))
+        .draw()
+        .map_err(|x| e(x.to_string()))?;
+    for (i, (name, pts)) in series.iter().enumerate() {
+        let colour = PALETTE[i % PALETTE.len()];
+        let pts: Vec<(f64, f64)> = pts
+            .iter()
+            .copied()
+            .filter(|(x, y)| x.is_finite() && y.is_finite())
+            .collect();
+        chart
+            .draw_series(LineSeries::new(pts.clone(), colour.stroke_width(2)))
+            .map_err(|x| e(x.to_string()))?
+            .label(*name)
+            .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], colour.stroke_width(2)));
+        // Markers where points are few (one evaluation is one point).
+        if pts.len() <= 30 {
+            chart
+                .draw_series(pts.iter().map(|&p| Circle::new(p, 3, colour.filled())))
+                .map_err(|x| e(x.to_string()))?;
+        }
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 14))
+        .draw()
+        .map_err(|x| e(x.to_string()))?;
+    root.present().map_err(|x| e(x.to_string()))
+}
+
+/// One panel of [`bar_chart`]: a metric over the methods.
+pub struct Panel<'a> {
+    /// The metric with its unit, e.g. "translation (m)".
+    pub metric: &'a str,
+    /// (mean, half-width of its 95 % interval) per method, in `methods` order.
+    pub bars: Vec<(f64, f64)>,
+}
+
+/// Draws `panels` side by side into `path` under `title`: in each one bar
+/// per method (colour `PALETTE[i]`) of height `mean` with an error bar of
+/// +-`ci` and the mean written above it; the method names in each panel's
+/// legend and the metric as its axis label.
+pub fn bar_chart(
+    path: &Path,
+    title: &str,
+    methods: &[String],
+    panels: &[Panel],
+) -> Result<(), PlotError> {
+    font()?;
+    let e = draw_error(path);
+    let root = BitMapBackend::new(path, (SIZE.0.max(420 * panels.len() as u32), SIZE.1))
+        .into_drawing_area();
+    root.fill(&WHITE).map_err(|x| e(x.to_string()))?;
+    let root = root
+        .titled(title, ("sans-serif", 24))
+        .map_err(|x| e(x.to_string()))?;
+    let n = methods.len().max(1);
+    for (area, panel) in root
+        .split_evenly((1, panels.len().max(1)))
+        .iter()
+        .zip(panels)
+    {
+        let top = panel
+            .bars
             .iter()
             .map(|(m, ci)| m + ci)
             .filter(|v| v.is_finite())
-            .fold(1e-9f64, f64::max);
-        c.text(x0 + 4, y1 - 14, &label(top));
-        let slot = (x1 - x0) / bars.len().max(1) as i64;
-        let map = |v: f64| y0 - ((v / top).clamp(0.0, 1.0) * (y0 - y1) as f64).round() as i64;
-        for (i, (m, ci)) in bars.iter().enumerate() {
+            .fold(1e-9f64, f64::max)
+            // Room for the value labels and the legend.
+            * (1.25 + 0.08 * n as f64);
+        let mut chart = ChartBuilder::on(area)
+            .margin(12)
+            .x_label_area_size(10)
+            .y_label_area_size(64)
+            .build_cartesian_2d(0.0..n as f64, 0.0..top)
+            .map_err(|x| e(x.to_string()))?;
+        chart
+            .configure_mesh()
+            .disable_x_mesh()
+            .disable_x_axis()
+            .y_max_light_lines(1)
+            .y_desc(panel.metric)
+            .label_style(("sans-serif", 13))
+            .axis_desc_style(("sans-serif", 16))
+            .draw()
+            .map_err(|x| e(x.to_string()))?;
+        for (i, &(m, ci)) in panel.bars.iter().enumerate() {
             if !m.is_finite() {
                 continue;
             }
             let colour = PALETTE[i % PALETTE.len()];
-            let (bx0, bx1) = (x0 + i as i64 * slot + 6, x0 + (i as i64 + 1) * slot - 6);
-            let yt = map(*m);
-            for y in yt..y0 {
-                c.line((bx0, y), (bx1, y), colour);
+            let x = i as f64;
+            chart
+                .draw_series(std::iter::once(Rectangle::new(
+                    [(x + 0.12, 0.0), (x + 0.88, m)],
+                    colour.filled(),
+                )))
+                .map_err(|x| e(x.to_string()))?
+                .label(methods.get(i).cloned().unwrap_or_default())
+                .legend(move |(x, y)| {
+                    Rectangle::new([(x, y - 6), (x + 16, y + 6)], colour.filled())
+                });
+            let mid = x + 0.5;
+            let ci = if ci.is_finite() { ci.max(0.0) } else { 0.0 };
+            if ci > 0.0 {
+                let (lo, hi) = ((m - ci).max(0.0), m + ci);
+                let whisker = [
+                    vec![(mid, lo), (mid, hi)],
+                    vec![(mid - 0.08, hi), (mid + 0.08, hi)],
+                    vec![(mid - 0.08, lo), (mid + 0.08, lo)],
+                ];
+                chart
+                    .draw_series(
+                        whisker
+                            .into_iter()
+                            .map(|p| PathElement::new(p, BLACK.stroke_width(2))),
+                    )
+                    .map_err(|x| e(x.to_string()))?;
             }
-            let mid = (bx0 + bx1) / 2;
-            let (lo, hi) = (map(m - ci), map(m + ci));
-            c.line((mid, lo), (mid, hi), [0, 0, 0]);
-            c.line((mid - 4, hi), (mid + 4, hi), [0, 0, 0]);
-            c.line((mid - 4, lo), (mid + 4, lo), [0, 0, 0]);
-            let text = format!("{m:.3}");
-            c.text(mid - 4 * text.len() as i64, y0 + 10, &text);
+            let style = ("sans-serif", 13)
+                .into_font()
+                .color(&BLACK)
+                .pos(Pos::new(HPos::Center, VPos::Bottom));
+            chart
+                .draw_series(std::iter::once(Text::new(
+                    format!("{m:.3}"),
+                    (mid, m + ci + top * 0.01),
+                    style,
+                )))
+                .map_err(|x| e(x.to_string()))?;
         }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .background_style(WHITE.mix(0.9))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 13))
+            .draw()
+            .map_err(|x| e(x.to_string()))?;
     }
-    std::fs::write(path, encode_png(&c.px))
+    root.present().map_err(|x| e(x.to_string()))
 }
 
-fn chunk(out: &mut Vec<u8>, kind: &[u8; 4], data: &[u8]) {
-    out.extend_from_slice(&(data.len() as u32).to_be_bytes());
-    let mut h = crc32fast::Hasher::new();
-    h.update(kind);
-    h.update(data);
-    out.extend_from_slice(kind);
-    out.extend_from_slice(data);
-    out.extend_from_slice(&h.finalize().to_be_bytes());
-}
+/// The curves of `metrics.csv`: (column, title, y label with unit).
+const RUN_CURVES: [(&str, &str, &str); 6] = [
+    ("loss", "Learner loss", "Huber loss of the TD error"),
+    ("q_mean", "Mean Q of the taken actions", "Q"),
+    (
+        "mean_return",
+        "Actors' mean return (last 100 episodes)",
+        "return",
+    ),
+    (
+        "mean_translation",
+        "Actors' mean translation of the other objects",
+        "translation (m)",
+    ),
+    ("updates_per_s", "Learner speed", "updates/s"),
+    ("env_steps_per_s", "Actors' speed", "environment steps/s"),
+];
 
-fn encode_png(px: &[[u8; 3]]) -> Vec<u8> {
-    let mut raw = Vec::with_capacity(H * (1 + 3 * W));
-    for row in px.chunks(W) {
-        raw.push(0); // filter: none
-        for p in row {
-            raw.extend_from_slice(p);
-        }
-    }
-    // zlib: header, stored deflate blocks, Adler-32.
-    let mut z = vec![0x78, 0x01];
-    let blocks: Vec<&[u8]> = raw.chunks(65_535).collect();
-    for (i, b) in blocks.iter().enumerate() {
-        z.push(u8::from(i + 1 == blocks.len()));
-        z.extend_from_slice(&(b.len() as u16).to_le_bytes());
-        z.extend_from_slice(&(!(b.len() as u16)).to_le_bytes());
-        z.extend_from_slice(b);
-    }
-    let (mut a, mut b) = (1u32, 0u32);
-    for byte in &raw {
-        a = (a + *byte as u32) % 65_521;
-        b = (b + a) % 65_521;
-    }
-    z.extend_from_slice(&((b << 16) | a).to_be_bytes());
-    let mut out = vec![0x89, b'P', b'N', b'G', 0x0d, 0x0a, 0x1a, 0x0a];
-    let mut ihdr = Vec::new();
-    ihdr.extend_from_slice(&(W as u32).to_be_bytes());
-    ihdr.extend_from_slice(&(H as u32).to_be_bytes());
-    ihdr.extend_from_slice(&[8, 2, 0, 0, 0]); // 8-bit RGB
-    chunk(&mut out, b"IHDR", &ihdr);
-    chunk(&mut out, b"IDAT", &z);
-    chunk(&mut out, b"IEND", &[]);
-    out
+/// The curves of `eval.csv`.
+const EVAL_CURVES: [(&str, &str, &str); 3] = [
+    (
+        "translation",
+        "Greedy policy on the validation piles: translation",
+        "translation (m)",
+    ),
+    (
+        "velocity",
+        "Greedy policy on the validation piles: velocity",
+        "velocity (m/s)",
+    ),
+    (
+        "target_out_rate",
+        "Greedy policy on the validation piles: target extracted",
+        "share of episodes",
+    ),
+];
+
+fn field<T: serde::Serialize>(row: &T, name: &str) -> f64 {
+    serde_json::to_value(row)
+        .ok()
+        .and_then(|v| v[name].as_f64())
+        .unwrap_or(f64::NAN)
 }
 
 /// Writes the run's curves from `metrics.csv` and `eval.csv` as PNG files
-/// (`plot-<column>.png`); returns the files written.
-pub fn plot_run(run_dir: &Path) -> std::io::Result<Vec<std::path::PathBuf>> {
+/// (`plot-<column>.png`, `plot-eval-<column>.png`) against the learner
+/// iteration; a file that is missing is skipped. Returns the files written.
+pub fn plot_run(run_dir: &Path) -> Result<Vec<PathBuf>, PlotError> {
     let mut written = Vec::new();
-    for (file, x, ys) in [
-        (
-            "metrics.csv",
-            "iteration",
-            &[
-                "loss",
-                "q_mean",
-                "mean_return",
-                "mean_translation",
-                "updates_per_s",
-                "env_steps_per_s",
-            ][..],
-        ),
-        (
-            "eval.csv",
-            "iteration",
-            &["translation", "velocity", "target_out_rate"][..],
-        ),
-    ] {
-        let Ok(text) = std::fs::read_to_string(run_dir.join(file)) else {
-            continue;
-        };
-        let mut lines = text.lines();
-        let Some(header) = lines.next() else { continue };
-        let cols: Vec<&str> = header.split(',').collect();
-        let rows: Vec<Vec<f64>> = lines
-            .map(|l| {
-                l.split(',')
-                    .map(|v| v.parse().unwrap_or(f64::NAN))
-                    .collect()
-            })
-            .collect();
-        let Some(xi) = cols.iter().position(|c| *c == x) else {
-            continue;
-        };
-        for y in ys {
-            let Some(yi) = cols.iter().position(|c| c == y) else {
-                continue;
-            };
-            let pts: Vec<(f64, f64)> = rows
+    let metrics = run_dir.join("metrics.csv");
+    if metrics.is_file() {
+        let rows: Vec<MetricsRow> = runlog::read(&metrics).map_err(Box::new)?;
+        for (col, title, y) in RUN_CURVES {
+            let pts = rows
                 .iter()
-                .filter(|r| r.len() > xi.max(yi))
-                .map(|r| (r[xi], r[yi]))
+                .map(|r| (r.iteration as f64, field(r, col)))
                 .collect();
-            let prefix = if file == "eval.csv" { "eval-" } else { "" };
-            let path = run_dir.join(format!("plot-{prefix}{y}.png"));
-            line_chart(&path, &pts)?;
+            let path = run_dir.join(format!("plot-{col}.png"));
+            line_chart(&path, title, "learner iteration", y, &[(col, pts)])?;
+            written.push(path);
+        }
+    }
+    let eval = run_dir.join("eval.csv");
+    if eval.is_file() {
+        let rows: Vec<EvalPoint> = runlog::read(&eval).map_err(Box::new)?;
+        for (col, title, y) in EVAL_CURVES {
+            let pts = rows
+                .iter()
+                .map(|r| (r.iteration as f64, field(r, col)))
+                .collect();
+            let path = run_dir.join(format!("plot-eval-{col}.png"));
+            line_chart(&path, title, "learner iteration", y, &[(col, pts)])?;
             written.push(path);
         }
     }
@@ -308,21 +349,66 @@ pub fn plot_run(run_dir: &Path) -> std::io::Result<Vec<std::path::PathBuf>> {
 mod tests {
     use super::*;
 
+    /// Pixels that are not white in rows `rows` of the PNG at `p`, and its size.
+    fn inked(p: &Path, rows: std::ops::Range<u32>) -> (usize, (u32, u32)) {
+        let img = image::open(p).unwrap().to_rgb8();
+        let n = img
+            .enumerate_pixels()
+            .filter(|(_, y, px)| rows.contains(y) && px.0 != [255, 255, 255])
+            .count();
+        (n, img.dimensions())
+    }
+
     #[test]
-    fn a_chart_is_a_valid_png_with_the_line_drawn() {
+    fn a_line_chart_decodes_and_carries_its_title_and_line() {
         let dir = tempfile::tempdir().unwrap();
-        let p = dir.path().join("c.png");
         let pts: Vec<(f64, f64)> = (0..50)
             .map(|i| (i as f64, (i as f64 / 5.0).sin()))
             .collect();
-        line_chart(&p, &pts).unwrap();
-        let b = std::fs::read(&p).unwrap();
-        assert_eq!(&b[..8], &[0x89, b'P', b'N', b'G', 0x0d, 0x0a, 0x1a, 0x0a]);
-        assert_eq!(&b[12..16], b"IHDR");
-        assert_eq!(u32::from_be_bytes(b[16..20].try_into().unwrap()), W as u32);
-        // The line's colour appears in the pixel data (stored blocks keep bytes as is).
-        assert!(b.windows(3).any(|w| w == [31, 119, 180]));
-        // IEND closes the file.
-        assert_eq!(&b[b.len() - 8..b.len() - 4], b"IEND");
+        let (with, without) = (dir.path().join("a.png"), dir.path().join("b.png"));
+        line_chart(
+            &with,
+            "Learner loss",
+            "iteration",
+            "loss",
+            &[("loss", pts.clone())],
+        )
+        .unwrap();
+        line_chart(&without, "", "iteration", "loss", &[("loss", pts)]).unwrap();
+        let (title_ink, size) = inked(&with, 0..30);
+        assert_eq!(size, SIZE);
+        assert!(title_ink > 100, "no title drawn: {title_ink} pixels");
+        assert_eq!(inked(&without, 0..30).0, 0, "an empty title draws nothing");
+        // The line's colour is in the picture.
+        let img = image::open(&with).unwrap().to_rgb8();
+        assert!(img.pixels().any(|p| p.0 == [31, 119, 180]));
+    }
+
+    #[test]
+    fn a_bar_chart_decodes_with_a_bar_per_method() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("bars.png");
+        let methods = vec!["heuristic".to_string(), "learned".to_string()];
+        bar_chart(
+            &p,
+            "Table I",
+            &methods,
+            &[
+                Panel {
+                    metric: "translation (m)",
+                    bars: vec![(0.58, 0.03), (0.55, 0.02)],
+                },
+                Panel {
+                    metric: "velocity (m/s)",
+                    bars: vec![(1.79, 0.08), (1.70, f64::NAN)],
+                },
+            ],
+        )
+        .unwrap();
+        let img = image::open(&p).unwrap().to_rgb8();
+        for c in &PALETTE[..2] {
+            assert!(img.pixels().any(|px| px.0 == [c.0, c.1, c.2]), "{c:?}");
+        }
+        assert!(inked(&p, 0..30).0 > 50, "no title");
     }
 }

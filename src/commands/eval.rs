@@ -200,28 +200,33 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
         println!("\nwrote {}", path.display());
     }
     if let Some(path) = a.png {
-        let panel = |f: &dyn Fn(&EvalSummary) -> (f64, f64)| summaries.iter().map(f).collect();
+        let bars = |f: &dyn Fn(&EvalSummary) -> (f64, f64)| summaries.iter().map(f).collect();
+        // The extraction rate beside each name: a method that drops the
+        // target is not safe, however little it moves the rest.
+        let methods: Vec<String> = summaries
+            .iter()
+            .map(|s| format!("{} ({:.1} % out)", s.method, 100.0 * s.target_out_rate))
+            .collect();
         fleet::plot::bar_chart(
             &path,
+            &format!(
+                "{} piles: mean over the piles every method completed (95 % interval)",
+                summaries.first().map_or(0, |s| s.episodes)
+            ),
+            &methods,
             &[
-                panel(&|s| (s.translation.mean, s.translation.ci95)),
-                panel(&|s| (s.velocity.mean, s.velocity.ci95)),
+                fleet::plot::Panel {
+                    metric: "translation of the other objects (m)",
+                    bars: bars(&|s| (s.translation.mean, s.translation.ci95)),
+                },
+                fleet::plot::Panel {
+                    metric: "velocity of the other objects (m/s)",
+                    bars: bars(&|s| (s.velocity.mean, s.velocity.ci95)),
+                },
             ],
         )
         .with_context(|| format!("writing {}", path.display()))?;
-        let legend: Vec<String> = summaries
-            .iter()
-            .enumerate()
-            .map(|(i, s)| {
-                let [r, g, b] = fleet::plot::PALETTE[i % fleet::plot::PALETTE.len()];
-                format!("{} #{r:02x}{g:02x}{b:02x}", s.method)
-            })
-            .collect();
-        println!(
-            "wrote {} (left: translation (m), right: velocity (m/s); bars: {})",
-            path.display(),
-            legend.join(", ")
-        );
+        println!("wrote {}", path.display());
     }
     Ok(())
 }
