@@ -367,7 +367,9 @@ pub fn run(
     let mut recent: VecDeque<(f32, f32, bool)> = VecDeque::new();
     let started = Instant::now();
     let mut last_report = Instant::now();
-    let mut backoff = Duration::from_millis(100);
+    let send_waits =
+        || svc::retry::exponential(Duration::from_millis(100), Duration::from_secs(5), None);
+    let mut waits = send_waits();
     let mut retry_at = Instant::now();
     while !stop.load(Ordering::Relaxed) {
         // New parameters between steps, never during one.
@@ -466,12 +468,12 @@ pub fn run(
                     buffer.drain(..n);
                     st.steps_sent += (n - refused) as u64;
                     st.steps_refused += refused as u64;
-                    backoff = Duration::from_millis(100);
+                    waits = send_waits();
                 }
                 Err(e) => {
-                    tracing::warn!(error = %e, retry_in = ?backoff, "replay service unavailable");
-                    retry_at = Instant::now() + backoff;
-                    backoff = (backoff * 2).min(Duration::from_secs(5));
+                    let wait = waits.next().unwrap_or(Duration::from_secs(5));
+                    tracing::warn!(error = %e, retry_in = ?wait, "replay service unavailable");
+                    retry_at = Instant::now() + wait;
                 }
             }
         }

@@ -170,7 +170,7 @@ pub async fn follow(
             msg: e.to_string(),
         })?
         .connect_timeout(cfg.connect_timeout);
-    let mut wait = cfg.backoff;
+    let mut waits = svc::retry::exponential(cfg.backoff, cfg.max_backoff, None);
     let mut last: Option<u64> = None;
     loop {
         match endpoint.connect().await {
@@ -179,7 +179,7 @@ pub async fn follow(
                     ParameterSourceClient::new(ch).max_decoding_message_size(256 << 20);
                 match client.subscribe(pb::SubscribeRequest {}).await {
                     Ok(resp) => {
-                        wait = cfg.backoff;
+                        waits = svc::retry::exponential(cfg.backoff, cfg.max_backoff, None);
                         let mut stream = resp.into_inner();
                         loop {
                             match stream.message().await {
@@ -212,8 +212,8 @@ pub async fn follow(
             }
             Err(e) => tracing::debug!(%addr, error = %e, "parameter source unreachable"),
         }
+        let wait = waits.next().unwrap_or(cfg.max_backoff);
         tokio::time::sleep(wait).await;
-        wait = (wait * 2).min(cfg.max_backoff);
     }
 }
 

@@ -152,13 +152,12 @@ impl BlockingClient {
                 }
                 (None, false) => {}
             }
-            let mut wait = self.cfg.backoff;
-            let mut last = String::new();
-            for attempt in 0..=self.cfg.max_retries {
-                if attempt > 0 {
-                    std::thread::sleep(wait);
-                    wait = (wait * 2).min(self.cfg.max_backoff);
-                }
+            let mut waits = svc::retry::exponential(
+                self.cfg.backoff,
+                self.cfg.max_backoff,
+                Some(self.cfg.max_retries as usize),
+            );
+            loop {
                 match self.rt.block_on(endpoint.connect()) {
                     Ok(ch) => {
                         let max = self.cfg.max_message_bytes;
@@ -169,18 +168,20 @@ impl BlockingClient {
                         );
                         break;
                     }
-                    Err(e) => last = e.to_string(),
+                    Err(e) => match waits.next() {
+                        Some(wait) => std::thread::sleep(wait),
+                        None => {
+                            return Err(ReplayError::Rpc {
+                                code: tonic::Code::Unavailable,
+                                message: format!(
+                                    "cannot connect to {} after {} attempts: {e}",
+                                    self.addr,
+                                    self.cfg.max_retries + 1
+                                ),
+                            })
+                        }
+                    },
                 }
-            }
-            if self.client.is_none() {
-                return Err(ReplayError::Rpc {
-                    code: tonic::Code::Unavailable,
-                    message: format!(
-                        "cannot connect to {} after {} attempts: {last}",
-                        self.addr,
-                        self.cfg.max_retries + 1
-                    ),
-                });
             }
         }
         Ok(self.client.as_mut().expect("connected"))
