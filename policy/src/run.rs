@@ -91,7 +91,7 @@ pub async fn run(
         shutdown.await;
         let _ = stopping_tx.send(());
     };
-    replay::grpc::server::with_shutdown_grace(serve(service, grpc, shutdown), stopping_rx, grace)
+    svc::grpc::with_shutdown_grace(serve(service, grpc, shutdown), stopping_rx, grace)
         .await
         .map_err(|e| PolicyError::Load(format!("gRPC server: {e}")))
 }

@@ -7,11 +7,11 @@ use std::time::{Duration, Instant};
 
 use proto::policy as pb;
 use proto::policy::policy_server::{Policy, PolicyServer};
-use replay::grpc::server::TlsIdentity;
 use sim::actions::{ActionSet, ActionSetKind};
 use sim::objects::ObjectSet;
 use sim::pile::{PileConfig, PileObject};
 use sim::{EnvConfig, Environment, PickingEnv, PileSource};
+use svc::grpc::TlsIdentity;
 use tokio::net::TcpListener;
 use tonic::{Request, Response, Status};
 
@@ -520,38 +520,15 @@ pub async fn serve(
     listener: TcpListener,
     shutdown: impl std::future::Future<Output = ()> + Send,
 ) -> Result<(), tonic::transport::Error> {
-    let (mut health, health_service) = tonic_health::server::health_reporter();
-    health.set_serving::<PolicyServer<PolicyService>>().await;
-    // The descriptor set holds every service of the project; advertise only
-    // the one served here.
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
-        .with_service_name(<PolicyServer<PolicyService> as tonic::server::NamedService>::NAME)
-        .build_v1()
-        .expect("descriptor set is valid");
     let max = service.cfg.max_message_bytes;
-    let token = service.cfg.token.clone().map(|t| format!("Bearer {t}"));
-    let tls = service.cfg.tls.clone();
+    let opts = svc::grpc::ServerOptions {
+        tls: service.cfg.tls.clone(),
+        token: service.cfg.token.clone(),
+        descriptors: proto::FILE_DESCRIPTOR_SET,
+        ..svc::grpc::ServerOptions::default()
+    };
     let policy = PolicyServer::new(service)
         .max_decoding_message_size(max)
         .max_encoding_message_size(max);
-    #[allow(clippy::result_large_err)]
-    let policy =
-        tonic::service::interceptor::InterceptedService::new(policy, move |req: Request<()>| {
-            replay::grpc::server::check_token(token.as_deref(), &req)?;
-            Ok(req)
-        });
-    let mut builder = tonic::transport::Server::builder().tcp_nodelay(true);
-    if let Some(t) = tls {
-        builder = builder.tls_config(
-            tonic::transport::ServerTlsConfig::new()
-                .identity(tonic::transport::Identity::from_pem(t.cert_pem, t.key_pem)),
-        )?;
-    }
-    builder
-        .add_service(health_service)
-        .add_service(reflection)
-        .add_service(policy)
-        .serve_with_incoming_shutdown(replay::grpc::server::incoming(listener), shutdown)
-        .await
+    svc::grpc::serve(policy, opts, listener, shutdown).await
 }

@@ -407,7 +407,7 @@ fn tls_and_token_together() {
     let net = QNet::new(net_config(), Device::Cpu);
     let worker = Worker::start(Some(net), 1, "test".into(), 8, Device::Cpu);
     let cfg = PolicyConfig {
-        tls: Some(replay::grpc::server::TlsIdentity {
+        tls: Some(svc::grpc::TlsIdentity {
             cert_pem: cert.clone(),
             key_pem: ck.key_pair.serialize_pem().into_bytes(),
         }),

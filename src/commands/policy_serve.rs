@@ -66,7 +66,7 @@ pub(crate) fn policy_serve(a: PolicyServeArgs) -> Result<()> {
         );
     }
     let tls = match (&a.tls_cert_file, &a.tls_key_file) {
-        (Some(c), Some(k)) => Some(replay::grpc::server::TlsIdentity {
+        (Some(c), Some(k)) => Some(svc::grpc::TlsIdentity {
             cert_pem: std::fs::read(c).with_context(|| format!("reading {}", c.display()))?,
             key_pem: std::fs::read(k).with_context(|| format!("reading {}", k.display()))?,
         }),

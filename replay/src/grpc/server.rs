@@ -10,7 +10,7 @@ use proto::replay as pb;
 use proto::replay::replay_server::{Replay, ReplayServer};
 use tokio::net::TcpListener;
 use tokio::sync::mpsc;
-use tokio_stream::wrappers::{ReceiverStream, TcpListenerStream};
+use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 
@@ -46,22 +46,7 @@ pub struct ServiceConfig {
 }
 
 /// A server certificate chain and its private key, both PEM.
-#[derive(Clone)]
-pub struct TlsIdentity {
-    pub cert_pem: Vec<u8>,
-    pub key_pem: Vec<u8>,
-}
-
-impl std::fmt::Debug for TlsIdentity {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        // Never print the key.
-        write!(
-            f,
-            "TlsIdentity({} bytes of certificate)",
-            self.cert_pem.len()
-        )
-    }
-}
+pub use svc::grpc::TlsIdentity;
 
 impl Default for ServiceConfig {
     fn default() -> Self {
@@ -325,8 +310,6 @@ impl Replay for ReplayService {
     }
 }
 
-// tonic's interceptor signature returns `Result<_, Status>`.
-#[allow(clippy::result_large_err)]
 /// Serves `service` on `listener` (with the gRPC health service reporting
 /// SERVING and server reflection) until `shutdown` completes.
 pub async fn serve(
@@ -334,97 +317,21 @@ pub async fn serve(
     listener: TcpListener,
     shutdown: impl std::future::Future<Output = ()> + Send,
 ) -> Result<(), tonic::transport::Error> {
-    let (mut health, health_service) = tonic_health::server::health_reporter();
-    health.set_serving::<ReplayServer<ReplayService>>().await;
-    // The descriptor set holds every service of the project; advertise only
-    // the one served here.
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
-        .with_service_name(<ReplayServer<ReplayService> as tonic::server::NamedService>::NAME)
-        .build_v1()
-        .expect("descriptor set is valid");
     let max = service.cfg.max_message_bytes;
-    let token = service.cfg.token.clone().map(|t| format!("Bearer {t}"));
-    let tls = service.cfg.tls.clone();
+    let opts = svc::grpc::ServerOptions {
+        tls: service.cfg.tls.clone(),
+        token: service.cfg.token.clone(),
+        descriptors: proto::FILE_DESCRIPTOR_SET,
+        // HTTP/2's default 64 KiB stream window is smaller than one
+        // observation (about 82 KB); larger windows avoid a flow-control
+        // round trip per message.
+        stream_window: Some(8 << 20),
+        connection_window: Some(32 << 20),
+    };
     let replay = ReplayServer::new(service)
         .max_decoding_message_size(max)
         .max_encoding_message_size(max);
-    let replay =
-        tonic::service::interceptor::InterceptedService::new(replay, move |req: Request<()>| {
-            check_token(token.as_deref(), &req)?;
-            Ok(req)
-        });
-    // HTTP/2's default 64 KiB stream window is smaller than one observation
-    // (about 82 KB); larger windows avoid a flow-control round trip per message.
-    let mut builder = tonic::transport::Server::builder()
-        .initial_stream_window_size(Some(8 << 20))
-        .initial_connection_window_size(Some(32 << 20));
-    if let Some(t) = tls {
-        builder = builder.tls_config(
-            tonic::transport::ServerTlsConfig::new()
-                .identity(tonic::transport::Identity::from_pem(t.cert_pem, t.key_pem)),
-        )?;
-    }
-    builder
-        .add_service(health_service)
-        .add_service(reflection)
-        .add_service(replay)
-        .serve_with_incoming_shutdown(incoming(listener), shutdown)
-        .await
+    svc::grpc::serve(replay, opts, listener, shutdown).await
 }
 
-/// Drives `server` (a gRPC server future) to its end, or until `grace`
-/// after `stopping` fires (its graceful shutdown began): clients that keep
-/// idle connections open would otherwise hold a graceful shutdown forever,
-/// so after the grace period the server is dropped with a warning and
-/// `Ok(())` returned. Shared by the replay and policy servers.
-pub async fn with_shutdown_grace<E>(
-    server: impl std::future::Future<Output = Result<(), E>>,
-    stopping: tokio::sync::oneshot::Receiver<()>,
-    grace: Duration,
-) -> Result<(), E> {
-    tokio::pin!(server);
-    tokio::select! {
-        r = &mut server => r,
-        _ = async {
-            let _ = stopping.await;
-            tokio::time::sleep(grace).await;
-        } => {
-            tracing::warn!("connections still open after {grace:?}; stopping anyway");
-            Ok(())
-        }
-    }
-}
-
-/// Accepted connections with Nagle's algorithm off: acks are small writes
-/// that must not wait for the peer's delayed TCP acknowledgement. Shared by
-/// the gRPC servers of the project.
-pub fn incoming(
-    listener: TcpListener,
-) -> impl Stream<Item = std::io::Result<tokio::net::TcpStream>> {
-    TcpListenerStream::new(listener).map(|conn| {
-        let conn = conn?;
-        conn.set_nodelay(true)?;
-        Ok(conn)
-    })
-}
-
-/// Refuses a request without the expected bearer token (constant-time compare).
-#[allow(clippy::result_large_err)]
-pub fn check_token(want: Option<&str>, req: &Request<()>) -> Result<(), Status> {
-    let Some(want) = want else { return Ok(()) };
-    let got = req
-        .metadata()
-        .get("authorization")
-        .and_then(|v| v.to_str().ok())
-        .unwrap_or("");
-    // Constant time in the token's content (its length is not secret).
-    if bool::from(subtle::ConstantTimeEq::ct_eq(
-        got.as_bytes(),
-        want.as_bytes(),
-    )) {
-        Ok(())
-    } else {
-        Err(Status::unauthenticated("missing or wrong bearer token"))
-    }
-}
+pub use svc::grpc::{check_token, incoming, with_shutdown_grace};
