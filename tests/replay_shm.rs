@@ -19,7 +19,7 @@ fn service(tag: &str) -> String {
 }
 
 fn obs(tag: f32) -> PackedObservation {
-    let mut o = replay::bench::observation(3);
+    let mut o = testkit::full_observation(3);
     o.objects[8] = tag;
     PackedObservation::pack(&o)
 }
@@ -47,8 +47,17 @@ fn wait_until(what: &str, limit: Duration, mut f: impl FnMut() -> bool) {
     }
 }
 
+/// A table whose rate limiter never blocks.
 fn no_limit_table() -> TableConfig {
-    replay::bench::throughput_table()
+    TableConfig {
+        capacity: 50_000,
+        limiter: replay::limiter::RateLimiterConfig {
+            samples_per_insert: 16.0,
+            min_size_to_sample: 1,
+            error_buffer: 1e15,
+        },
+        ..TableConfig::default()
+    }
 }
 
 #[test]

@@ -3,7 +3,6 @@
 //! (`safepicking actor`), a parameter source, a progress line, a run
 //! directory (resolved config, checkpoints, metrics CSV).
 
-pub mod bench;
 pub mod eval;
 pub mod plot;
 pub mod runlog;

@@ -27,7 +27,6 @@
 //! ```
 
 pub mod adam;
-pub mod bench;
 pub mod checkpoint;
 pub mod dqn;
 pub mod error;

@@ -14,7 +14,6 @@
 //! # mod anyhow_free { pub type Result = std::result::Result<(), Box<dyn std::error::Error>>; }
 //! ```
 
-pub mod bench;
 pub mod client;
 pub mod error;
 pub mod model;

@@ -296,7 +296,7 @@ mod tests {
 
     #[test]
     fn step_round_trip_and_truncation() {
-        let o = PackedObservation::pack(&crate::bench::observation(2));
+        let o = PackedObservation::pack(&testkit::full_observation(2));
         let s = InsertStep {
             episode: 9,
             step: 0,

@@ -18,7 +18,6 @@
 //! # Ok::<(), replay::ReplayError>(())
 //! ```
 
-pub mod bench;
 pub mod checkpoint;
 pub mod codec;
 pub mod error;

@@ -230,7 +230,7 @@ mod tests {
 
     #[test]
     fn pack_unpack_round_trip() {
-        let o = crate::bench::observation(3);
+        let o = testkit::full_observation(3);
         let p = PackedObservation::pack(&o);
         assert_eq!(p.heights.len(), 4 * PIXELS);
         assert_eq!(p.unpack(), o);
@@ -239,7 +239,7 @@ mod tests {
 
     #[test]
     fn check_refuses_bad_values() {
-        let mut p = PackedObservation::pack(&crate::bench::observation(1));
+        let mut p = PackedObservation::pack(&testkit::full_observation(1));
         let mut h = p.heights.to_vec();
         h[40..44].copy_from_slice(&f32::NAN.to_le_bytes());
         p.heights = h.into();
@@ -248,15 +248,15 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("non-finite"));
-        let mut p = PackedObservation::pack(&crate::bench::observation(1));
+        let mut p = PackedObservation::pack(&testkit::full_observation(1));
         let mut m = p.target_mask.to_vec();
         m[7] = 2;
         p.target_mask = m.into();
         assert!(p.check(7, "o").unwrap_err().to_string().contains("0 and 1"));
-        let mut p = PackedObservation::pack(&crate::bench::observation(1));
+        let mut p = PackedObservation::pack(&testkit::full_observation(1));
         p.heights = p.heights.slice(4..);
         assert!(p.check(7, "o").unwrap_err().to_string().contains("bytes"));
-        let p = PackedObservation::pack(&crate::bench::observation(1));
+        let p = PackedObservation::pack(&testkit::full_observation(1));
         assert!(p.check(6, "o").unwrap_err().to_string().contains("classes"));
     }
 }

@@ -9,7 +9,6 @@
 
 pub mod actions;
 pub mod baselines;
-pub mod bench;
 pub mod env;
 pub mod error;
 pub mod eval;

@@ -136,7 +136,7 @@ pub(crate) fn bench_sim(a: BenchSimArgs) -> Result<()> {
         "benchmarking the simulator on one thread ({}; this takes a minute)",
         set.name()
     );
-    let params = sim::bench::BenchParams {
+    let params = crate::bench::sim::BenchParams {
         piles: a.piles.max(1),
         episodes: a.episodes.max(1),
         ..Default::default()
@@ -146,7 +146,7 @@ pub(crate) fn bench_sim(a: BenchSimArgs) -> Result<()> {
         Some(_) => Some(anchor_objects(&a.objects.objects, &set)?),
         None => None,
     };
-    let r = sim::bench::run(&set, &dir, params)?;
+    let r = crate::bench::sim::run(&set, &dir, params)?;
     let anchor = match (&a.pybullet, anchor_objects) {
         (Some(python), Some(objects)) => Some(pybullet_anchor(python, &objects, params)?),
         _ => None,
@@ -260,7 +260,7 @@ pub(crate) fn anchor_objects(spec: &str, set: &ObjectSet) -> Result<String> {
 pub(crate) fn pybullet_anchor(
     python: &Path,
     objects: &str,
-    params: sim::bench::BenchParams,
+    params: crate::bench::sim::BenchParams,
 ) -> Result<serde_json::Value> {
     eprintln!(
         "running the PyBullet anchor ({} piles; several seconds per pile)",
@@ -296,7 +296,7 @@ pub(crate) fn bench_learner(a: BenchLearnerArgs) -> Result<()> {
         a.batch,
         tch::get_num_threads()
     );
-    let r = learner::bench::run(learner::bench::LearnerBenchParams {
+    let r = crate::bench::learner::run(crate::bench::learner::LearnerBenchParams {
         model: a.model,
         actions: a.actions,
         batch: a.batch,
@@ -390,7 +390,7 @@ pub(crate) fn fresh_and_full(
 ) -> Result<(f64, f64)> {
     let (n, secs) = round(0)?;
     eprintln!("{what}: {n} steps into an empty table in {secs:.2} s");
-    let pre = replay::bench::prefill(table)?;
+    let pre = crate::bench::replay::prefill(table)?;
     eprintln!("{what}: filled the table to capacity ({pre} more steps)");
     let (m, secs2) = round(2)?;
     eprintln!("{what}: {m} steps into the full table in {secs2:.2} s");
@@ -405,7 +405,9 @@ pub(crate) fn bench_replay_shm(episodes: u64) -> Result<(f64, f64)> {
         service: format!("safepicking/bench-replay-{}", std::process::id()),
         ..Default::default()
     };
-    let table = std::sync::Arc::new(replay::table::Table::new(replay::bench::throughput_table())?);
+    let table = std::sync::Arc::new(replay::table::Table::new(
+        crate::bench::replay::throughput_table(),
+    )?);
     let ingest = replay::shm::ShmIngest::start(table.clone(), cfg.clone())?;
     let stats = ingest.stats();
     let rates = fresh_and_full("iceoryx2", &table, |first_id| {
@@ -422,14 +424,14 @@ pub(crate) fn bench_replay_shm(episodes: u64) -> Result<(f64, f64)> {
             bail!("shm: {} steps were refused", stats.rejected.load(Relaxed));
         }
         // Until the last step is stored, not just published.
-        Ok((sent, (replay::bench::unix_now() - first).max(1e-9)))
+        Ok((sent, (crate::bench::replay::unix_now() - first).max(1e-9)))
     })?;
     ingest.stop();
     Ok(rates)
 }
 
 pub(crate) fn bench_replay(a: BenchReplayArgs) -> Result<()> {
-    let server = replay::bench::start_server(replay::bench::throughput_table())?;
+    let server = crate::bench::replay::start_server(crate::bench::replay::throughput_table())?;
     eprintln!(
         "benchmarking the replay service on {} with 2 writer processes x {} episodes",
         server.addr, a.episodes
@@ -440,8 +442,11 @@ pub(crate) fn bench_replay(a: BenchReplayArgs) -> Result<()> {
     })?;
     let info = server.table.info();
     let bytes_per_transition = info.bytes as f64 / info.size.max(1) as f64;
-    let samples_per_s =
-        replay::bench::sampler(&server.addr, 128, Duration::from_secs_f64(a.sample_seconds))?;
+    let samples_per_s = crate::bench::replay::sampler(
+        &server.addr,
+        128,
+        Duration::from_secs_f64(a.sample_seconds),
+    )?;
     drop(server);
     let (shm_fresh, shm_full) = bench_replay_shm(a.episodes)?;
     let wire = 2.0 * (128.0 * 128.0 * 5.0 + 4.0 * (120.0 + 35.0));
@@ -490,7 +495,7 @@ pub(crate) fn bench_replay(a: BenchReplayArgs) -> Result<()> {
 
 pub(crate) fn bench_serve(a: BenchServeArgs) -> Result<()> {
     let kind: qnet::ModelKind = a.model.parse()?;
-    let r = policy::bench::run(kind, Duration::from_secs_f64(a.seconds))?;
+    let r = crate::bench::policy::run(kind, Duration::from_secs_f64(a.seconds))?;
     println!("| clients | Act requests/s | p50 (s) | p99 (s) | mean batch |");
     println!("|---|---|---|---|---|");
     for c in &r {
@@ -550,7 +555,7 @@ pub(crate) fn bench_fleet(a: BenchFleetArgs) -> Result<()> {
         base.replay.table.limiter.samples_per_insert,
         a.seconds
     );
-    let r = fleet::bench::run(&base, &exe, &a.actors, a.seconds)?;
+    let r = crate::bench::fleet::run(&base, &exe, &a.actors, a.seconds)?;
     println!("| actors | env steps/s | updates/s | median policy lag | param latency (s) |");
     println!("|---|---|---|---|---|");
     for l in &r {
@@ -594,9 +599,9 @@ pub(crate) fn bench_replay_writer(
                 service,
                 ..Default::default()
             };
-            replay::bench::shm_writer(&cfg, id, episodes)?
+            crate::bench::replay::shm_writer(&cfg, id, episodes)?
         }
-        (Some(addr), None) => replay::bench::writer(&addr, id, episodes)?,
+        (Some(addr), None) => crate::bench::replay::writer(&addr, id, episodes)?,
         (None, None) => bail!("--addr or --shm-service is required"),
     };
     println!("{} {} {}", r.inserted, r.start_s, r.end_s);

@@ -1,5 +1,6 @@
 //! Fixtures that the test suites of several crates share (a dev-dependency
-//! only). Everything panics on failure, as tests want.
+//! of the libraries; the binary's benchmarks use its workloads too).
+//! Everything panics on failure, as tests want.
 
 use std::io::{BufRead, BufReader};
 use std::process::{Child, ChildStdout, Command, Stdio};
@@ -38,6 +39,34 @@ pub fn observation(h: f32, tag: f32) -> Observation {
 /// The tag [`observation`] put in.
 pub fn tag_of(o: &Observation) -> f32 {
     o.objects[1 + o.num_classes]
+}
+
+/// Full-size observations (the benchmarks' workload and the codecs' test data): a 128 x 128 float heightmap, a
+/// 128 x 128 mask, 8 x 15 object values and 35 end-effector values. `k`
+/// varies the heightmap so consecutive steps never share it (the worst case
+/// for storage; real episodes share one heightmap).
+pub fn full_observation(k: u64) -> Observation {
+    let n = 128 * 128;
+    let mut hm: Vec<f32> = (0..n)
+        .map(|i| ((i as u64 * 2654435761 + k * 40503) % 1000) as f32 * 1e-4)
+        .collect();
+    hm.extend((0..n).map(|i| f32::from((i as u64 + k).is_multiple_of(7))));
+    let mut objects = vec![0.0f32; 8 * 15];
+    let mut mask = vec![false; 8];
+    for r in 0..8 {
+        objects[r * 15] = f32::from(r == 0);
+        objects[r * 15 + 1 + r % 7] = 1.0;
+        objects[r * 15 + 8] = 0.01 * (k % 13) as f32;
+        mask[r] = true;
+    }
+    Observation {
+        heightmap: Arc::from(hm),
+        objects,
+        object_mask: mask,
+        ee_history: vec![0.01; 35],
+        num_classes: 7,
+        grasp_xy: [0.5, 0.0],
+    }
 }
 
 /// A TCP port on 127.0.0.1 that was free a moment ago.

@@ -4,17 +4,17 @@ use std::time::Instant;
 
 use rapier3d::na::{Isometry3, Translation3, Vector3};
 
-use crate::baselines::Baseline;
-use crate::env::{EnvConfig, PickingEnv, PileSource};
-use crate::error::Result;
-use crate::grasp::minimal_rotation;
-use crate::objects::ObjectSet;
-use crate::panda::{ArmBodies, IkParams, Joints, Panda, HOME};
-use crate::pile::{
+use sim::baselines::Baseline;
+use sim::env::{EnvConfig, PickingEnv, PileSource};
+use sim::error::Result;
+use sim::grasp::minimal_rotation;
+use sim::objects::ObjectSet;
+use sim::panda::{ArmBodies, IkParams, Joints, Panda, HOME};
+use sim::pile::{
     generate_pile, largest_drift, spawn_pile, PileCache, PileConfig, Spawn, FIRST_EVAL_SEED,
 };
-use crate::world::PhysicsWorld;
-use crate::{Environment, SimError};
+use sim::world::PhysicsWorld;
+use sim::{Environment, SimError};
 
 /// Settled piles and physics steps (1 s each) behind `rest_steps_per_s`.
 const REST_PILES: usize = 10;

@@ -7,7 +7,7 @@ use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use crate::{train, Result, TrainConfig};
+use fleet::{train, Result, TrainConfig};
 
 /// One fleet size.
 #[derive(Clone, Debug, serde::Serialize)]

@@ -7,10 +7,10 @@ use qnet::{ModelKind, NetConfig, QNet};
 use rand::SeedableRng;
 use sim::actions::ActionSetKind;
 
-use crate::client::PolicyClient;
-use crate::error::{PolicyError, Result};
-use crate::model::Worker;
-use crate::server::{serve, PolicyConfig, PolicyService};
+use policy::client::PolicyClient;
+use policy::error::{PolicyError, Result};
+use policy::model::Worker;
+use policy::server::{serve, PolicyConfig, PolicyService};
 
 /// One concurrency level.
 #[derive(Clone, Debug, serde::Serialize)]
@@ -51,7 +51,7 @@ pub fn run(kind: ModelKind, per_level: Duration) -> Result<Vec<Level>> {
             max_message_bytes: 16 << 20,
             objects,
             env: sim::EnvConfig::default(),
-            plan_time_limit: crate::server::DEFAULT_PLAN_TIME_LIMIT,
+            plan_time_limit: policy::server::DEFAULT_PLAN_TIME_LIMIT,
         },
     );
     let listener = rt

@@ -4,44 +4,16 @@
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use types::Observation;
+use replay::packed::PackedObservation;
+use replay::shm::{ShmConfig, ShmWriter};
 
-use crate::packed::PackedObservation;
-use crate::shm::{ShmConfig, ShmWriter};
+use replay::grpc::client::{BlockingClient, ClientConfig};
+use replay::grpc::server::{serve, ReplayService, ServiceConfig};
+use replay::limiter::RateLimiterConfig;
+use replay::table::{InsertStep, Table, TableConfig};
+use replay::Result;
 
-use crate::grpc::client::{BlockingClient, ClientConfig};
-use crate::grpc::server::{serve, ReplayService, ServiceConfig};
-use crate::limiter::RateLimiterConfig;
-use crate::table::{InsertStep, Table, TableConfig};
-use crate::Result;
-
-/// Observations the size the issue fixes: a 128 x 128 float heightmap, a
-/// 128 x 128 mask, 8 x 15 object values and 35 end-effector values. `k`
-/// varies the heightmap so consecutive steps never share it (the worst case
-/// for storage; real episodes share one heightmap).
-pub fn observation(k: u64) -> Observation {
-    let n = 128 * 128;
-    let mut hm: Vec<f32> = (0..n)
-        .map(|i| ((i as u64 * 2654435761 + k * 40503) % 1000) as f32 * 1e-4)
-        .collect();
-    hm.extend((0..n).map(|i| f32::from((i as u64 + k).is_multiple_of(7))));
-    let mut objects = vec![0.0f32; 8 * 15];
-    let mut mask = vec![false; 8];
-    for r in 0..8 {
-        objects[r * 15] = f32::from(r == 0);
-        objects[r * 15 + 1 + r % 7] = 1.0;
-        objects[r * 15 + 8] = 0.01 * (k % 13) as f32;
-        mask[r] = true;
-    }
-    Observation {
-        heightmap: Arc::from(hm),
-        objects,
-        object_mask: mask,
-        ee_history: vec![0.01; 35],
-        num_classes: 7,
-        grasp_xy: [0.5, 0.0],
-    }
-}
+pub use testkit::full_observation as observation;
 
 /// A table configuration for throughput runs: the rate limiter never blocks.
 pub fn throughput_table() -> TableConfig {
@@ -69,13 +41,13 @@ pub fn start_server(cfg: TableConfig) -> Result<BenchServer> {
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
-        .map_err(|e| crate::ReplayError::Io {
+        .map_err(|e| replay::ReplayError::Io {
             path: "tokio runtime".into(),
             source: e,
         })?;
     let listener = rt
         .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
-        .map_err(|e| crate::ReplayError::Io {
+        .map_err(|e| replay::ReplayError::Io {
             path: "127.0.0.1:0".into(),
             source: e,
         })?;
@@ -179,7 +151,7 @@ pub fn shm_writer(cfg: &ShmConfig, id: u64, episodes: u64) -> Result<WriterRepor
     let wait = Instant::now();
     while !w.has_subscriber() {
         if wait.elapsed() > Duration::from_secs_f64(cfg.send_timeout_s) {
-            return Err(crate::ReplayError::ShmUndelivered(wait.elapsed()));
+            return Err(replay::ReplayError::ShmUndelivered(wait.elapsed()));
         }
         std::thread::sleep(Duration::from_millis(1));
     }

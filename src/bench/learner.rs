@@ -9,8 +9,8 @@ use rand_chacha::ChaCha8Rng;
 use sim::actions::ActionSetKind;
 use tch::{Device, Kind, Tensor};
 
-use crate::dqn::{Batch, Dqn, DqnConfig, TransitionRef};
-use crate::error::Result;
+use learner::dqn::{Batch, Dqn, DqnConfig, TransitionRef};
+use learner::error::Result;
 
 /// Benchmark settings.
 #[derive(Clone, Copy, Debug)]
