@@ -39,6 +39,8 @@ pub enum FleetError {
     Actor(#[from] actor::ActorError),
     #[error("metrics: {0}")]
     Telemetry(#[from] svc::telemetry::Error),
+    #[error("writing the resolved config: {0}")]
+    ConfigOut(#[from] toml::ser::Error),
     #[error("{}: {source}", path.display())]
     Csv {
         path: PathBuf,
@@ -371,7 +373,7 @@ pub fn train(
     if cfg.replay.checkpoint_dir.is_empty() {
         cfg.replay.checkpoint_dir = run.join("replay").display().to_string();
     }
-    let resolved = toml::to_string_pretty(&cfg).map_err(|e| FleetError::Config(e.to_string()))?;
+    let resolved = toml::to_string_pretty(&cfg)?;
     let config_path = run.join("config.toml");
     std::fs::write(&config_path, &resolved)
         .map_err(io(format!("writing {}", config_path.display())))?;
@@ -762,7 +764,7 @@ impl ReplayChild {
     fn start(exe: &Path, run: &Path, cfg: &ServeConfig) -> Result<Self> {
         let config = run.join("replay.toml");
         let write = |c: &ServeConfig| -> Result<()> {
-            let text = toml::to_string_pretty(c).map_err(|e| FleetError::Config(e.to_string()))?;
+            let text = toml::to_string_pretty(c)?;
             std::fs::write(&config, text).map_err(io(format!("writing {}", config.display())))
         };
         write(cfg)?;

@@ -18,8 +18,20 @@ pub enum PolicyError {
     /// The network refused an input that passed the request checks.
     #[error("bad input: {0}")]
     Input(String),
+    /// A parameter blob the network code refused.
+    #[error("cannot load the policy: {0}")]
+    Network(#[source] qnet::QnetError),
+    /// Observations the network code could not batch.
+    #[error("bad input: {0}")]
+    Batch(#[source] qnet::QnetError),
     #[error("libtorch: {0}")]
-    Torch(String),
+    Torch(#[from] tch::TchError),
+    /// A forward pass failed (the same text goes to every query of its batch).
+    #[error("inference: {0}")]
+    Inference(String),
+    /// A blocking task (checkpoint load, plan) panicked or was cancelled.
+    #[error("task: {0}")]
+    Task(#[from] tokio::task::JoinError),
     /// The simulator failed while planning.
     #[error("plan: {0}")]
     Plan(String),

@@ -245,10 +245,10 @@ fn swap(net: &mut Option<QNet>, bytes: &[u8], info: &RwLock<ModelInfo>, device: 
     let loaded = match net.as_mut() {
         Some(n) if same_network(n, bytes) => blob::load_into(n, bytes)
             .map(|v| (None, v))
-            .map_err(|e| PolicyError::Load(e.to_string())),
+            .map_err(PolicyError::Network),
         _ => blob::build(bytes, device)
             .map(|(n, v)| (Some(n), v))
-            .map_err(|e| PolicyError::Load(e.to_string())),
+            .map_err(PolicyError::Network),
     };
     match loaded {
         Ok((new, version)) => {
@@ -291,10 +291,10 @@ fn answer(net: Option<&QNet>, jobs: Vec<Job>, info: &RwLock<ModelInfo>, batches:
     batches.requests.fetch_add(jobs.len() as u64, Relaxed);
     let obs: Vec<&Observation> = jobs.iter().map(|j| &j.obs).collect();
     let result = qnet::ObsBatch::from_observations(&obs, net.config().num_classes, net.device())
-        .map_err(|e| PolicyError::Input(e.to_string()))
+        .map_err(PolicyError::Batch)
         .and_then(|b| {
             let q = net.q_values(&b).to_device(Device::Cpu).contiguous();
-            Vec::<f32>::try_from(q.view([-1])).map_err(|e| PolicyError::Torch(e.to_string()))
+            Ok(Vec::<f32>::try_from(q.view([-1]))?)
         });
     match result {
         Ok(all) => {
@@ -306,9 +306,11 @@ fn answer(net: Option<&QNet>, jobs: Vec<Job>, info: &RwLock<ModelInfo>, batches:
             }
         }
         Err(e) => {
+            // One failure answers every query of the batch: each gets its text.
+            tracing::error!(error = %e, queries = jobs.len(), "inference failed");
             let msg = e.to_string();
             for j in jobs {
-                let _ = j.reply.send(Err(PolicyError::Torch(msg.clone())));
+                let _ = j.reply.send(Err(PolicyError::Inference(msg.clone())));
             }
         }
     }

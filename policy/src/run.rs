@@ -34,9 +34,8 @@ pub async fn start_worker(opts: &ServeOptions) -> Result<Worker> {
     Ok(match &opts.source {
         Source::Checkpoint(path) => {
             let (p, d) = (path.clone(), opts.device);
-            let (net, version) = tokio::task::spawn_blocking(move || load_checkpoint(&p, d))
-                .await
-                .map_err(|e| PolicyError::Load(e.to_string()))??;
+            let (net, version) =
+                tokio::task::spawn_blocking(move || load_checkpoint(&p, d)).await??;
             tracing::info!(path = %path.display(), version, model = %net.config().kind, "loaded checkpoint");
             Worker::start(
                 Some(net),

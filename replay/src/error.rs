@@ -50,6 +50,10 @@ pub enum ReplayError {
     /// Shared-memory transport (iceoryx2) failure: what was being done and why.
     #[error("shared-memory transport: {0}")]
     Shm(String),
+    /// A blocking task (ingest start or stop, checkpoint) panicked or was
+    /// cancelled.
+    #[error("task: {0}")]
+    Task(#[from] tokio::task::JoinError),
     /// No subscriber drained the shared-memory queue in time (the replay
     /// service is gone or overloaded); the step was not delivered.
     #[error("shared-memory transport: the replay service took no step within {0:?} (not running, or its queue stayed full)")]

@@ -18,9 +18,10 @@ pub fn to_status(e: &ReplayError) -> Status {
         ReplayError::Closed => Status::unavailable(e.to_string()),
         ReplayError::Cancelled => Status::cancelled(e.to_string()),
         ReplayError::Config(_) => Status::failed_precondition(e.to_string()),
-        ReplayError::Checkpoint { .. } | ReplayError::Io { .. } | ReplayError::Shm(_) => {
-            Status::internal(e.to_string())
-        }
+        ReplayError::Checkpoint { .. }
+        | ReplayError::Io { .. }
+        | ReplayError::Shm(_)
+        | ReplayError::Task(_) => Status::internal(e.to_string()),
         ReplayError::ShmUndelivered(_) => Status::unavailable(e.to_string()),
         ReplayError::Rpc { code, message } => Status::new(*code, message.clone()),
     }

@@ -170,9 +170,7 @@ pub async fn run(
             };
             let name = s.service.clone();
             let t = table.clone();
-            let ingest = tokio::task::spawn_blocking(move || ShmIngest::start(t, s))
-                .await
-                .map_err(|e| ReplayError::Shm(e.to_string()))??;
+            let ingest = tokio::task::spawn_blocking(move || ShmIngest::start(t, s)).await??;
             tracing::info!(service = %name, "shared-memory ingest subscribed");
             println!("shm ingest on iceoryx2 service {name}");
             Some(ingest)
@@ -236,16 +234,13 @@ pub async fn run(
         .await
         .map_err(|e| ReplayError::Config(format!("gRPC server: {e}")))?;
     if let Some(i) = ingest {
-        tokio::task::spawn_blocking(move || i.stop())
-            .await
-            .map_err(|e| ReplayError::Shm(e.to_string()))?;
+        tokio::task::spawn_blocking(move || i.stop()).await?;
     }
     match dir {
         Some(d) => {
             let keep = cfg.keep_checkpoints;
-            let p = tokio::task::spawn_blocking(move || checkpoint::save(&table, &d, keep))
-                .await
-                .map_err(|e| ReplayError::Config(e.to_string()))??;
+            let p =
+                tokio::task::spawn_blocking(move || checkpoint::save(&table, &d, keep)).await??;
             Ok(Some(p))
         }
         None => Ok(None),
