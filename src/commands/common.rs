@@ -223,3 +223,26 @@ pub(crate) fn probe(url: &str) -> Result<()> {
     }
     Ok(())
 }
+
+/// Binds the gRPC address `grpc` and, unless it is "", the metrics address
+/// `metrics` (each error names its address).
+pub(crate) async fn bind_listeners(
+    grpc: &str,
+    metrics: &str,
+) -> Result<(tokio::net::TcpListener, Option<tokio::net::TcpListener>)> {
+    let bind = |addr: &str| {
+        let addr = addr.to_string();
+        async move {
+            tokio::net::TcpListener::bind(&addr)
+                .await
+                .with_context(|| format!("binding {addr}"))
+        }
+    };
+    let g = bind(grpc).await?;
+    let m = if metrics.is_empty() {
+        None
+    } else {
+        Some(bind(metrics).await?)
+    };
+    Ok((g, m))
+}

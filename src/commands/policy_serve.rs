@@ -94,18 +94,7 @@ pub(crate) fn policy_serve(a: PolicyServeArgs) -> Result<()> {
         .enable_all()
         .build()?;
     rt.block_on(async move {
-        let grpc = tokio::net::TcpListener::bind(&a.listen)
-            .await
-            .with_context(|| format!("binding {}", a.listen))?;
-        let metrics = if a.metrics_listen.is_empty() {
-            None
-        } else {
-            Some(
-                tokio::net::TcpListener::bind(&a.metrics_listen)
-                    .await
-                    .with_context(|| format!("binding {}", a.metrics_listen))?,
-            )
-        };
+        let (grpc, metrics) = bind_listeners(&a.listen, &a.metrics_listen).await?;
         let local = grpc.local_addr()?;
         if !local.ip().is_loopback() && opts.service.token.is_none() {
             eprintln!("warning: {local} is reachable from the network and no --token-file is set");

@@ -90,18 +90,7 @@ pub(crate) fn replay_serve(a: ReplayServeArgs) -> Result<()> {
     }
     let rt = tokio::runtime::Runtime::new()?;
     rt.block_on(async move {
-        let grpc = tokio::net::TcpListener::bind(&cfg.listen)
-            .await
-            .with_context(|| format!("binding {}", cfg.listen))?;
-        let metrics = if cfg.metrics_listen.is_empty() {
-            None
-        } else {
-            Some(
-                tokio::net::TcpListener::bind(&cfg.metrics_listen)
-                    .await
-                    .with_context(|| format!("binding {}", cfg.metrics_listen))?,
-            )
-        };
+        let (grpc, metrics) = bind_listeners(&cfg.listen, &cfg.metrics_listen).await?;
         let local = grpc.local_addr()?;
         let metrics_addr = metrics.as_ref().map(|m| m.local_addr()).transpose()?;
         let (no_token, no_tls) = (cfg.token_file.is_empty(), cfg.tls_cert_file.is_empty());
