@@ -409,7 +409,7 @@ fn tls_and_token_together() {
     let cfg = PolicyConfig {
         tls: Some(svc::grpc::TlsIdentity {
             cert_pem: cert.clone(),
-            key_pem: ck.key_pair.serialize_pem().into_bytes(),
+            key_pem: ck.signing_key.serialize_pem().into_bytes(),
         }),
         ..config(Some("t0k"))
     };

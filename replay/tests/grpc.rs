@@ -252,7 +252,7 @@ fn tls_serves_clients_that_trust_the_certificate_and_no_one_else() {
         ServiceConfig {
             tls: Some(TlsIdentity {
                 cert_pem: cert_pem.clone(),
-                key_pem: ck.key_pair.serialize_pem().into_bytes(),
+                key_pem: ck.signing_key.serialize_pem().into_bytes(),
             }),
             ..ServiceConfig::default()
         },
