@@ -77,7 +77,7 @@ impl EvalPoint {
         );
     }
 
-    /// Records this status as the `safepicking_eval_*` families.
+    /// Records this point as the `safepicking_eval_*` gauges.
     pub fn record(&self) {
         ::metrics::gauge!("safepicking_eval_iteration").set(self.iteration as f64);
         ::metrics::gauge!("safepicking_eval_episodes").set(self.episodes as f64);

@@ -3,6 +3,7 @@
 //! (`safepicking actor`), a parameter source, a progress line, a run
 //! directory (resolved config, checkpoints, metrics CSV).
 
+pub mod compare;
 pub mod eval;
 pub mod plot;
 pub mod runlog;

@@ -4,9 +4,10 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
+use fleet::compare::{compare, Comparison, Method, Piles};
 use sim::actions::ActionSetKind;
 use sim::baselines::Baseline;
-use sim::eval::{evaluate, markdown_table, EvalSummary};
+use sim::eval::{markdown_table, EvalSummary};
 use sim::observation::NoiseConfig;
 use sim::pile::{PileCache, PileConfig};
 use sim::{EnvConfig, PileSource};
@@ -51,19 +52,30 @@ pub(crate) struct EvalArgs {
     threads: Option<usize>,
 }
 
-/// One row of `eval`.
-pub(crate) enum EvalMethod {
-    Baseline(Baseline),
-    Learned {
-        label: String,
-        net: Box<std::sync::Mutex<qnet::QNet>>,
-    },
+/// The command line's progress bars for a comparison: one bar per stage.
+struct Bars(std::sync::Mutex<Option<indicatif::ProgressBar>>);
+
+impl fleet::compare::Report for Bars {
+    fn begin(&self, stage: &str, n: u64) {
+        *self.0.lock().unwrap_or_else(|e| e.into_inner()) = Some(progress_bar(n, stage));
+    }
+    fn tick(&self) {
+        if let Some(pb) = &*self.0.lock().unwrap_or_else(|e| e.into_inner()) {
+            pb.inc(1);
+        }
+    }
+    fn end(&self, line: &str) {
+        if let Some(pb) = self.0.lock().unwrap_or_else(|e| e.into_inner()).take() {
+            pb.finish_and_clear();
+        }
+        eprintln!("{line}");
+    }
 }
 
 pub(crate) fn eval(a: EvalArgs) -> Result<()> {
     let set = a.objects.load()?;
     let range = parse_range(&a.piles)?;
-    let mut methods: Vec<EvalMethod> = Vec::new();
+    let mut methods: Vec<Method> = Vec::new();
     for m in a.method.split(',').map(str::trim) {
         if m == "learned" {
             for dir in &a.checkpoint {
@@ -79,13 +91,13 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
                     || dir.display().to_string(),
                     |n| n.to_string_lossy().into_owned(),
                 );
-                methods.push(EvalMethod::Learned {
+                methods.push(Method::Learned {
                     label: format!("learned:{name}@{iteration}"),
                     net: Box::new(std::sync::Mutex::new(net)),
                 });
             }
         } else {
-            methods.push(EvalMethod::Baseline(m.parse::<Baseline>().with_context(
+            methods.push(Method::Baseline(m.parse::<Baseline>().with_context(
                 || format!("--method {m}: expected naive, heuristic, rrt-connect or learned"),
             )?));
         }
@@ -105,77 +117,12 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
     }
     let pool = thread_pool(a.threads)?;
     let first = *range.first().context("--piles is empty")?;
-    let find_valid = |from: u64, n: usize| -> Result<Vec<u64>> {
-        let pb = progress_bar(n as u64, "valid piles");
-        let s = pool.install(|| sim::eval::valid_seeds(&source, &cfg, from, n, &|| pb.inc(1)))?;
-        pb.finish_and_clear();
-        Ok(s)
+    let piles = match a.valid {
+        Some(count) => Piles::Valid { first, count },
+        None => Piles::Seeds(range.clone()),
     };
-    let mut batch = match a.valid {
-        Some(n) => find_valid(first, n)?,
-        None => range.clone(),
-    };
-    // Every method runs on the same piles; a pile on which one of them gives
-    // no episode (a motion timeout, say) is left out of every method's
-    // means, and with --valid more piles are drawn until N are common.
-    let mut summaries: Vec<EvalSummary> = Vec::new();
-    let mut tried = 0usize;
-    loop {
-        for (i, m) in methods.iter().enumerate() {
-            let name = match m {
-                EvalMethod::Baseline(b) => b.to_string(),
-                EvalMethod::Learned { label, .. } => label.clone(),
-            };
-            let pb = progress_bar(batch.len() as u64, &format!("{name:>11}"));
-            let s = pool.install(|| {
-                evaluate(
-                    &name,
-                    &source,
-                    &cfg,
-                    &batch,
-                    |env, seed| match m {
-                        EvalMethod::Baseline(b) => b.run(env, seed),
-                        EvalMethod::Learned { net, .. } => {
-                            fleet::eval::greedy_episode(env, seed, net)
-                        }
-                    },
-                    &|| pb.inc(1),
-                )
-            })?;
-            pb.finish_and_clear();
-            eprintln!(
-                "{name}: {} piles in {:.1} s ({:.3} s per episode)",
-                batch.len(),
-                s.seconds,
-                s.seconds_per_episode
-            );
-            match summaries.get_mut(i) {
-                Some(earlier) => earlier.merge(s),
-                None => summaries.push(s),
-            }
-        }
-        tried += batch.len();
-        let common = sim::eval::common_seeds(&summaries).len();
-        let Some(n) = a.valid else { break };
-        if common >= n || tried > 4 * n + 100 {
-            break;
-        }
-        let last = *batch.last().expect("non-empty batch");
-        eprintln!("{common} of {n} piles common to every method; evaluating more");
-        batch = find_valid(last + 1, n - common)?;
-    }
-    let seeds = sim::eval::restrict_to_common(&mut summaries, a.valid);
-    if seeds.is_empty() {
-        anyhow::bail!("no pile gave an episode for every method");
-    }
-    if let Some(n) = a.valid {
-        if seeds.len() < n {
-            eprintln!(
-                "warning: only {} piles are common to every method (asked for {n})",
-                seeds.len()
-            );
-        }
-    }
+    let bars = Bars(std::sync::Mutex::new(None));
+    let Comparison { summaries, seeds } = compare(&methods, &source, &cfg, &piles, &pool, &bars)?;
     eprintln!(
         "evaluation set: {} piles common to every method ({}..={})",
         seeds.len(),
