@@ -223,7 +223,7 @@ pub const STEP_MAGIC: [u8; 4] = *b"SPS1";
 /// Appends one step: magic, episode u64, step u32, action u32, reward f32,
 /// terminal u8, policy version u64, flags u8 (bit 0: observation present,
 /// bit 1: next observation present), then the present observations.
-pub fn encode_step(out: &mut impl Sink, s: &crate::table::InsertStep) {
+pub fn encode_step(out: &mut impl Sink, s: &crate::step::InsertStep) {
     out.put(&STEP_MAGIC);
     out.put(&s.episode.to_le_bytes());
     out.put(&s.step.to_le_bytes());
@@ -238,7 +238,7 @@ pub fn encode_step(out: &mut impl Sink, s: &crate::table::InsertStep) {
 }
 
 /// Bytes [`encode_step`] appends for `s`.
-pub fn encoded_step_len(s: &crate::table::InsertStep) -> usize {
+pub fn encoded_step_len(s: &crate::step::InsertStep) -> usize {
     4 + 8
         + 4
         + 4
@@ -254,7 +254,7 @@ pub fn encoded_step_len(s: &crate::table::InsertStep) -> usize {
 }
 
 /// Reads a step written by [`encode_step`]; the whole of `bytes` must be one step.
-pub fn decode_step(bytes: &[u8]) -> Result<crate::table::InsertStep> {
+pub fn decode_step(bytes: &[u8]) -> Result<crate::step::InsertStep> {
     let mut r = Reader::new(bytes);
     if r.take(4)? != STEP_MAGIC {
         return Err(ReplayError::invalid(
@@ -277,7 +277,7 @@ pub fn decode_step(bytes: &[u8]) -> Result<crate::table::InsertStep> {
             format!("{} trailing bytes", bytes.len() - r.pos),
         ));
     }
-    Ok(crate::table::InsertStep {
+    Ok(crate::step::InsertStep {
         episode,
         step,
         observation,
@@ -292,7 +292,7 @@ pub fn decode_step(bytes: &[u8]) -> Result<crate::table::InsertStep> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::table::InsertStep;
+    use crate::step::InsertStep;
 
     #[test]
     fn step_round_trip_and_truncation() {

@@ -26,6 +26,7 @@ pub mod limiter;
 pub mod packed;
 pub mod selectors;
 pub mod shm;
+pub mod step;
 pub mod table;
 pub mod telemetry;
 

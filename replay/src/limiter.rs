@@ -1,5 +1,7 @@
 //! The samples-per-insert rate limiter (DeepMind Reverb's
-//! `SampleToInsertRatio`), as plain state; the table does the waiting.
+//! `SampleToInsertRatio`): the ratio as plain state ([`RateLimiter`]), and
+//! the waits of blocked writers and samplers ([`Waits`], Reverb's
+//! `AwaitCanInsert` / `AwaitCanSample`) on the table's own lock.
 //!
 //! With `diff = inserts * samples_per_insert - samples`, inserts are allowed
 //! while the table is below `min_size_to_sample` or while `diff` stays at or
@@ -8,9 +10,60 @@
 //! above `spi * min_size - error_buffer`. So over a run, samples stay within
 //! `error_buffer` of `samples_per_insert` times the inserts.
 
-use std::time::Duration;
+use std::sync::{Condvar, MutexGuard};
+use std::time::{Duration, Instant};
 
 use crate::error::{ReplayError, Result};
+
+/// Where the table's writers and samplers wait until the limiter lets them
+/// go: one condition variable, used with the lock of the table's state and
+/// woken ([`Waits::notify`]) after every change of it. Thread-safe.
+#[derive(Debug, Default)]
+pub struct Waits {
+    changed: Condvar,
+}
+
+impl Waits {
+    /// Wakes every waiter to look again.
+    pub fn notify(&self) {
+        self.changed.notify_all();
+    }
+
+    /// Blocks on `guard` (the table's state) until `allowed` holds, for up
+    /// to `timeout`. Before each look `stop` may end the wait with an error
+    /// (the table closed, the caller cancelled, its episode evicted
+    /// meanwhile); past `timeout`, `timed_out` makes the error. Both get the
+    /// state and the time waited so far. Returns the guard, and the time
+    /// waited or the error.
+    pub fn await_allowed<'a, T>(
+        &self,
+        mut guard: MutexGuard<'a, T>,
+        timeout: Duration,
+        allowed: impl Fn(&T) -> bool,
+        mut stop: impl FnMut(&mut T, Duration) -> Option<ReplayError>,
+        timed_out: impl FnOnce(&mut T, Duration) -> ReplayError,
+    ) -> (MutexGuard<'a, T>, Result<Duration>) {
+        let start = Instant::now();
+        loop {
+            let waited = start.elapsed();
+            if let Some(e) = stop(&mut guard, waited) {
+                return (guard, Err(e));
+            }
+            if allowed(&guard) {
+                return (guard, Ok(waited));
+            }
+            if waited >= timeout {
+                let e = timed_out(&mut guard, waited);
+                return (guard, Err(e));
+            }
+            guard = self
+                .changed
+                .wait_timeout(guard, timeout - waited)
+                .unwrap_or_else(|p| p.into_inner())
+                .0;
+        }
+    }
+}
 
 /// Rate limiter settings; the defaults are DESIGN.md's replay ratio.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]

@@ -5,14 +5,14 @@
 
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Condvar, Mutex, MutexGuard};
-use std::time::{Duration, Instant};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::Duration;
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::error::{ReplayError, Result, Side};
-use crate::limiter::{RateLimiter, RateLimiterConfig};
+use crate::limiter::{RateLimiter, RateLimiterConfig, Waits};
 use crate::packed::PackedObservation;
 use crate::selectors::{Selector, SelectorConfig};
 
@@ -93,26 +93,7 @@ impl TableConfig {
     }
 }
 
-/// One environment step as a writer sends it. The observation the step
-/// starts from is sent only with step 0; every later step starts from the
-/// previous step's `next_observation`, which the table already holds, so each
-/// observation travels and is stored once.
-#[derive(Clone, Debug)]
-pub struct InsertStep {
-    /// Writer-unique episode id.
-    pub episode: u64,
-    /// Step index within the episode, from 0, without gaps.
-    pub step: u32,
-    /// The first observation (step 0 only).
-    pub observation: Option<PackedObservation>,
-    pub action: u32,
-    pub reward: f32,
-    pub terminal: bool,
-    /// The observation after the step (absent when terminal).
-    pub next_observation: Option<PackedObservation>,
-    /// Parameter version the actor acted with.
-    pub policy_version: u64,
-}
+pub use crate::step::InsertStep;
 
 /// One sampled transition.
 #[derive(Clone, Debug)]
@@ -219,7 +200,7 @@ pub struct Table {
     /// A copy of the configuration, for checks outside the lock.
     cfg: TableConfig,
     state: Mutex<State>,
-    changed: Condvar,
+    waits: Waits,
 }
 
 impl Table {
@@ -242,7 +223,7 @@ impl Table {
                 unknown_keys: 0,
                 closed: false,
             }),
-            changed: Condvar::new(),
+            waits: Waits::default(),
         })
     }
 
@@ -276,7 +257,7 @@ impl Table {
         st.bytes = 0;
         st.rejected = 0;
         drop(st);
-        self.changed.notify_all();
+        self.waits.notify();
     }
 
     /// Counts a request refused before it reached the table (for metrics).
@@ -287,7 +268,7 @@ impl Table {
     /// Wakes every waiter and makes later calls fail with `Closed`.
     pub fn close(&self) {
         self.lock().closed = true;
-        self.changed.notify_all();
+        self.waits.notify();
     }
 
     /// Validates and stores one step, blocking while the rate limiter says
@@ -303,38 +284,32 @@ impl Table {
             st.rejected += 1;
             return Err(e);
         }
-        let start = Instant::now();
-        while !st.limiter.can_insert(1) {
-            if st.closed {
-                return Err(ReplayError::Closed);
-            }
-            let waited = start.elapsed();
-            if waited >= timeout {
+        let (mut st, waited) = self.waits.await_allowed(
+            st,
+            timeout,
+            |st| st.limiter.can_insert(1),
+            |st, _| {
+                if st.closed {
+                    return Some(ReplayError::Closed);
+                }
+                // The episode may have been evicted while this step waited.
+                let e = st.check(&s).err()?;
+                st.rejected += 1;
+                Some(e)
+            },
+            |st, waited| {
                 st.limiter.insert_wait += waited;
-                return Err(ReplayError::Timeout {
+                ReplayError::Timeout {
                     side: Side::Insert,
                     waited,
                     reason: st.limiter.insert_block_reason(),
-                });
-            }
-            st = self
-                .changed
-                .wait_timeout(st, timeout - waited)
-                .unwrap_or_else(|p| p.into_inner())
-                .0;
-            // The episode may have been evicted meanwhile.
-            if let Err(e) = st.check(&s) {
-                st.rejected += 1;
-                return Err(e);
-            }
-        }
-        if st.closed {
-            return Err(ReplayError::Closed);
-        }
-        st.limiter.insert_wait += start.elapsed();
+                }
+            },
+        );
+        st.limiter.insert_wait += waited?;
         let key = st.store(s);
         drop(st);
-        self.changed.notify_all();
+        self.waits.notify();
         Ok(key)
     }
 
@@ -356,7 +331,7 @@ impl Table {
         }
         let key = st.store(s);
         drop(st);
-        self.changed.notify_all();
+        self.waits.notify();
         Ok(Ok(key))
     }
 
@@ -375,7 +350,7 @@ impl Table {
         }
         let out = st.draw(n);
         drop(st);
-        self.changed.notify_all();
+        self.waits.notify();
         Some(Ok(out))
     }
 
@@ -398,7 +373,7 @@ impl Table {
         if n == 0 {
             return Err(ReplayError::invalid("sample request", "batch size 0"));
         }
-        let mut st = self.lock();
+        let st = self.lock();
         if st.closed {
             return Err(ReplayError::Closed);
         }
@@ -413,40 +388,33 @@ impl Table {
                 ));
             }
         }
-        let start = Instant::now();
-        while !st.limiter.can_sample(n as u64) || st.items.is_empty() {
-            if st.closed {
-                return Err(ReplayError::Closed);
-            }
-            if cancelled.load(Ordering::Acquire) {
-                st.limiter.sample_wait += start.elapsed();
-                return Err(ReplayError::Cancelled);
-            }
-            let waited = start.elapsed();
-            if waited >= timeout {
+        let (mut st, waited) = self.waits.await_allowed(
+            st,
+            timeout,
+            |st| st.limiter.can_sample(n as u64) && !st.items.is_empty(),
+            |st, waited| {
+                if st.closed {
+                    return Some(ReplayError::Closed);
+                }
+                if cancelled.load(Ordering::Acquire) {
+                    st.limiter.sample_wait += waited;
+                    return Some(ReplayError::Cancelled);
+                }
+                None
+            },
+            |st, waited| {
                 st.limiter.sample_wait += waited;
-                return Err(ReplayError::Timeout {
+                ReplayError::Timeout {
                     side: Side::Sample,
                     waited,
                     reason: st.limiter.sample_block_reason(),
-                });
-            }
-            st = self
-                .changed
-                .wait_timeout(st, timeout - waited)
-                .unwrap_or_else(|p| p.into_inner())
-                .0;
-        }
-        st.limiter.sample_wait += start.elapsed();
-        if st.closed {
-            return Err(ReplayError::Closed);
-        }
-        if cancelled.load(Ordering::Acquire) {
-            return Err(ReplayError::Cancelled);
-        }
+                }
+            },
+        );
+        st.limiter.sample_wait += waited?;
         let out = st.draw(n);
         drop(st);
-        self.changed.notify_all();
+        self.waits.notify();
         Ok(out)
     }
 
@@ -454,7 +422,7 @@ impl Table {
     /// cancellation flags again. Never blocks for long (takes the lock).
     pub fn wake(&self) {
         drop(self.lock());
-        self.changed.notify_all();
+        self.waits.notify();
     }
 
     /// Sets new priorities. Keys that were evicted are skipped and counted in
