@@ -85,19 +85,18 @@ impl ParamSource {
             .max_decoding_message_size(1 << 20)
     }
 
-    /// Serves only this service on `listener` until `shutdown`.
+    /// Serves this service on `listener` until `shutdown`, with the health
+    /// service and reflection (`svc::grpc::serve`).
     pub async fn serve(
         self,
         listener: tokio::net::TcpListener,
         shutdown: impl Future<Output = ()> + Send,
     ) -> Result<(), ParamsError> {
-        tonic::transport::Server::builder()
-            .add_service(self.service())
-            .serve_with_incoming_shutdown(
-                tokio_stream::wrappers::TcpListenerStream::new(listener),
-                shutdown,
-            )
-            .await?;
+        let opts = svc::grpc::ServerOptions {
+            descriptors: proto::FILE_DESCRIPTOR_SET,
+            ..svc::grpc::ServerOptions::default()
+        };
+        svc::grpc::serve(self.service(), opts, listener, shutdown).await?;
         Ok(())
     }
 }
