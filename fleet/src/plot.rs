@@ -315,32 +315,41 @@ fn field<T: serde::Serialize>(row: &T, name: &str) -> f64 {
 /// (`plot-<column>.png`, `plot-eval-<column>.png`) against the learner
 /// iteration; a file that is missing is skipped. Returns the files written.
 pub fn plot_run(run_dir: &Path) -> Result<Vec<PathBuf>, PlotError> {
-    let mut written = Vec::new();
-    let metrics = run_dir.join("metrics.csv");
-    if metrics.is_file() {
-        let rows: Vec<MetricsRow> = runlog::read(&metrics).map_err(Box::new)?;
-        for (col, title, y) in RUN_CURVES {
-            let pts = rows
-                .iter()
-                .map(|r| (r.iteration as f64, field(r, col)))
-                .collect();
-            let path = run_dir.join(format!("plot-{col}.png"));
-            line_chart(&path, title, "learner iteration", y, &[(col, pts)])?;
-            written.push(path);
-        }
+    let mut written =
+        curves::<MetricsRow>(run_dir, "metrics.csv", "", &RUN_CURVES, |r| r.iteration)?;
+    written.extend(curves::<EvalPoint>(
+        run_dir,
+        "eval.csv",
+        "eval-",
+        &EVAL_CURVES,
+        |r| r.iteration,
+    )?);
+    Ok(written)
+}
+
+/// One chart per curve of `file` in `run_dir` (nothing when it is missing)
+/// against the learner iteration: `plot-{prefix}{column}.png`.
+fn curves<T: serde::de::DeserializeOwned + serde::Serialize>(
+    run_dir: &Path,
+    file: &str,
+    prefix: &str,
+    curves: &[(&str, &str, &str)],
+    iteration: impl Fn(&T) -> u64,
+) -> Result<Vec<PathBuf>, PlotError> {
+    let path = run_dir.join(file);
+    if !path.is_file() {
+        return Ok(Vec::new());
     }
-    let eval = run_dir.join("eval.csv");
-    if eval.is_file() {
-        let rows: Vec<EvalPoint> = runlog::read(&eval).map_err(Box::new)?;
-        for (col, title, y) in EVAL_CURVES {
-            let pts = rows
-                .iter()
-                .map(|r| (r.iteration as f64, field(r, col)))
-                .collect();
-            let path = run_dir.join(format!("plot-eval-{col}.png"));
-            line_chart(&path, title, "learner iteration", y, &[(col, pts)])?;
-            written.push(path);
-        }
+    let rows: Vec<T> = runlog::read(&path).map_err(Box::new)?;
+    let mut written = Vec::new();
+    for (col, title, y) in curves {
+        let pts = rows
+            .iter()
+            .map(|r| (iteration(r) as f64, field(r, col)))
+            .collect();
+        let out = run_dir.join(format!("plot-{prefix}{col}.png"));
+        line_chart(&out, title, "learner iteration", y, &[(*col, pts)])?;
+        written.push(out);
     }
     Ok(written)
 }
