@@ -483,6 +483,19 @@ fn replay_learner_and_actor_as_three_processes_over_grpc() {
     // The first learner is killed with SIGKILL after its checkpoint at 10.
     let mut learner = spawn_learner();
     let params = first_line(&mut learner, "parameters on ");
+    // Its metrics endpoint is announced on standard error (drained here).
+    let learner_err = BufReader::new(learner.stderr.take().unwrap());
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in learner_err.lines().map_while(Result::ok) {
+            if let Some((_, u)) = line.split_once("learner metrics on ") {
+                let _ = tx.send(u.trim().to_string());
+            }
+        }
+    });
+    let learner_metrics = rx
+        .recv_timeout(Duration::from_secs(60))
+        .expect("the learner announces its metrics endpoint");
     let mut actor = Command::new(exe)
         .args(["actor", "--config", cfg.to_str().unwrap(), "--id", "0"])
         .args(["--replay", &replay_addr, "--params", &params])
@@ -499,6 +512,16 @@ fn replay_learner_and_actor_as_three_processes_over_grpc() {
         );
         std::thread::sleep(Duration::from_millis(50));
     }
+    // The learner process's own endpoint, past 10 iterations: Prometheus's
+    // linter accepts it and it carries the learner's families only.
+    let text = testkit::scrape(&learner_metrics);
+    testkit::promtool_check(&text);
+    assert!(
+        text.contains("safepicking_learner_iterations_total")
+            && text.contains("safepicking_learner_loss")
+            && !text.contains("safepicking_replay_"),
+        "{text}"
+    );
     learner.kill().unwrap();
     learner.wait().unwrap();
     // A new learner resumes from the checkpoint and finishes; the actor
