@@ -95,6 +95,13 @@ fn train(cfg: &Path, iterations: u64) -> (String, Vec<(String, String)>) {
         }
         log.push(line);
     }
+    let out = finish(&mut child, &log);
+    (out, scraped)
+}
+
+/// The rest of `child`'s standard output, once it exited successfully
+/// (panics with `log`, its standard error, otherwise).
+fn finish(child: &mut std::process::Child, log: &[String]) -> String {
     let mut out = String::new();
     child
         .stdout
@@ -103,8 +110,12 @@ fn train(cfg: &Path, iterations: u64) -> (String, Vec<(String, String)>) {
         .read_to_string(&mut out)
         .unwrap();
     let status = child.wait().unwrap();
-    assert!(status.success(), "train failed:\n{}", log.join("\n"));
-    (out, scraped)
+    assert!(
+        status.success(),
+        "train failed ({status}):\n{}",
+        log.join("\n")
+    );
+    out
 }
 
 fn column(rows: &[fleet::runlog::MetricsRow], name: &str) -> Vec<f64> {
@@ -302,14 +313,7 @@ fn an_actor_killed_with_sigkill_is_restarted_and_training_goes_on() {
         }
         log.push(line);
     }
-    let mut out = String::new();
-    child
-        .stdout
-        .take()
-        .unwrap()
-        .read_to_string(&mut out)
-        .unwrap();
-    assert!(child.wait().unwrap().success(), "{}", log.join("\n"));
+    let out = finish(&mut child, &log);
     assert!(killed && restarted, "{}", log.join("\n"));
     assert!(
         out.contains("it 150 ") && out.contains("restarts 1"),
@@ -401,14 +405,7 @@ fn a_replay_service_killed_with_sigkill_comes_back_from_its_checkpoint() {
         }
         log.push(line);
     }
-    let mut out = String::new();
-    child
-        .stdout
-        .take()
-        .unwrap()
-        .read_to_string(&mut out)
-        .unwrap();
-    assert!(child.wait().unwrap().success(), "{}", log.join("\n"));
+    let out = finish(&mut child, &log);
     assert!(killed && back, "{}", log.join("\n"));
     assert!(
         out.contains("it 250 ") && out.contains("replay restarts 1"),
