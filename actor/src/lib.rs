@@ -22,6 +22,7 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
+use svc::telemetry::Series;
 
 use qnet::policy::{select_action, EpsilonSchedule};
 use qnet::QNet;
@@ -250,71 +251,85 @@ pub struct ActorStatus {
 }
 
 impl ActorStatus {
-    /// Describes the `safepicking_actor_*` families (once the process's
-    /// recorder is installed).
+    /// The `safepicking_actor_*` series of this snapshot (the one list of their names).
+    fn series(&self) -> [Series; 13] {
+        [
+            Series::counter(
+                "safepicking_actor_env_steps_total",
+                "Environment steps.",
+                self.env_steps,
+            ),
+            Series::counter(
+                "safepicking_actor_episodes_total",
+                "Episodes finished.",
+                self.episodes,
+            ),
+            Series::gauge(
+                "safepicking_actor_parameter_version",
+                "Parameter version acted with (-1: none yet).",
+                self.version.map_or(-1.0, |v| v as f64),
+            ),
+            Series::gauge(
+                "safepicking_actor_policy_lag_versions",
+                "Newest published version minus the version acted with.",
+                self.policy_lag as f64,
+            ),
+            Series::gauge(
+                "safepicking_actor_epsilon",
+                "Exploration rate.",
+                self.epsilon,
+            ),
+            Series::counter(
+                "safepicking_actor_steps_sent_total",
+                "Steps the replay service stored.",
+                self.steps_sent,
+            ),
+            Series::counter(
+                "safepicking_actor_steps_refused_total",
+                "Steps the replay service refused.",
+                self.steps_refused,
+            ),
+            Series::counter(
+                "safepicking_actor_steps_dropped_total",
+                "Steps dropped while the replay service was away.",
+                self.steps_dropped,
+            ),
+            Series::gauge(
+                "safepicking_actor_buffered_steps",
+                "Steps waiting to be sent.",
+                self.buffered as f64,
+            ),
+            Series::gauge(
+                "safepicking_actor_episode_return",
+                "Mean return of the last 100 episodes.",
+                self.mean_return,
+            ),
+            Series::gauge(
+                "safepicking_actor_episode_translation_meters",
+                "Mean translation of the other objects, last 100 episodes.",
+                self.mean_translation,
+            ),
+            Series::gauge(
+                "safepicking_actor_target_out_ratio",
+                "Share of the last 100 episodes with the target out.",
+                self.target_out_rate,
+            ),
+            Series::gauge(
+                "safepicking_actor_env_steps_per_second",
+                "Environment steps per second since start.",
+                self.env_steps_per_s,
+            ),
+        ]
+    }
+
+    /// Describes the `safepicking_actor_*` families (once the process's recorder is installed).
     pub fn describe() {
-        ::metrics::describe_counter!("safepicking_actor_env_steps_total", "Environment steps.");
-        ::metrics::describe_counter!("safepicking_actor_episodes_total", "Episodes finished.");
-        ::metrics::describe_gauge!(
-            "safepicking_actor_parameter_version",
-            "Parameter version acted with (-1: none yet)."
-        );
-        ::metrics::describe_gauge!(
-            "safepicking_actor_policy_lag_versions",
-            "Newest published version minus the version acted with."
-        );
-        ::metrics::describe_gauge!("safepicking_actor_epsilon", "Exploration rate.");
-        ::metrics::describe_counter!(
-            "safepicking_actor_steps_sent_total",
-            "Steps the replay service stored."
-        );
-        ::metrics::describe_counter!(
-            "safepicking_actor_steps_refused_total",
-            "Steps the replay service refused."
-        );
-        ::metrics::describe_counter!(
-            "safepicking_actor_steps_dropped_total",
-            "Steps dropped while the replay service was away."
-        );
-        ::metrics::describe_gauge!(
-            "safepicking_actor_buffered_steps",
-            "Steps waiting to be sent."
-        );
-        ::metrics::describe_gauge!(
-            "safepicking_actor_episode_return",
-            "Mean return of the last 100 episodes."
-        );
-        ::metrics::describe_gauge!(
-            "safepicking_actor_episode_translation_meters",
-            "Mean translation of the other objects, last 100 episodes."
-        );
-        ::metrics::describe_gauge!(
-            "safepicking_actor_target_out_ratio",
-            "Share of the last 100 episodes with the target out."
-        );
-        ::metrics::describe_gauge!(
-            "safepicking_actor_env_steps_per_second",
-            "Environment steps per second since start."
-        );
+        Self::default().series().iter().for_each(Series::describe);
     }
 
     /// Records this status as the `safepicking_actor_*` families.
     pub fn record(&self) {
-        ::metrics::counter!("safepicking_actor_env_steps_total").absolute(self.env_steps);
-        ::metrics::counter!("safepicking_actor_episodes_total").absolute(self.episodes);
-        ::metrics::gauge!("safepicking_actor_parameter_version")
-            .set(self.version.map_or(-1.0, |v| v as f64));
-        ::metrics::gauge!("safepicking_actor_policy_lag_versions").set(self.policy_lag as f64);
-        ::metrics::gauge!("safepicking_actor_epsilon").set(self.epsilon);
-        ::metrics::counter!("safepicking_actor_steps_sent_total").absolute(self.steps_sent);
-        ::metrics::counter!("safepicking_actor_steps_refused_total").absolute(self.steps_refused);
-        ::metrics::counter!("safepicking_actor_steps_dropped_total").absolute(self.steps_dropped);
-        ::metrics::gauge!("safepicking_actor_buffered_steps").set(self.buffered as f64);
-        ::metrics::gauge!("safepicking_actor_episode_return").set(self.mean_return);
-        ::metrics::gauge!("safepicking_actor_episode_translation_meters")
-            .set(self.mean_translation);
-        ::metrics::gauge!("safepicking_actor_target_out_ratio").set(self.target_out_rate);
-        ::metrics::gauge!("safepicking_actor_env_steps_per_second").set(self.env_steps_per_s);
+        self.series().iter().for_each(Series::record);
     }
 }
 

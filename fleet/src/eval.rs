@@ -4,6 +4,7 @@
 
 use std::path::PathBuf;
 use std::sync::Mutex;
+use svc::telemetry::Series;
 
 use qnet::policy::select_action;
 use qnet::QNet;
@@ -48,43 +49,50 @@ pub struct EvalPoint {
 }
 
 impl EvalPoint {
-    /// Describes the `safepicking_eval_*` families (once the process's recorder is
-    /// installed).
+    /// The `safepicking_eval_*` series of this snapshot (the one list of their names).
+    fn series(&self) -> [Series; 6] {
+        [
+            Series::gauge(
+                "safepicking_eval_iteration",
+                "Learner iteration (parameter version) of the latest evaluation.",
+                self.iteration as f64,
+            ),
+            Series::gauge(
+                "safepicking_eval_episodes",
+                "Episodes in the latest evaluation.",
+                self.episodes as f64,
+            ),
+            Series::gauge(
+                "safepicking_eval_translation_meters",
+                "Mean translation of the other objects, latest evaluation.",
+                self.translation,
+            ),
+            Series::gauge(
+                "safepicking_eval_velocity_meters_per_second",
+                "Mean velocity of the other objects, latest evaluation.",
+                self.velocity,
+            ),
+            Series::gauge(
+                "safepicking_eval_target_out_ratio",
+                "Share of episodes that took the target out, latest evaluation.",
+                self.target_out_rate,
+            ),
+            Series::gauge(
+                "safepicking_eval_failures",
+                "Failed episodes in the latest evaluation.",
+                self.failures as f64,
+            ),
+        ]
+    }
+
+    /// Describes the `safepicking_eval_*` gauges (once the process's recorder is installed).
     pub fn describe() {
-        ::metrics::describe_gauge!(
-            "safepicking_eval_iteration",
-            "Learner iteration (parameter version) of the latest evaluation."
-        );
-        ::metrics::describe_gauge!(
-            "safepicking_eval_episodes",
-            "Episodes in the latest evaluation."
-        );
-        ::metrics::describe_gauge!(
-            "safepicking_eval_translation_meters",
-            "Mean translation of the other objects, latest evaluation."
-        );
-        ::metrics::describe_gauge!(
-            "safepicking_eval_velocity_meters_per_second",
-            "Mean velocity of the other objects, latest evaluation."
-        );
-        ::metrics::describe_gauge!(
-            "safepicking_eval_target_out_ratio",
-            "Share of episodes that took the target out, latest evaluation."
-        );
-        ::metrics::describe_gauge!(
-            "safepicking_eval_failures",
-            "Failed episodes in the latest evaluation."
-        );
+        Self::default().series().iter().for_each(Series::describe);
     }
 
     /// Records this point as the `safepicking_eval_*` gauges.
     pub fn record(&self) {
-        ::metrics::gauge!("safepicking_eval_iteration").set(self.iteration as f64);
-        ::metrics::gauge!("safepicking_eval_episodes").set(self.episodes as f64);
-        ::metrics::gauge!("safepicking_eval_translation_meters").set(self.translation);
-        ::metrics::gauge!("safepicking_eval_velocity_meters_per_second").set(self.velocity);
-        ::metrics::gauge!("safepicking_eval_target_out_ratio").set(self.target_out_rate);
-        ::metrics::gauge!("safepicking_eval_failures").set(self.failures as f64);
+        self.series().iter().for_each(Series::record);
     }
 }
 

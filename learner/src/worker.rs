@@ -7,6 +7,7 @@
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
+use svc::telemetry::Series;
 
 use qnet::{ModelKind, NetConfig};
 use replay::grpc::client::{BlockingClient, ClientConfig};
@@ -114,39 +115,55 @@ pub struct LearnerStatus {
 }
 
 impl LearnerStatus {
-    /// Describes the `safepicking_learner_*` families (once the process's recorder is
-    /// installed).
+    /// The `safepicking_learner_*` series of this snapshot (the one list of their names).
+    fn series(&self) -> [Series; 7] {
+        [
+            Series::counter(
+                "safepicking_learner_iterations_total",
+                "Updates done.",
+                self.iteration,
+            ),
+            Series::gauge(
+                "safepicking_learner_parameter_version",
+                "Last published parameter version.",
+                self.version as f64,
+            ),
+            Series::gauge(
+                "safepicking_learner_loss",
+                "Loss of the last update.",
+                self.loss,
+            ),
+            Series::gauge(
+                "safepicking_learner_q_mean",
+                "Mean Q of the taken actions, last batch.",
+                self.q_mean,
+            ),
+            Series::gauge(
+                "safepicking_learner_td_error_mean",
+                "Mean new priority of the last batch (sqrt of the per-transition Huber loss of the TD error).",
+                self.priority_mean,
+            ),
+            Series::gauge(
+                "safepicking_learner_updates_per_second",
+                "Updates per second since start.",
+                self.updates_per_s,
+            ),
+            Series::gauge(
+                "safepicking_learner_started_at_iteration",
+                "Iteration this process started (resumed) from.",
+                self.started_at as f64,
+            ),
+        ]
+    }
+
+    /// Describes the `safepicking_learner_*` families (once the process's recorder is installed).
     pub fn describe() {
-        ::metrics::describe_counter!("safepicking_learner_iterations_total", "Updates done.");
-        ::metrics::describe_gauge!(
-            "safepicking_learner_parameter_version",
-            "Last published parameter version."
-        );
-        ::metrics::describe_gauge!("safepicking_learner_loss", "Loss of the last update.");
-        ::metrics::describe_gauge!(
-            "safepicking_learner_q_mean",
-            "Mean Q of the taken actions, last batch."
-        );
-        ::metrics::describe_gauge!("safepicking_learner_td_error_mean", "Mean new priority of the last batch (sqrt of the per-transition Huber loss of the TD error).");
-        ::metrics::describe_gauge!(
-            "safepicking_learner_updates_per_second",
-            "Updates per second since start."
-        );
-        ::metrics::describe_gauge!(
-            "safepicking_learner_started_at_iteration",
-            "Iteration this process started (resumed) from."
-        );
+        Self::default().series().iter().for_each(Series::describe);
     }
 
     /// Records this status as the `safepicking_learner_*` families.
     pub fn record(&self) {
-        ::metrics::counter!("safepicking_learner_iterations_total").absolute(self.iteration);
-        ::metrics::gauge!("safepicking_learner_parameter_version").set(self.version as f64);
-        ::metrics::gauge!("safepicking_learner_loss").set(self.loss);
-        ::metrics::gauge!("safepicking_learner_q_mean").set(self.q_mean);
-        ::metrics::gauge!("safepicking_learner_td_error_mean").set(self.priority_mean);
-        ::metrics::gauge!("safepicking_learner_updates_per_second").set(self.updates_per_s);
-        ::metrics::gauge!("safepicking_learner_started_at_iteration").set(self.started_at as f64);
+        self.series().iter().for_each(Series::record);
     }
 }
 

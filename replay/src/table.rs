@@ -111,7 +111,7 @@ pub struct Sampled {
 }
 
 /// Sizes, counts, rates, waiting times and bytes.
-#[derive(Clone, Debug, serde::Serialize)]
+#[derive(Clone, Debug, Default, serde::Serialize)]
 pub struct TableInfo {
     pub size: usize,
     pub capacity: usize,

@@ -6,54 +6,98 @@
 
 use std::sync::atomic::Ordering::Relaxed;
 
-use ::metrics::{counter, describe_counter, describe_gauge, gauge};
+use svc::telemetry::Series;
 
 use crate::shm::ShmStats;
 use crate::table::TableInfo;
 
-const GAUGES: [(&str, &str); 6] = [
-    ("safepicking_replay_size_items", "Transitions stored."),
-    (
-        "safepicking_replay_capacity_items",
-        "Capacity in transitions.",
-    ),
-    (
-        "safepicking_replay_episodes",
-        "Episodes with stored transitions.",
-    ),
-    (
-        "safepicking_replay_samples_per_insert_ratio",
-        "Achieved samples per insert.",
-    ),
-    (
-        "safepicking_replay_stored_bytes",
-        "Bytes of stored observation data.",
-    ),
-    (
-        "safepicking_replay_shm_writers",
-        "Shared-memory writers connected.",
-    ),
-];
-
-const COUNTERS: [(&str, &str); 11] = [
-    ("safepicking_replay_inserts_total", "Transitions inserted."),
-    ("safepicking_replay_samples_total", "Transitions sampled."),
-    ("safepicking_replay_evictions_total", "Transitions evicted."),
-    ("safepicking_replay_rejected_total", "Malformed or refused requests."),
-    (
-        "safepicking_replay_unknown_priority_keys_total",
-        "Priority updates skipped: keys this service never issued (sampled before a restore or reset).",
-    ),
-    ("safepicking_replay_insert_wait_seconds_total", "Time inserters waited for the rate limiter."),
-    ("safepicking_replay_sample_wait_seconds_total", "Time samplers waited for the rate limiter."),
-    ("safepicking_replay_shm_received_total", "Steps taken from shared memory."),
-    ("safepicking_replay_shm_stored_total", "Steps from shared memory that the table stored."),
-    ("safepicking_replay_shm_rejected_total", "Steps from shared memory that were refused."),
-    (
-        "safepicking_replay_shm_dead_nodes_removed_total",
-        "Dead iceoryx2 nodes whose resources were removed.",
-    ),
-];
+/// The table's series (and the shared-memory ingest's, when it runs): the
+/// one list of their names.
+fn series(i: &TableInfo, shm: Option<&ShmStats>) -> Vec<Series> {
+    let mut s = vec![
+        Series::gauge("safepicking_replay_size_items", "Transitions stored.", i.size as f64),
+        Series::gauge(
+            "safepicking_replay_capacity_items",
+            "Capacity in transitions.",
+            i.capacity as f64,
+        ),
+        Series::gauge(
+            "safepicking_replay_episodes",
+            "Episodes with stored transitions.",
+            i.episodes as f64,
+        ),
+        Series::counter("safepicking_replay_inserts_total", "Transitions inserted.", i.inserts),
+        Series::counter("safepicking_replay_samples_total", "Transitions sampled.", i.samples),
+        Series::counter(
+            "safepicking_replay_evictions_total",
+            "Transitions evicted.",
+            i.evictions,
+        ),
+        Series::counter(
+            "safepicking_replay_rejected_total",
+            "Malformed or refused requests.",
+            i.rejected,
+        ),
+        Series::counter(
+            "safepicking_replay_unknown_priority_keys_total",
+            "Priority updates skipped: keys this service never issued (sampled before a restore or reset).",
+            i.unknown_keys,
+        ),
+        Series::gauge(
+            "safepicking_replay_samples_per_insert_ratio",
+            "Achieved samples per insert.",
+            i.ratio,
+        ),
+        // The facade's counters hold integers: the waits are exported in
+        // whole seconds of their exact totals (a rate over a minute still
+        // resolves 1/60 of the samplers' time).
+        Series::counter(
+            "safepicking_replay_insert_wait_seconds_total",
+            "Time inserters waited for the rate limiter.",
+            i.insert_wait_s as u64,
+        ),
+        Series::counter(
+            "safepicking_replay_sample_wait_seconds_total",
+            "Time samplers waited for the rate limiter.",
+            i.sample_wait_s as u64,
+        ),
+        Series::gauge(
+            "safepicking_replay_stored_bytes",
+            "Bytes of stored observation data.",
+            i.bytes as f64,
+        ),
+    ];
+    if let Some(x) = shm {
+        s.extend([
+            Series::counter(
+                "safepicking_replay_shm_received_total",
+                "Steps taken from shared memory.",
+                x.received.load(Relaxed),
+            ),
+            Series::counter(
+                "safepicking_replay_shm_stored_total",
+                "Steps from shared memory that the table stored.",
+                x.stored.load(Relaxed),
+            ),
+            Series::counter(
+                "safepicking_replay_shm_rejected_total",
+                "Steps from shared memory that were refused.",
+                x.rejected.load(Relaxed),
+            ),
+            Series::counter(
+                "safepicking_replay_shm_dead_nodes_removed_total",
+                "Dead iceoryx2 nodes whose resources were removed.",
+                x.dead_nodes_removed.load(Relaxed),
+            ),
+            Series::gauge(
+                "safepicking_replay_shm_writers",
+                "Shared-memory writers connected.",
+                x.publishers.load(Relaxed) as f64,
+            ),
+        ]);
+    }
+    s
+}
 
 /// Installs the process's recorder if nobody did and describes every
 /// family. Idempotent.
@@ -61,38 +105,13 @@ pub fn describe() {
     if let Err(e) = svc::telemetry::install() {
         tracing::warn!(error = %e, "replay metrics are not recorded");
     }
-    for (name, help) in GAUGES {
-        describe_gauge!(name, help);
-    }
-    for (name, help) in COUNTERS {
-        describe_counter!(name, help);
-    }
+    series(&TableInfo::default(), Some(&ShmStats::default()))
+        .iter()
+        .for_each(Series::describe);
 }
 
 /// Records the table's statistics `i` (and the shared-memory ingest's, when
 /// it runs) as they are now.
 pub fn record(i: &TableInfo, shm: Option<&ShmStats>) {
-    gauge!("safepicking_replay_size_items").set(i.size as f64);
-    gauge!("safepicking_replay_capacity_items").set(i.capacity as f64);
-    gauge!("safepicking_replay_episodes").set(i.episodes as f64);
-    gauge!("safepicking_replay_samples_per_insert_ratio").set(i.ratio);
-    gauge!("safepicking_replay_stored_bytes").set(i.bytes as f64);
-    counter!("safepicking_replay_inserts_total").absolute(i.inserts);
-    counter!("safepicking_replay_samples_total").absolute(i.samples);
-    counter!("safepicking_replay_evictions_total").absolute(i.evictions);
-    counter!("safepicking_replay_rejected_total").absolute(i.rejected);
-    counter!("safepicking_replay_unknown_priority_keys_total").absolute(i.unknown_keys);
-    // The facade's counters hold integers: the waits are exported in whole
-    // seconds of their exact totals (a rate over a minute still resolves
-    // 1/60 of the samplers' time).
-    counter!("safepicking_replay_insert_wait_seconds_total").absolute(i.insert_wait_s as u64);
-    counter!("safepicking_replay_sample_wait_seconds_total").absolute(i.sample_wait_s as u64);
-    if let Some(x) = shm {
-        counter!("safepicking_replay_shm_received_total").absolute(x.received.load(Relaxed));
-        counter!("safepicking_replay_shm_stored_total").absolute(x.stored.load(Relaxed));
-        counter!("safepicking_replay_shm_rejected_total").absolute(x.rejected.load(Relaxed));
-        counter!("safepicking_replay_shm_dead_nodes_removed_total")
-            .absolute(x.dead_nodes_removed.load(Relaxed));
-        gauge!("safepicking_replay_shm_writers").set(x.publishers.load(Relaxed) as f64);
-    }
+    series(i, shm).iter().for_each(Series::record);
 }

@@ -135,6 +135,59 @@ pub fn install() -> Result<&'static Telemetry, Error> {
     Ok(INSTALLED.get_or_init(|| t))
 }
 
+/// One series of a status snapshot (a learner's, an actor's, a table's):
+/// name, help text and value. A status type lists its series once, and
+/// describes and records them from that one list, so that a name and its
+/// help cannot drift apart.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Series {
+    pub name: &'static str,
+    pub help: &'static str,
+    pub value: Value,
+}
+
+/// The value of a [`Series`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Value {
+    /// A total (set as is: the snapshot holds the total, not an increment).
+    Counter(u64),
+    Gauge(f64),
+}
+
+impl Series {
+    pub const fn counter(name: &'static str, help: &'static str, v: u64) -> Self {
+        Self {
+            name,
+            help,
+            value: Value::Counter(v),
+        }
+    }
+
+    pub const fn gauge(name: &'static str, help: &'static str, v: f64) -> Self {
+        Self {
+            name,
+            help,
+            value: Value::Gauge(v),
+        }
+    }
+
+    /// Gives the recorder the series' type and help text.
+    pub fn describe(&self) {
+        match self.value {
+            Value::Counter(_) => metrics::describe_counter!(self.name, self.help),
+            Value::Gauge(_) => metrics::describe_gauge!(self.name, self.help),
+        }
+    }
+
+    /// Sets the series to its value.
+    pub fn record(&self) {
+        match self.value {
+            Value::Counter(v) => metrics::counter!(self.name).absolute(v),
+            Value::Gauge(v) => metrics::gauge!(self.name).set(v),
+        }
+    }
+}
+
 /// Whether a service is ready for work (its `/ready` answer). Cheap to
 /// clone; clones share the flag; thread-safe.
 #[derive(Clone, Debug, Default)]
@@ -359,6 +412,14 @@ mod tests {
         metrics::counter!("safepicking_test_things_total").increment(3);
         metrics::gauge!("safepicking_replay_test_size_items").set(2.0);
         metrics::histogram!("safepicking_test_latency_seconds").record(0.003);
+        // A status list: described and recorded from the same entries.
+        for x in [
+            Series::counter("safepicking_test_steps_total", "Steps.", 7),
+            Series::gauge("safepicking_test_rate", "A rate.", 0.5),
+        ] {
+            x.describe();
+            x.record();
+        }
         // Registered, nothing recorded: shown with zero counts.
         let _ = metrics::histogram!("safepicking_test_idle_seconds");
         let ready = Readiness::default();
@@ -388,6 +449,15 @@ mod tests {
             body.contains("safepicking_test_idle_seconds_count 0"),
             "{body}"
         );
+        for line in [
+            "# HELP safepicking_test_steps_total Steps.",
+            "# TYPE safepicking_test_steps_total counter",
+            "safepicking_test_steps_total 7",
+            "# TYPE safepicking_test_rate gauge",
+            "safepicking_test_rate 0.5",
+        ] {
+            assert!(body.lines().any(|l| l == line), "{line}:\n{body}");
+        }
         assert!(!body.contains("safepicking_replay_"), "{body}");
         let (_, body) = get(&format!("http://{ar}/metrics"), t).unwrap();
         assert!(
