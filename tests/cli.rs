@@ -1,9 +1,43 @@
 //! The `safepicking` command line, run as a user would.
 
+use std::path::Path;
 use std::process::Command;
 
 fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_safepicking"))
+}
+
+/// `safepicking ARGS` with `args` split at whitespace and every `@NAME`
+/// standing for `dir/NAME`.
+fn run_in(dir: &Path, args: &str) -> (bool, String, String) {
+    let args: Vec<String> = args
+        .split_whitespace()
+        .map(|a| match a.strip_prefix('@') {
+            Some(name) => dir.join(name).to_str().unwrap().to_string(),
+            None => a.to_string(),
+        })
+        .collect();
+    run(&args.iter().map(String::as_str).collect::<Vec<_>>())
+}
+
+/// The JSON document at `path`.
+fn read_json(path: &Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap()
+}
+
+/// Runs `safepicking bench ARGS --json FILE` (ARGS as for [`run_in`]) in
+/// a temporary directory; checks that it succeeds, prints `line` and writes
+/// every one of `keys` as a positive number; returns the JSON.
+fn bench(args: &str, line: &str, keys: &[&str]) -> serde_json::Value {
+    let dir = tempfile::tempdir().unwrap();
+    let (ok, stdout, stderr) = run_in(dir.path(), &format!("bench {args} --json @bench.json"));
+    assert!(ok, "{stderr}");
+    testkit::assert_contains(&stdout, &[line]);
+    let v = read_json(&dir.path().join("bench.json"));
+    for key in keys {
+        assert!(v[key].as_f64().unwrap() > 0.0, "{key}: {v}");
+    }
+    v
 }
 
 fn run(args: &[&str]) -> (bool, String, String) {
@@ -33,10 +67,7 @@ fn piles_generate_resumes_and_repairs() {
         "piles", "generate", "--first", "9000", "--count", "3", "--out", out,
     ]);
     assert!(ok, "{stderr}");
-    assert!(
-        stdout.contains("3 generated, 0 already present"),
-        "{stdout}"
-    );
+    testkit::assert_contains(&stdout, &["3 generated, 0 already present"]);
     assert!(dir.path().join("piles.json").is_file());
     for s in 9000..9003 {
         assert!(dir.path().join(format!("pile-{s:05}.bin")).is_file());
@@ -48,41 +79,25 @@ fn piles_generate_resumes_and_repairs() {
         "piles", "generate", "--first", "9000", "--count", "3", "--out", out,
     ]);
     assert!(ok);
-    assert!(
-        stdout.contains("1 generated, 2 already present"),
-        "{stdout}"
-    );
+    testkit::assert_contains(&stdout, &["1 generated, 2 already present"]);
     assert!(!dir.path().join(".pile-09002.123.tmp").exists());
 }
 
 #[test]
 fn eval_prints_the_table_and_writes_json() {
     let dir = tempfile::tempdir().unwrap();
-    let piles = dir.path().join("piles");
     let json = dir.path().join("eval.json");
-    let (ok, stdout, stderr) = run(&[
-        "eval",
-        "--method",
-        "naive,heuristic",
-        "--piles",
-        "9000..9006",
-        "--piles-dir",
-        piles.to_str().unwrap(),
-        "--json",
-        json.to_str().unwrap(),
-        "--threads",
-        "2",
-    ]);
+    let (ok, stdout, stderr) = run_in(
+        dir.path(),
+        "eval --method naive,heuristic --piles 9000..9006 --piles-dir @piles --json @eval.json --threads 2",
+    );
     assert!(ok, "{stderr}");
-    assert!(
-        stdout.contains("| method | episodes | translation (m) | velocity (m/s)"),
-        "{stdout}"
+    testkit::assert_contains(
+        &stdout,
+        &["| method | episodes | translation (m) | velocity (m/s)"],
     );
-    assert!(
-        stdout.contains("| naive |") && stdout.contains("| heuristic |"),
-        "{stdout}"
-    );
-    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    testkit::assert_contains(&stdout, &["| naive |", "| heuristic |"]);
+    let v = read_json(&json);
     let rows = v.as_array().unwrap();
     assert_eq!(rows.len(), 2);
     for r in rows {
@@ -161,40 +176,22 @@ fn bad_input_gives_clear_errors() {
         d,
     ]);
     assert!(!ok);
-    assert!(
-        stderr.contains("Thing/model.urdf") && stderr.contains("XML"),
-        "{stderr}"
-    );
+    testkit::assert_contains(&stderr, &["Thing/model.urdf", "XML"]);
 }
 
 #[test]
 fn bench_sim_writes_the_documented_keys() {
-    let dir = tempfile::tempdir().unwrap();
-    let json = dir.path().join("bench.json");
-    let (ok, stdout, stderr) = run(&[
-        "bench",
-        "sim",
-        "--piles",
-        "1",
-        "--episodes",
-        "1",
-        "--piles-dir",
-        dir.path().join("piles").to_str().unwrap(),
-        "--json",
-        json.to_str().unwrap(),
-    ]);
-    assert!(ok, "{stderr}");
-    assert!(stdout.contains("arm sweep (steps/s)"), "{stdout}");
-    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
-    for key in [
-        "pile_s",
-        "pile_steps_per_s",
-        "sweep_steps_per_s",
-        "episode_s",
-        "rest_steps_per_s",
-    ] {
-        assert!(v[key].as_f64().unwrap() > 0.0, "{key}: {v}");
-    }
+    let v = bench(
+        "sim --piles 1 --episodes 1 --piles-dir @piles",
+        "arm sweep (steps/s)",
+        &[
+            "pile_s",
+            "pile_steps_per_s",
+            "sweep_steps_per_s",
+            "episode_s",
+            "rest_steps_per_s",
+        ],
+    );
     assert!(v["pybullet"].is_null(), "no anchor asked for: {v}");
 }
 
@@ -202,33 +199,16 @@ fn bench_sim_writes_the_documented_keys() {
 fn bench_sim_refuses_the_pybullet_anchor_on_the_built_in_set() {
     let (ok, _, stderr) = run(&["bench", "sim", "--piles", "1", "--pybullet", "python3"]);
     assert!(!ok);
-    assert!(stderr.contains("needs a mesh directory"), "{stderr}");
+    testkit::assert_contains(&stderr, &["needs a mesh directory"]);
 }
 
 #[test]
 fn bench_learner_writes_the_documented_keys() {
-    let dir = tempfile::tempdir().unwrap();
-    let json = dir.path().join("bench.json");
-    let (ok, stdout, stderr) = run(&[
-        "bench",
-        "learner",
-        "--model",
-        "conv",
-        "--batch",
-        "8",
-        "--updates",
-        "1",
-        "--device",
-        "cpu",
-        "--json",
-        json.to_str().unwrap(),
-    ]);
-    assert!(ok, "{stderr}");
-    assert!(stdout.contains("| update (s) |"), "{stdout}");
-    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
-    for key in ["update_s", "updates_per_s", "act_s"] {
-        assert!(v[key].as_f64().unwrap() > 0.0, "{key}: {v}");
-    }
+    bench(
+        "learner --model conv --batch 8 --updates 1 --device cpu",
+        "| update (s) |",
+        &["update_s", "updates_per_s", "act_s"],
+    );
     let (ok, _, stderr) = run(&["bench", "learner", "--model", "transformer-xl"]);
     assert!(!ok && stderr.contains("unknown model"), "{stderr}");
     let (ok, _, stderr) = run(&["bench", "learner", "--device", "tpu"]);
@@ -241,29 +221,18 @@ fn bench_learner_writes_the_documented_keys() {
 #[test]
 fn every_method_evaluates_on_the_same_valid_piles_and_table_and_json_agree() {
     let dir = tempfile::tempdir().unwrap();
-    let piles = dir.path().join("piles");
     let json = dir.path().join("eval.json");
     let png = dir.path().join("eval.png");
     let shipped = concat!(env!("CARGO_MANIFEST_DIR"), "/policies/fusion-lite");
-    let (ok, stdout, stderr) = run(&[
-        "eval",
-        "--method",
-        "naive,heuristic,rrt-connect,learned",
-        "--checkpoint",
-        shipped,
-        "--valid",
-        "4",
-        "--piles-dir",
-        piles.to_str().unwrap(),
-        "--json",
-        json.to_str().unwrap(),
-        "--png",
-        png.to_str().unwrap(),
-        "--threads",
-        "2",
-    ]);
+    let (ok, stdout, stderr) = run_in(
+        dir.path(),
+        &format!(
+            "eval --method naive,heuristic,rrt-connect,learned --checkpoint {shipped} --valid 4 \
+             --piles-dir @piles --json @eval.json --png @eval.png --threads 2"
+        ),
+    );
     assert!(ok, "{stderr}");
-    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let v = read_json(&json);
     let rows = v.as_array().unwrap();
     assert_eq!(rows.len(), 4);
     let first = result_seeds(&rows[0]);
@@ -289,16 +258,16 @@ fn every_method_evaluates_on_the_same_valid_piles_and_table_and_json_agree() {
             "{line} against {r}"
         );
         let out = format!("{:.1} %", 100.0 * r["target_out_rate"].as_f64().unwrap());
-        assert!(line.contains(&out), "{line}");
+        testkit::assert_contains(line, &[&out]);
         // Extraction and suction loss are part of every row, and whether the
         // method extracts less often than Heuristic on these piles.
         let lost = r["suction_lost_rate"].as_f64().unwrap();
-        assert!(line.contains(&format!("{:.1} %", 100.0 * lost)), "{line}");
+        testkit::assert_contains(line, &[&format!("{:.1} %", 100.0 * lost)]);
         assert_eq!(lost, 0.0, "the default grasp holds");
         let below = r["extracts_less_than_heuristic"].as_bool().unwrap();
         assert_eq!(below, line.contains("(below Heuristic)"), "{line}");
     }
-    assert!(stdout.contains("| extracted | suction lost |"), "{stdout}");
+    testkit::assert_contains(&stdout, &["| extracted | suction lost |"]);
     assert!(rows[3]["method"]
         .as_str()
         .unwrap()
@@ -358,7 +327,7 @@ fn every_shipped_policy_loads_and_evaluates() {
         "2",
     ]);
     assert!(ok, "{stderr}");
-    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let v = read_json(&json);
     let rows = v.as_array().unwrap();
     assert_eq!(rows.len(), shipped.len());
     let mut seeds = None;
@@ -376,12 +345,12 @@ fn every_shipped_policy_loads_and_evaluates() {
 fn serve_stops_after_its_grace_period_while_a_client_holds_an_idle_connection() {
     use std::time::{Duration, Instant};
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
-    let mut cmd = bin();
-    cmd.args(["serve", "--checkpoint"])
-        .arg(root.join("policies/fusion-lite"))
-        .args(["--listen", "127.0.0.1:0", "--metrics-listen", ""])
-        .args(["--shutdown-grace-s", "1"])
-        .stderr(std::process::Stdio::null());
+    let mut cmd = testkit::policy_server(
+        env!("CARGO_BIN_EXE_safepicking"),
+        &root.join("policies/fusion-lite"),
+        "",
+    );
+    cmd.args(["--shutdown-grace-s", "1"]);
     // Its stdout stays open (`_out`) for what it prints at shutdown.
     let testkit::Announced {
         mut child,

@@ -44,7 +44,7 @@ fn the_prometheus_config_and_rules_pass_promtool_and_their_unit_tests() {
         .args(["check", "config", "prometheus.yml"])
         .current_dir(&dir));
     let text = String::from_utf8_lossy(&out.stdout);
-    assert!(text.contains("1 rule files found"), "{text}");
+    testkit::assert_contains(&text, &["1 rule files found"]);
     run(promtool()
         .args(["check", "rules", "rules.yml"])
         .current_dir(&dir));
@@ -162,11 +162,8 @@ fn the_kubernetes_manifests_validate_offline() {
         .arg(root().join("deploy/tests/check_k8s.py"))
         .arg(root()));
     let text = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        text.contains("resources valid against Kubernetes"),
-        "{text}"
-    );
-    assert!(text.contains("5 workloads annotated"), "{text}");
+    testkit::assert_contains(&text, &["resources valid against Kubernetes"]);
+    testkit::assert_contains(&text, &["5 workloads annotated"]);
 }
 
 // ---------------------------------------------------------------------------
@@ -296,19 +293,13 @@ fn tiny_experiment(dir: &Path) -> PathBuf {
     let p = dir.join("experiment.toml");
     std::fs::write(
         &p,
-        r#"transport = "grpc"
+        format!(
+            r#"transport = "grpc"
 metrics_every_s = 1.0
 
 [replay]
 checkpoint_every_s = 5
-[replay.table]
-capacity = 5000
-sample_batch = 16
-[replay.table.limiter]
-samples_per_insert = 16.0
-min_size_to_sample = 64
-error_buffer = 320.0
-
+{table}
 [learner]
 model = "fusion-lite"
 batch = 16
@@ -323,6 +314,8 @@ piles = 20
 every = 20
 piles = 4
 "#,
+            table = testkit::tiny_table("replay.")
+        ),
     )
     .unwrap();
     p

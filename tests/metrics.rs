@@ -23,11 +23,11 @@ fn probe(url: &str) -> (bool, String) {
 #[test]
 fn the_policy_server_serves_linted_metrics_and_health_answers() {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
-    let mut cmd = bin();
-    cmd.args(["serve", "--checkpoint"])
-        .arg(root.join("policies/fusion-lite"))
-        .args(["--listen", "127.0.0.1:0", "--metrics-listen", "127.0.0.1:0"])
-        .stderr(Stdio::null());
+    let cmd = testkit::policy_server(
+        env!("CARGO_BIN_EXE_safepicking"),
+        &root.join("policies/fusion-lite"),
+        "127.0.0.1:0",
+    );
     let mut a = testkit::spawn_announcing(cmd, &["policy listening on ", "metrics on "]);
     let url = a.values[1].trim().to_string();
     let text = testkit::scrape(&url);
@@ -74,7 +74,7 @@ fn the_evaluator_serves_linted_metrics_before_any_parameters() {
     };
     let text = testkit::scrape(&url);
     testkit::promtool_check(&text);
-    assert!(text.contains("safepicking_eval_up 1"), "{text}");
+    testkit::assert_contains(&text, &["safepicking_eval_up 1"]);
     assert!(probe(&url.replace("/metrics", "/ready")).0);
     let _ = child.kill();
     let _ = child.wait();

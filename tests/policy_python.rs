@@ -3,9 +3,8 @@
 //! which `make test` runs): same Q-values and action as the network itself;
 //! the example script plans a pile; a bad checkpoint is a clear error.
 
-use std::io::BufRead;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 
 use learner::dqn::{Dqn, DqnConfig};
 use qnet::{ModelKind, NetConfig};
@@ -28,32 +27,10 @@ fn python() -> PathBuf {
     p
 }
 
-struct Served {
-    child: Child,
-    addr: String,
-}
-
-impl Drop for Served {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn serve(checkpoint: &Path) -> Served {
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_safepicking"));
-    cmd.args(["serve", "--checkpoint", checkpoint.to_str().unwrap()])
-        .args(["--listen", "127.0.0.1:0", "--metrics-listen", ""])
-        .stderr(Stdio::null());
-    let a = testkit::spawn_announcing(cmd, &["policy listening on "]);
-    let (child, mut out, addr) = (a.child, a.out, a.values[0].clone());
-    std::thread::spawn(move || {
-        let mut sink = String::new();
-        while out.read_line(&mut sink).map(|n| n > 0).unwrap_or(false) {
-            sink.clear();
-        }
-    });
-    Served { child, addr }
+/// The policy server on `checkpoint`; `.values[0]` is its address.
+fn serve(checkpoint: &Path) -> testkit::Serving {
+    let cmd = testkit::policy_server(env!("CARGO_BIN_EXE_safepicking"), checkpoint, "");
+    testkit::serve_announcing(cmd, &["policy listening on "])
 }
 
 fn run_python(args: &[&str]) -> String {
@@ -82,16 +59,8 @@ fn the_python_client_gets_the_network_s_own_answers_and_plans_a_pile() {
     let obs = qnet::batch::synthetic_observation(&mut rng, 8, 7);
     let q = dqn.online.q_values_one(&obs).unwrap();
     let action = policy::server::best_action(&q, &[]);
-    let n = 128 * 128;
     let case = serde_json::json!({
-        "observation": {
-            "grasp_xy": obs.grasp_xy,
-            "heights": &obs.heightmap[..n],
-            "target_mask": obs.heightmap[n..].iter().map(|v| u8::from(*v > 0.5)).collect::<Vec<_>>(),
-            "objects": obs.objects,
-            "object_mask": obs.object_mask,
-            "ee_history": obs.ee_history,
-        },
+        "observation": obs.to_json(),
         "q_values": q,
         "action": action,
         "version": dqn.iteration,
@@ -104,10 +73,10 @@ fn the_python_client_gets_the_network_s_own_answers_and_plans_a_pile() {
     let check = root().join("python/tests/check_server.py");
     let out = run_python(&[
         check.to_str().unwrap(),
-        &server.addr,
+        &server.values[0],
         case_path.to_str().unwrap(),
     ]);
-    assert!(out.contains("python client: ok"), "{out}");
+    testkit::assert_contains(&out, &["python client: ok"]);
 
     // The example: a pile's scene from the CLI, then Act and Plan.
     let scene = dir.path().join("scene.json");
@@ -127,13 +96,10 @@ fn the_python_client_gets_the_network_s_own_answers_and_plans_a_pile() {
     let example = root().join("python/examples/plan_pile.py");
     let out = run_python(&[
         example.to_str().unwrap(),
-        &server.addr,
+        &server.values[0],
         scene.to_str().unwrap(),
     ]);
-    assert!(
-        out.contains("plan for pile") && out.contains("step  1"),
-        "{out}"
-    );
+    testkit::assert_contains(&out, &["plan for pile", "step  1"]);
 }
 
 #[test]
@@ -146,6 +112,6 @@ fn a_checkpoint_that_does_not_load_is_a_clear_error_at_start() {
         .unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("no complete checkpoint"), "{err}");
+    testkit::assert_contains(&err, &["no complete checkpoint"]);
     assert!(!err.contains("panicked"), "{err}");
 }

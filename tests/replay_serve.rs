@@ -15,18 +15,7 @@ fn obs() -> PackedObservation {
 }
 
 fn steps(episode: u64) -> Vec<InsertStep> {
-    (0..3)
-        .map(|t| InsertStep {
-            episode,
-            step: t,
-            observation: (t == 0).then(obs),
-            action: 1,
-            reward: -0.1,
-            terminal: t == 2,
-            next_observation: (t < 2).then(obs),
-            policy_version: 1,
-        })
-        .collect()
+    InsertStep::episode(episode, 3, -0.1, 1, |_| obs())
 }
 
 struct Proc {
@@ -97,7 +86,7 @@ fn serve_with_token_metrics_and_checkpoint_on_sigterm() {
     drop(anon);
     let m = testkit::scrape(&p.metrics);
     testkit::promtool_check(&m);
-    assert!(m.contains("safepicking_replay_inserts_total 3"), "{m}");
+    testkit::assert_contains(&m, &["safepicking_replay_inserts_total 3"]);
     let ready = format!("{}/ready", p.metrics.trim_end_matches("/metrics"));
     let (code, _) = svc::telemetry::get(&ready, Duration::from_secs(5)).unwrap();
     assert_eq!(code, 200, "{ready}");
@@ -113,7 +102,7 @@ fn serve_with_token_metrics_and_checkpoint_on_sigterm() {
     );
     drop(c);
     let rest = sigterm_and_wait(p);
-    assert!(rest.contains("final checkpoint"), "{rest}");
+    testkit::assert_contains(&rest, &["final checkpoint"]);
 
     // A restart restores the data and the counters.
     let p = spawn(&config);
@@ -174,10 +163,7 @@ fn a_bad_configuration_is_refused_at_start() {
         .unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        err.contains("capasity") && err.contains("bad.toml"),
-        "{err}"
-    );
+    testkit::assert_contains(&err, &["capasity", "bad.toml"]);
     std::fs::write(&config, "[table.limiter]\nerror_buffer = 1.0\n").unwrap();
     let out = Command::new(env!("CARGO_BIN_EXE_safepicking"))
         .args(["replay", "serve", "--config", config.to_str().unwrap()])

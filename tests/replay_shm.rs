@@ -2,8 +2,7 @@
 //! with SIGKILL mid-stream, and a replay service process killed under a
 //! writer, then restarted.
 
-use std::io::BufRead;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::atomic::Ordering::{self, Relaxed};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -18,6 +17,14 @@ fn service(tag: &str) -> String {
     format!("safepicking/test-{tag}-{}", std::process::id())
 }
 
+/// The default shared-memory config on a [`service`] of its own.
+fn shm_config(tag: &str) -> ShmConfig {
+    ShmConfig {
+        service: service(tag),
+        ..ShmConfig::default()
+    }
+}
+
 fn obs(tag: f32) -> PackedObservation {
     let mut o = testkit::full_observation(3);
     o.objects[8] = tag;
@@ -25,18 +32,7 @@ fn obs(tag: f32) -> PackedObservation {
 }
 
 fn episode(id: u64, len: u32) -> Vec<InsertStep> {
-    (0..len)
-        .map(|t| InsertStep {
-            episode: id,
-            step: t,
-            observation: (t == 0).then(|| obs(0.0)),
-            action: t,
-            reward: -0.1,
-            terminal: t + 1 == len,
-            next_observation: (t + 1 < len).then(|| obs((t + 1) as f32)),
-            policy_version: 3,
-        })
-        .collect()
+    InsertStep::episode(id, len, -0.1, 3, |t| obs(t as f32))
 }
 
 fn wait_until(what: &str, limit: Duration, mut f: impl FnMut() -> bool) {
@@ -47,26 +43,31 @@ fn wait_until(what: &str, limit: Duration, mut f: impl FnMut() -> bool) {
     }
 }
 
+fn limiter(
+    samples_per_insert: f64,
+    min_size_to_sample: u64,
+    error_buffer: f64,
+) -> replay::limiter::RateLimiterConfig {
+    replay::limiter::RateLimiterConfig {
+        samples_per_insert,
+        min_size_to_sample,
+        error_buffer,
+    }
+}
+
 /// A table whose rate limiter never blocks.
 fn no_limit_table() -> TableConfig {
     TableConfig {
         capacity: 50_000,
-        limiter: replay::limiter::RateLimiterConfig {
-            samples_per_insert: 16.0,
-            min_size_to_sample: 1,
-            error_buffer: 1e15,
-        },
+        limiter: limiter(16.0, 1, 1e15),
         ..TableConfig::default()
     }
 }
 
 #[test]
 fn a_writer_killed_mid_stream_leaves_whole_transitions_and_is_cleaned_up() {
-    let cfg = ShmConfig {
-        service: service("kill-writer"),
-        cleanup_interval_s: 0.1,
-        ..ShmConfig::default()
-    };
+    let mut cfg = shm_config("kill-writer");
+    cfg.cleanup_interval_s = 0.1;
     let table = Arc::new(Table::new(no_limit_table()).unwrap());
     let ingest = ShmIngest::start(table.clone(), cfg.clone()).unwrap();
     let stats = ingest.stats();
@@ -124,35 +125,21 @@ fn a_writer_killed_mid_stream_leaves_whole_transitions_and_is_cleaned_up() {
     ingest.stop();
 }
 
-struct Server {
-    child: Child,
-    grpc: String,
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn serve(config: &std::path::Path) -> Server {
+/// The replay service on `config`; `.values[0]` is its gRPC address.
+fn serve(config: &std::path::Path) -> testkit::Serving {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_safepicking"));
     cmd.args(["replay", "serve", "--config", config.to_str().unwrap()])
         .stderr(Stdio::null());
-    let a = testkit::spawn_announcing(
+    testkit::serve_announcing(
         cmd,
         &["replay listening on ", "shm ingest on iceoryx2 service"],
-    );
-    let (child, mut out, grpc) = (a.child, a.out, format!("http://{}", a.values[0]));
-    std::thread::spawn(move || {
-        // Keep draining stdout so the server never blocks on it.
-        let mut sink = String::new();
-        while out.read_line(&mut sink).map(|n| n > 0).unwrap_or(false) {
-            sink.clear();
-        }
-    });
-    Server { child, grpc }
+    )
+}
+
+/// A gRPC client of a service started by [`serve`].
+fn client(server: &testkit::Serving) -> BlockingClient {
+    let addr = format!("http://{}", server.values[0]);
+    BlockingClient::connect(&addr, ClientConfig::default()).unwrap()
 }
 
 #[test]
@@ -178,13 +165,13 @@ fn a_killed_service_never_blocks_its_writer_and_a_restarted_one_is_found() {
     for s in episode(1, 3) {
         w.insert(&s).unwrap();
     }
-    let mut c = BlockingClient::connect(&server.grpc, ClientConfig::default()).unwrap();
+    let mut c = client(&server);
     wait_until("the first episode", Duration::from_secs(10), || {
         c.info().unwrap().size == 3
     });
-    drop(server); // SIGKILL: the subscriber dies with its queue
-                  // The writer fills the dead queue, then fails within its timeout each
-                  // time; it never hangs.
+    // SIGKILL: the subscriber dies with its queue. The writer fills the
+    // dead queue, then fails within its timeout each time; it never hangs.
+    drop(server);
     let t = Instant::now();
     let mut failed = false;
     for (e, steps) in (10..200).map(|e| (e, episode(e, 3))) {
@@ -206,7 +193,7 @@ fn a_killed_service_never_blocks_its_writer_and_a_restarted_one_is_found() {
     for s in episode(100, 4) {
         w.insert(&s).unwrap();
     }
-    let mut c = BlockingClient::connect(&server.grpc, ClientConfig::default()).unwrap();
+    let mut c = client(&server);
     wait_until(
         "the episode after the restart",
         Duration::from_secs(10),
@@ -219,20 +206,13 @@ fn a_killed_service_never_blocks_its_writer_and_a_restarted_one_is_found() {
 /// to starve a second writer completely (its sends timed out).
 #[test]
 fn a_rate_limited_ingest_serves_every_writer_in_turn() {
-    let cfg = ShmConfig {
-        service: service("fair"),
-        send_timeout_s: 10.0,
-        ..ShmConfig::default()
-    };
+    let mut cfg = shm_config("fair");
+    cfg.send_timeout_s = 10.0;
     let table = Arc::new(
         Table::new(TableConfig {
             capacity: 5000,
             sample_batch: 16,
-            limiter: replay::limiter::RateLimiterConfig {
-                samples_per_insert: 16.0,
-                min_size_to_sample: 32,
-                error_buffer: 320.0,
-            },
+            limiter: limiter(16.0, 32, 320.0),
             ..TableConfig::default()
         })
         .unwrap(),

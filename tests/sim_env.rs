@@ -252,24 +252,8 @@ fn heuristic_disturbs_less_than_naive_on_50_evaluation_piles() {
     generate_into(&cache, &seeds, &|| {}).unwrap();
     let source = PileSource::Cache(cache);
     let cfg = EnvConfig::default();
-    let naive = evaluate(
-        "naive",
-        &source,
-        &cfg,
-        &seeds,
-        |e, s| Baseline::Naive.run(e, s),
-        &|| {},
-    )
-    .unwrap();
-    let heur = evaluate(
-        "heuristic",
-        &source,
-        &cfg,
-        &seeds,
-        |e, s| Baseline::Heuristic.run(e, s),
-        &|| {},
-    )
-    .unwrap();
+    let naive = run_baseline(Baseline::Naive, &source, &cfg, &seeds);
+    let heur = run_baseline(Baseline::Heuristic, &source, &cfg, &seeds);
     assert!(
         naive.episodes >= 35,
         "only {} of 50 piles gave an episode",
@@ -418,28 +402,42 @@ fn with_a_breaking_suction_a_drop_ends_the_episode_with_the_penalty() {
     assert!((info.episode_return - out.reward).abs() < 1e-6);
     assert!(env.step(up).is_err(), "the episode is over");
     // The evaluation counts it as a failed extraction.
-    let s = evaluate(
-        "heuristic",
+    let s = run_baseline(
+        Baseline::Heuristic,
         &PileSource::Cache(PileCache::new(dir.path(), ycb7(), PileConfig::default()).unwrap()),
         &weak,
         &[seed],
-        |e, s| Baseline::Heuristic.run(e, s),
-        &|| {},
-    )
-    .unwrap();
+    );
     assert_eq!((s.target_out_rate, s.suction_lost_rate), (0.0, 1.0));
+}
+
+/// Evaluates `baseline` (named by its `--method` name) on `seeds`.
+fn run_baseline(
+    baseline: Baseline,
+    source: &PileSource,
+    cfg: &EnvConfig,
+    seeds: &[u64],
+) -> sim::eval::EvalSummary {
+    let name = format!("{baseline:?}").to_lowercase();
+    evaluate(&name, source, cfg, seeds, |e, s| baseline.run(e, s), &|| {}).unwrap()
+}
+
+/// The default environment with pose noise of a fixed `scale` and miss
+/// threshold `miss` (each range a single value).
+fn with_noise(scale: f32, miss: f32) -> EnvConfig {
+    EnvConfig {
+        noise: Some(sim::observation::NoiseConfig {
+            scale: [scale, scale],
+            miss_threshold: [miss, miss],
+        }),
+        ..EnvConfig::default()
+    }
 }
 
 #[test]
 fn pose_rows_are_estimated_once_per_episode() {
     let dir = tempfile::tempdir().unwrap();
-    let noisy = EnvConfig {
-        noise: Some(sim::observation::NoiseConfig {
-            scale: [1.0, 1.0],
-            miss_threshold: [0.0, 0.0],
-        }),
-        ..EnvConfig::default()
-    };
+    let noisy = with_noise(1.0, 0.0);
     let mut exact = env_in(dir.path(), EnvConfig::default());
     let mut env = env_in(dir.path(), noisy);
     let seed = (9000..9020).find(|s| env.reset(*s).is_ok()).unwrap();
@@ -488,13 +486,7 @@ fn pose_rows_are_estimated_once_per_episode() {
 fn the_target_row_can_be_missed_under_noise() {
     let dir = tempfile::tempdir().unwrap();
     // Every object is below a miss threshold of 1: no row at all.
-    let blind = EnvConfig {
-        noise: Some(sim::observation::NoiseConfig {
-            scale: [0.0, 0.0],
-            miss_threshold: [1.0, 1.0],
-        }),
-        ..EnvConfig::default()
-    };
+    let blind = with_noise(0.0, 1.0);
     let (mut env, seed) = push_scene(dir.path());
     let obs = env.reset(seed).unwrap();
     assert!(obs.object_mask[0] && obs.objects[0] == 1.0);

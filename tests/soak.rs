@@ -73,5 +73,5 @@ fn a_soak_with_faults_loses_no_covered_step_and_training_goes_on() {
         r["last_iteration"].as_u64().unwrap() > r["first_iteration"].as_u64().unwrap(),
         "{stderr}"
     );
-    assert!(stdout.contains("checked, 0 lost;"), "{stdout}");
+    testkit::assert_contains(&stdout, &["checked, 0 lost;"]);
 }

@@ -4,7 +4,7 @@
 
 use std::io::{BufRead, BufReader, Read};
 use std::path::Path;
-use std::process::{Command, Stdio};
+use std::process::{Child, ChildStderr, Command, Stdio};
 use std::time::Duration;
 
 fn config(dir: &Path, iterations: u64) -> std::path::PathBuf {
@@ -27,14 +27,7 @@ metrics_listen = "127.0.0.1:0"
 [replay]
 listen = "127.0.0.1:0"
 metrics_listen = "127.0.0.1:0"
-[replay.table]
-capacity = 5000
-sample_batch = 16
-[replay.table.limiter]
-samples_per_insert = 16.0
-min_size_to_sample = 64
-error_buffer = 320.0
-[replay.shm]
+{table}[replay.shm]
 service = "safepicking/test-train-{pid}"
 
 [learner]
@@ -57,38 +50,66 @@ pile_dir = "{eval_piles}"
             piles = dir.join("piles").display(),
             eval_piles = dir.join("eval-piles").display(),
             pid = std::process::id(),
+            table = testkit::tiny_table("replay."),
         ),
     )
     .unwrap();
     p
 }
 
+/// `safepicking train --config cfg ARGS` with standard error piped (the
+/// progress lines the tests react to, returned) and standard output as given.
+fn spawn_train(
+    cfg: &Path,
+    args: &[&str],
+    stdout: Stdio,
+) -> (Child, std::io::Lines<BufReader<ChildStderr>>) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_safepicking"))
+        .args(["train", "--config", cfg.to_str().unwrap()])
+        .args(args)
+        .stdout(stdout)
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let err = BufReader::new(child.stderr.take().unwrap()).lines();
+    (child, err)
+}
+
+/// The pid announced by a line `"{prefix}PID)"`.
+fn announced_pid(line: &str, prefix: &str) -> Option<i32> {
+    line.strip_prefix(prefix)
+        .map(|rest| rest.trim_end_matches(')').parse().unwrap())
+}
+
+/// The iteration of a learner progress line (`it N ...`).
+fn iteration(line: &str) -> Option<u64> {
+    let it = line.strip_prefix("it ")?.split(' ').next()?;
+    it.parse().ok()
+}
+
+fn sigkill(pid: i32) {
+    // SAFETY: kill(2) on a pid this test read from the launcher's output.
+    unsafe {
+        libc::kill(pid, libc::SIGKILL);
+    }
+}
+
 /// Runs `train`; scrapes every metrics endpoint it announces once the
 /// learner is running. Returns (stdout, each endpoint's announcement and
 /// scrape).
 fn train(cfg: &Path, iterations: u64) -> (String, Vec<(String, String)>) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_safepicking"))
-        .args(["train", "--config", cfg.to_str().unwrap()])
-        .args(["--iterations", &iterations.to_string()])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let err = BufReader::new(child.stderr.take().unwrap());
+    let iterations = iterations.to_string();
+    let (mut child, err) = spawn_train(cfg, &["--iterations", &iterations], Stdio::piped());
     let mut urls = Vec::new();
     let mut scraped = Vec::new();
     let mut log = Vec::new();
-    for line in err.lines() {
+    for line in err {
         let line = line.unwrap();
         if let Some((what, u)) = line.split_once(" metrics on ") {
             urls.push((what.to_string(), u.trim().to_string()));
         }
         // Every process's endpoint, once the learner is training.
-        if scraped.is_empty()
-            && line.starts_with("it ")
-            && !line.starts_with("it 0 ")
-            && urls.len() >= 3
-        {
+        if scraped.is_empty() && iteration(&line).is_some_and(|i| i > 0) && urls.len() >= 3 {
             for (what, u) in &urls {
                 scraped.push((what.clone(), testkit::scrape(u)));
             }
@@ -129,8 +150,8 @@ fn a_learner_and_an_actor_process_train_and_resume() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = config(dir.path(), 200);
     let (out, metrics) = train(&cfg, 200);
-    assert!(out.contains("it 200 "), "{out}");
-    assert!(out.contains("| v200 |"), "{out}");
+    testkit::assert_contains(&out, &["it 200 "]);
+    testkit::assert_contains(&out, &["| v200 |"]);
     // Each endpoint's text passes Prometheus's own linter and carries its
     // families (the replay service runs in the launcher's process, behind
     // its own endpoint).
@@ -220,7 +241,7 @@ fn a_learner_and_an_actor_process_train_and_resume() {
 
     // A restart continues from the checkpoints where it stopped.
     let (out, _) = train(&cfg, 250);
-    assert!(out.contains("it 250 "), "{out}");
+    testkit::assert_contains(&out, &["it 250 "]);
     let rows = fleet::read_metrics(&run).unwrap();
     let started = column(&rows, "started_at");
     assert_eq!(*started.last().unwrap(), 200.0, "{started:?}");
@@ -256,18 +277,12 @@ fn the_documented_configs_parse_and_the_training_one_holds_the_defaults() {
             .to_string()
     };
     let e = refused("[learner]\nbatch = 64\n");
-    assert!(
-        e.contains("learner.batch") && e.contains("sample_batch"),
-        "{e}"
-    );
+    testkit::assert_contains(&e, &["learner.batch", "sample_batch"]);
     // The evaluation actor's piles (validation piles from 8000 by default)
     // may not be piles the actors train on.
     assert_eq!(cfg.eval.first_pile, 8000);
     let e = refused("[actor]\npiles = 8010\n");
-    assert!(
-        e.contains("overlap the actors' training piles 0..8010"),
-        "{e}"
-    );
+    testkit::assert_contains(&e, &["overlap the actors' training piles 0..8010"]);
     std::fs::write(&bad, "[actor]\npiles = 8000\n").unwrap();
     fleet::TrainConfig::load(&bad).unwrap().validate().unwrap();
     std::fs::write(&bad, "[actor]\npiles = 8010\n[eval]\nfirst_pile = 9000\n").unwrap();
@@ -283,31 +298,19 @@ fn the_documented_configs_parse_and_the_training_one_holds_the_defaults() {
 fn an_actor_killed_with_sigkill_is_restarted_and_training_goes_on() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = config(dir.path(), 150);
-    let mut child = Command::new(env!("CARGO_BIN_EXE_safepicking"))
-        .args(["train", "--config", cfg.to_str().unwrap()])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let err = BufReader::new(child.stderr.take().unwrap());
+    let (mut child, err) = spawn_train(&cfg, &[], Stdio::piped());
     let (mut first_pid, mut killed, mut restarted) = (None, false, false);
     let mut log = Vec::new();
-    for line in err.lines() {
+    for line in err {
         let line = line.unwrap();
-        if let Some(rest) = line.strip_prefix("actor 0 started (pid ") {
-            let pid: i32 = rest.trim_end_matches(')').parse().unwrap();
-            if killed {
-                restarted = true;
-            } else {
-                first_pid = Some(pid);
-            }
+        if let Some(pid) = announced_pid(&line, "actor 0 started (pid ") {
+            restarted |= killed;
+            first_pid = first_pid.or(Some(pid));
         }
         // Once the learner is training, kill the actor mid-run.
-        if !killed && line.starts_with("it ") && !line.starts_with("it 0 ") {
+        if !killed && iteration(&line).is_some_and(|i| i > 0) {
             if let Some(pid) = first_pid {
-                unsafe {
-                    libc::kill(pid, libc::SIGKILL);
-                }
+                sigkill(pid);
                 killed = true;
             }
         }
@@ -315,10 +318,7 @@ fn an_actor_killed_with_sigkill_is_restarted_and_training_goes_on() {
     }
     let out = finish(&mut child, &log);
     assert!(killed && restarted, "{}", log.join("\n"));
-    assert!(
-        out.contains("it 150 ") && out.contains("restarts 1"),
-        "{out}"
-    );
+    testkit::assert_contains(&out, &["it 150 ", "restarts 1"]);
     // The restarted actor counts from 0; the run's env_steps does not go back.
     let rows = fleet::read_metrics(&dir.path().join("run")).unwrap();
     let steps = column(&rows, "env_steps");
@@ -329,25 +329,15 @@ fn an_actor_killed_with_sigkill_is_restarted_and_training_goes_on() {
 fn a_launcher_killed_with_sigkill_takes_its_actors_along_and_resumes_from_checkpoints() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = config(dir.path(), 400);
-    let mut child = Command::new(env!("CARGO_BIN_EXE_safepicking"))
-        .args(["train", "--config", cfg.to_str().unwrap()])
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let err = BufReader::new(child.stderr.take().unwrap());
+    let (mut child, err) = spawn_train(&cfg, &[], Stdio::null());
     let mut actor_pid = None;
-    for line in err.lines() {
+    for line in err {
         let line = line.unwrap();
-        if let Some(rest) = line.strip_prefix("actor 0 started (pid ") {
-            actor_pid = Some(rest.trim_end_matches(')').parse::<i32>().unwrap());
-        }
+        actor_pid = actor_pid.or(announced_pid(&line, "actor 0 started (pid "));
         // Past the first learner checkpoint (iteration 100): kill everything.
-        if let Some(it) = line.strip_prefix("it ").and_then(|l| l.split(' ').next()) {
-            if it.parse::<u64>().unwrap() >= 110 {
-                child.kill().unwrap();
-                break;
-            }
+        if iteration(&line).is_some_and(|i| i >= 110) {
+            child.kill().unwrap();
+            break;
         }
     }
     child.wait().unwrap();
@@ -363,7 +353,7 @@ fn a_launcher_killed_with_sigkill_takes_its_actors_along_and_resumes_from_checkp
     }
     // The next run resumes from the last learner checkpoint.
     let (out, _) = train(&cfg, 150);
-    assert!(out.contains("it 150 "), "{out}");
+    testkit::assert_contains(&out, &["it 150 "]);
     let rows = fleet::read_metrics(&dir.path().join("run")).unwrap();
     assert_eq!(*column(&rows, "started_at").last().unwrap(), 100.0);
     // The resumed launch counts its actors' steps on from the first's.
@@ -380,37 +370,22 @@ fn a_replay_service_killed_with_sigkill_comes_back_from_its_checkpoint() {
         .unwrap()
         .replace("[replay]\n", "[replay]\ncheckpoint_every_s = 1\n");
     std::fs::write(&cfg, text).unwrap();
-    let mut child = Command::new(env!("CARGO_BIN_EXE_safepicking"))
-        .args(["train", "--config", cfg.to_str().unwrap()])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let err = BufReader::new(child.stderr.take().unwrap());
+    let (mut child, err) = spawn_train(&cfg, &[], Stdio::piped());
     let (mut pid, mut killed, mut back) = (None, false, false);
     let mut log = Vec::new();
-    for line in err.lines() {
+    for line in err {
         let line = line.unwrap();
-        if let Some(rest) = line.strip_prefix("replay service started (pid ") {
-            pid = Some(rest.trim_end_matches(')').parse::<i32>().unwrap());
-        }
+        pid = pid.or(announced_pid(&line, "replay service started (pid "));
         back |= line.starts_with("replay service restarted");
-        if let Some(it) = line.strip_prefix("it ").and_then(|l| l.split(' ').next()) {
-            if !killed && it.parse::<u64>().unwrap() >= 120 {
-                unsafe {
-                    libc::kill(pid.unwrap(), libc::SIGKILL);
-                }
-                killed = true;
-            }
+        if !killed && iteration(&line).is_some_and(|i| i >= 120) {
+            sigkill(pid.unwrap());
+            killed = true;
         }
         log.push(line);
     }
     let out = finish(&mut child, &log);
     assert!(killed && back, "{}", log.join("\n"));
-    assert!(
-        out.contains("it 250 ") && out.contains("replay restarts 1"),
-        "{out}"
-    );
+    testkit::assert_contains(&out, &["it 250 ", "replay restarts 1"]);
 }
 
 #[test]
@@ -430,8 +405,10 @@ fn replay_learner_and_actor_as_three_processes_over_grpc() {
     let replay_cfg = dir.path().join("replay.toml");
     std::fs::write(
         &replay_cfg,
-        "listen = \"127.0.0.1:0\"\nmetrics_listen = \"\"\n[table]\ncapacity = 5000\nsample_batch = 16\n\
-         [table.limiter]\nsamples_per_insert = 16.0\nmin_size_to_sample = 64\nerror_buffer = 320.0\n",
+        format!(
+            "listen = \"127.0.0.1:0\"\nmetrics_listen = \"\"\n{}",
+            testkit::tiny_table("")
+        ),
     )
     .unwrap();
     let exe = env!("CARGO_BIN_EXE_safepicking");
@@ -538,9 +515,9 @@ fn replay_learner_and_actor_as_three_processes_over_grpc() {
     let _ = actor.wait();
     let _ = replay.wait();
     assert!(status.success(), "{err}");
-    assert!(
-        err.contains("learner resumed") && err.contains("learner stopped at iteration 30"),
-        "{err}"
+    testkit::assert_contains(
+        &err,
+        &["learner resumed", "learner stopped at iteration 30"],
     );
     assert!(dir
         .path()

@@ -380,8 +380,7 @@ pub fn run(
     let mut next_episode = episode_id_base(cfg.seed);
     let mut pile_cursor = cfg.seed % cfg.piles;
     let mut recent: VecDeque<(f32, f32, bool)> = VecDeque::new();
-    let started = Instant::now();
-    let mut last_report = Instant::now();
+    let mut reporter = Reporter::new();
     let send_waits =
         || svc::retry::exponential(Duration::from_millis(100), Duration::from_secs(5), None);
     let mut waits = send_waits();
@@ -400,15 +399,7 @@ pub fn run(
         }
         let Some(q_net) = net.as_ref() else {
             std::thread::sleep(Duration::from_millis(20));
-            report(
-                &mut st,
-                params,
-                &started,
-                &mut last_report,
-                buffer.len(),
-                &recent,
-                &mut on_status,
-            );
+            reporter.tick(&mut st, params, buffer.len(), &recent, &mut on_status);
             continue;
         };
         let version = st.version.unwrap_or(0);
@@ -500,15 +491,7 @@ pub fn run(
                 st.steps_dropped += 1;
             }
         }
-        report(
-            &mut st,
-            params,
-            &started,
-            &mut last_report,
-            buffer.len(),
-            &recent,
-            &mut on_status,
-        );
+        reporter.tick(&mut st, params, buffer.len(), &recent, &mut on_status);
     }
     Ok(st)
 }
@@ -551,30 +534,48 @@ fn load(net: &mut Option<QNet>, blob: &[u8], num_classes: usize) -> Result<()> {
     Ok(())
 }
 
-fn report(
-    st: &mut ActorStatus,
-    params: &Parameters,
-    started: &Instant,
-    last: &mut Instant,
-    buffered: usize,
-    recent: &VecDeque<(f32, f32, bool)>,
-    on_status: &mut impl FnMut(&ActorStatus),
-) {
-    if last.elapsed() < Duration::from_secs(1) {
-        return;
+/// Produces the actor's status at most once a second.
+struct Reporter {
+    started: Instant,
+    last: Instant,
+}
+
+impl Reporter {
+    fn new() -> Self {
+        let now = Instant::now();
+        Self {
+            started: now,
+            last: now,
+        }
     }
-    *last = Instant::now();
-    st.buffered = buffered;
-    st.policy_lag = params
-        .latest_version()
-        .zip(st.version)
-        .map_or(0, |(l, v)| l.saturating_sub(v));
-    st.env_steps_per_s = st.env_steps as f64 / started.elapsed().as_secs_f64().max(1e-9);
-    if !recent.is_empty() {
-        let n = recent.len() as f64;
-        st.mean_return = recent.iter().map(|r| r.0 as f64).sum::<f64>() / n;
-        st.mean_translation = recent.iter().map(|r| r.1 as f64).sum::<f64>() / n;
-        st.target_out_rate = recent.iter().filter(|r| r.2).count() as f64 / n;
+
+    /// Completes `st` and hands it to `on_status`, if a second has passed
+    /// since the last time.
+    fn tick(
+        &mut self,
+        st: &mut ActorStatus,
+        params: &Parameters,
+        buffered: usize,
+        recent: &VecDeque<(f32, f32, bool)>,
+        on_status: &mut impl FnMut(&ActorStatus),
+    ) {
+        let (started, last) = (&self.started, &mut self.last);
+        if last.elapsed() < Duration::from_secs(1) {
+            return;
+        }
+        *last = Instant::now();
+        st.buffered = buffered;
+        st.policy_lag = params
+            .latest_version()
+            .zip(st.version)
+            .map_or(0, |(l, v)| l.saturating_sub(v));
+        st.env_steps_per_s = st.env_steps as f64 / started.elapsed().as_secs_f64().max(1e-9);
+        if !recent.is_empty() {
+            let n = recent.len() as f64;
+            st.mean_return = recent.iter().map(|r| r.0 as f64).sum::<f64>() / n;
+            st.mean_translation = recent.iter().map(|r| r.1 as f64).sum::<f64>() / n;
+            st.target_out_rate = recent.iter().filter(|r| r.2).count() as f64 / n;
+        }
+        on_status(st);
     }
-    on_status(st);
 }

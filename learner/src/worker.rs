@@ -233,6 +233,7 @@ pub fn run(
         qnet::blob::encode(&dqn.online, dqn.iteration),
     );
     st.published_at_unix_s = unix_now();
+    let save = |dqn: &Dqn| crate::checkpoint::save(checkpoint_dir, dqn, cfg.keep_checkpoints);
     let mut c = BlockingClient::connect(replay, client)?;
     let timeout = Duration::from_secs_f64(cfg.sample_timeout_s);
     let num_actions = dqn.online.num_actions();
@@ -302,11 +303,7 @@ pub fn run(
             st.version = dqn.iteration;
         }
         if dqn.iteration.is_multiple_of(cfg.checkpoint_every) {
-            st.checkpoint = Some(crate::checkpoint::save(
-                checkpoint_dir,
-                &dqn,
-                cfg.keep_checkpoints,
-            )?);
+            st.checkpoint = Some(save(&dqn)?);
         }
         on_status(&st);
     }
@@ -315,11 +312,7 @@ pub fn run(
         .as_ref()
         .is_none_or(|p| !p.ends_with(format!("ckpt-{:010}", dqn.iteration)))
     {
-        st.checkpoint = Some(crate::checkpoint::save(
-            checkpoint_dir,
-            &dqn,
-            cfg.keep_checkpoints,
-        )?);
+        st.checkpoint = Some(save(&dqn)?);
     }
     on_status(&st);
     Ok(st)

@@ -54,17 +54,22 @@ fn batch<'a>(
     Batch::new(&ts, 7, dqn.online.num_actions(), Device::Cpu).unwrap()
 }
 
+/// Seeds libtorch and returns the test's own random stream.
+fn seeded(seed: u64) -> ChaCha8Rng {
+    tch::manual_seed(seed as i64);
+    ChaCha8Rng::seed_from_u64(seed)
+}
+
+/// A DQN on the CPU.
+fn cpu_dqn(net: NetConfig, cfg: DqnConfig) -> Dqn {
+    Dqn::new(net, cfg, Device::Cpu).unwrap()
+}
+
 #[test]
 fn updates_lower_the_loss_on_a_fixed_batch() {
     for kind in [ModelKind::Pose, ModelKind::FusionLite] {
-        tch::manual_seed(3);
-        let mut rng = ChaCha8Rng::seed_from_u64(3);
-        let mut dqn = Dqn::new(
-            NetConfig::new(kind, ActionSetKind::Paper),
-            frozen_target(),
-            Device::Cpu,
-        )
-        .unwrap();
+        let mut rng = seeded(3);
+        let mut dqn = cpu_dqn(NetConfig::new(kind, ActionSetKind::Paper), frozen_target());
         let (obs, next, ar) = transitions(&mut rng, 16, 729);
         let b = batch(&obs, &next, &ar, &dqn);
         let before = dqn.loss(&b);
@@ -85,8 +90,7 @@ fn updates_lower_the_loss_on_a_fixed_batch() {
 fn a_contextual_bandit_learns_its_optimal_actions() {
     // Two contexts that differ only in the target's x; the reward is highest
     // for a 5 cm move along +x or -x respectively (and no rotation).
-    tch::manual_seed(5);
-    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let mut rng = seeded(5);
     let base = synthetic_observation(&mut rng, 4, 7);
     let ctx: Vec<Observation> = [0.15f32, -0.15]
         .iter()
@@ -110,7 +114,7 @@ fn a_contextual_bandit_learns_its_optimal_actions() {
     net.dropout = 0.0;
     let mut cfg = DqnConfig::default();
     cfg.adam.lr = 3e-3;
-    let mut dqn = Dqn::new(net, cfg, Device::Cpu).unwrap();
+    let mut dqn = cpu_dqn(net, cfg);
     for _ in 0..400 {
         let picks: Vec<(usize, usize)> = (0..64)
             .map(|_| (rng.gen_range(0..2), rng.gen_range(0..729)))
@@ -144,15 +148,10 @@ fn a_contextual_bandit_learns_its_optimal_actions() {
 
 #[test]
 fn checkpoints_round_trip_bit_for_bit_and_continue_identically() {
-    tch::manual_seed(7);
-    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let mut rng = seeded(7);
+    let net = NetConfig::new(ModelKind::Pose, ActionSetKind::Reference);
+    let mut dqn = cpu_dqn(net, DqnConfig::default());
     let dir = tempfile::tempdir().unwrap();
-    let mut dqn = Dqn::new(
-        NetConfig::new(ModelKind::Pose, ActionSetKind::Reference),
-        DqnConfig::default(),
-        Device::Cpu,
-    )
-    .unwrap();
     let (obs, next, ar) = transitions(&mut rng, 8, 972);
     let b = batch(&obs, &next, &ar, &dqn);
     for _ in 0..3 {
@@ -202,20 +201,17 @@ fn checkpoints_round_trip_bit_for_bit_and_continue_identically() {
         .err()
         .unwrap()
         .to_string();
-    assert!(e.contains("DONE"), "{e}");
+    testkit::assert_contains(&e, &["DONE"]);
 }
 
 #[test]
 fn a_nan_loss_stops_with_a_clear_error_and_keeps_the_last_good_checkpoint() {
-    tch::manual_seed(9);
-    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let mut rng = seeded(9);
     let dir = tempfile::tempdir().unwrap();
-    let mut dqn = Dqn::new(
+    let mut dqn = cpu_dqn(
         NetConfig::new(ModelKind::Pose, ActionSetKind::Paper),
         DqnConfig::default(),
-        Device::Cpu,
-    )
-    .unwrap();
+    );
     let (obs, next, mut ar) = transitions(&mut rng, 8, 729);
     dqn.update(&batch(&obs, &next, &ar, &dqn)).unwrap();
     let good = checkpoint::save(dir.path(), &dqn, 3).unwrap();
@@ -239,18 +235,12 @@ fn a_nan_loss_stops_with_a_clear_error_and_keeps_the_last_good_checkpoint() {
 
 #[test]
 fn hard_target_copies_every_k_updates() {
-    tch::manual_seed(13);
-    let mut rng = ChaCha8Rng::seed_from_u64(13);
+    let mut rng = seeded(13);
     let cfg = DqnConfig {
         target: TargetUpdate::Hard { every: 3 },
         ..DqnConfig::default()
     };
-    let mut dqn = Dqn::new(
-        NetConfig::new(ModelKind::Conv, ActionSetKind::Paper),
-        cfg,
-        Device::Cpu,
-    )
-    .unwrap();
+    let mut dqn = cpu_dqn(NetConfig::new(ModelKind::Conv, ActionSetKind::Paper), cfg);
     let (obs, next, ar) = transitions(&mut rng, 8, 729);
     let b = batch(&obs, &next, &ar, &dqn);
     for i in 1..=3 {
@@ -270,7 +260,7 @@ fn hard_target_copies_every_k_updates() {
         .err()
         .unwrap()
         .to_string();
-    assert!(e.contains("action 729"), "{e}");
+    testkit::assert_contains(&e, &["action 729"]);
     let bad = DqnConfig {
         gamma: 1.5,
         ..DqnConfig::default()

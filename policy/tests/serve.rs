@@ -9,18 +9,13 @@ use policy::client::{observation_to_proto, PolicyClient};
 use policy::model::Worker;
 use policy::server::{serve, PolicyConfig, PolicyService};
 use policy::PolicyError;
+use testkit::grpc::InProcess;
 
 use proto::policy as pb;
 use qnet::{ModelKind, NetConfig, QNet};
 use rand::SeedableRng;
 use sim::actions::ActionSetKind;
 use tch::Device;
-
-struct Server {
-    addr: String,
-    _rt: tokio::runtime::Runtime,
-    _stop: tokio::sync::oneshot::Sender<()>,
-}
 
 fn config(token: Option<&str>) -> PolicyConfig {
     PolicyConfig {
@@ -33,26 +28,11 @@ fn config(token: Option<&str>) -> PolicyConfig {
     }
 }
 
-fn start(worker: Worker, cfg: PolicyConfig) -> Server {
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap();
-    let listener = rt
-        .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
-        .unwrap();
-    let addr = format!("http://{}", listener.local_addr().unwrap());
-    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+fn start(worker: Worker, cfg: PolicyConfig) -> InProcess {
     let service = PolicyService::new(worker, cfg);
-    rt.spawn(serve(service, listener, async {
-        let _ = rx.await;
-    }));
-    Server {
-        addr,
-        _rt: rt,
-        _stop: tx,
-    }
+    InProcess::start(false, |listener, shutdown| {
+        serve(service, listener, shutdown)
+    })
 }
 
 fn net_config() -> NetConfig {
@@ -130,17 +110,10 @@ fn answers_equal_the_network_loaded_from_a_checkpoint() {
 
 #[test]
 fn a_followed_learner_s_new_version_is_picked_up() {
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .enable_all()
-        .build()
-        .unwrap();
     let source = params::ParamSource::new();
-    let listener = rt
-        .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
-        .unwrap();
-    let learner_addr = format!("http://{}", listener.local_addr().unwrap());
-    rt.spawn(source.clone().serve(listener, std::future::pending()));
+    let learner = InProcess::start(false, |listener, shutdown| {
+        source.clone().serve(listener, shutdown)
+    });
     tch::manual_seed(2);
     let a = QNet::new(net_config(), Device::Cpu);
     tch::manual_seed(3);
@@ -148,12 +121,15 @@ fn a_followed_learner_s_new_version_is_picked_up() {
     source.publish(100, qnet::blob::encode(&a, 100));
 
     let opts = policy::run::ServeOptions {
-        source: policy::run::Source::Follow(learner_addr),
+        source: policy::run::Source::Follow(learner.addr.clone()),
         device: Device::Cpu,
         max_batch: 8,
         service: config(None),
     };
-    let worker = rt.block_on(policy::run::start_worker(&opts)).unwrap();
+    let worker = learner
+        .rt
+        .block_on(policy::run::start_worker(&opts))
+        .unwrap();
     let server = start(worker, config(None));
     let mut c = PolicyClient::connect(&server.addr, None, None).unwrap();
     let obs = observation(5);
@@ -273,13 +249,7 @@ fn malformed_requests_are_refused_counted_and_serving_goes_on() {
     let mut big = good.clone();
     big.ee_history = vec![0.0; 400_000];
     let (code2, msg) = code(c.act_raw(req(big, vec![])).unwrap_err());
-    assert!(
-        matches!(
-            code2,
-            tonic::Code::OutOfRange | tonic::Code::ResourceExhausted
-        ),
-        "{code2:?} {msg}"
-    );
+    testkit::grpc::assert_too_large(code2, &msg);
     // Still serving.
     assert!(c.act_raw(req(good, vec![])).is_ok());
     assert_eq!(metric("safepicking_policy_rejected_total"), rejected);
@@ -370,7 +340,7 @@ fn plan_rolls_the_policy_in_the_simulator_from_given_poses() {
         .unwrap_err(),
     );
     assert_eq!(code_, tonic::Code::InvalidArgument, "{msg}");
-    assert!(msg.contains("target"), "{msg}");
+    testkit::assert_contains(&msg, &["target"]);
     let far_grasp = pb::PlanRequest {
         grasp_x: grasp[0] + 10.0,
         ..req.clone()
@@ -437,34 +407,12 @@ fn tls_and_token_together() {
 
 #[test]
 fn reflection_lists_the_policy_service_only() {
-    use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
-    use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
-    use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
-    use tonic_reflection::pb::v1::ServerReflectionRequest;
     tch::manual_seed(1);
     let net = QNet::new(net_config(), Device::Cpu);
     let worker = Worker::start(Some(net), 1, "test".into(), 8, Device::Cpu);
     let server = start(worker, config(None));
-    let names = server._rt.block_on(async {
-        let ch = tonic::transport::Endpoint::from_shared(server.addr.clone())
-            .unwrap()
-            .connect()
-            .await
-            .unwrap();
-        let req = ServerReflectionRequest {
-            host: String::new(),
-            message_request: Some(MessageRequest::ListServices(String::new())),
-        };
-        let mut stream = ServerReflectionClient::new(ch)
-            .server_reflection_info(tokio_stream::iter([req]))
-            .await
-            .unwrap()
-            .into_inner();
-        let r = stream.message().await.unwrap().unwrap();
-        let Some(MessageResponse::ListServicesResponse(l)) = r.message_response else {
-            panic!("{r:?}")
-        };
-        l.service.into_iter().map(|s| s.name).collect::<Vec<_>>()
+    let names = server.rt.block_on(async {
+        testkit::grpc::list_services(testkit::grpc::channel(&server.addr).await).await
     });
     // Not the replay service or the learner's parameter source, which share
     // the descriptor set.
@@ -503,17 +451,13 @@ fn plan_stops_at_its_time_limit_and_when_its_call_goes() {
     let mut c = PolicyClient::connect(&server.addr, None, None).unwrap();
     let (code_, msg) = code(c.plan(req.clone()).unwrap_err());
     assert_eq!(code_, tonic::Code::DeadlineExceeded, "{msg}");
-    assert!(msg.contains("time limit of 0.00 s"), "{msg}");
+    testkit::assert_contains(&msg, &["time limit of 0.00 s"]);
     assert_eq!(plans_stopped(), (1, 0));
 
     // A call whose own deadline passes, and one its client abandons: the
     // simulation stops (nothing runs after) and is counted as cancelled.
     let server = start_server(policy::server::DEFAULT_PLAN_TIME_LIMIT);
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .enable_all()
-        .build()
-        .unwrap();
+    let rt = &server.rt;
     let mut raw = rt
         .block_on(pb::policy_client::PolicyClient::connect(
             server.addr.clone(),

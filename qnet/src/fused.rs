@@ -207,35 +207,23 @@ impl TokenNet {
         let tokens: usize = x.mask.iter().filter(|m| **m).count() * x.m;
         let per_token = D * D + self.layers.len() * (QKV * D + D * D + 2 * FF * D);
         let threads = threads.min((tokens * per_token / MACS_PER_THREAD).max(1));
-        run_items(
-            x.b,
-            x.m,
-            h,
-            reduce,
-            threads,
-            |bi, m0, m1, out, s: &mut Scratch| {
-                let n_obj: Vec<usize> = (0..MAX_OBJECTS)
-                    .filter(|&o| x.mask[bi * MAX_OBJECTS + o])
-                    .collect();
-                let n = n_obj.len();
-                if n == 0 {
-                    // No token: the pooled vector is zero (the libtorch path
-                    // never sees this, batches refuse observations without objects).
-                    for q in out.chunks_mut(h) {
-                        q.copy_from_slice(&self.head.b);
-                    }
-                    return;
+        let item = |bi: usize, m0: usize, m1: usize, out: &mut [f32], s: &mut Scratch| {
+            let objs: Vec<usize> = (0..MAX_OBJECTS)
+                .filter(|&o| x.mask[bi * MAX_OBJECTS + o])
+                .collect();
+            if objs.is_empty() {
+                // No token: the pooled vector is zero (the libtorch path
+                // never sees this, batches refuse observations without objects).
+                for q in out.chunks_mut(h) {
+                    q.copy_from_slice(&self.head.b);
                 }
-                let per_tile = (TILE_TOKENS / n).max(1);
-                let mut m = m0;
-                while m < m1 {
-                    let t = per_tile.min(m1 - m);
-                    let o = &mut out[(m - m0) * h..(m - m0 + t) * h];
-                    dispatch_token_tile(self, x, bi, &n_obj, m, t, o, s, isa);
-                    m += t;
-                }
-            },
-        )
+                return;
+            }
+            let per_tile = (TILE_TOKENS / objs.len()).max(1);
+            let tile = Tile::motions(bi, &objs, m0..m1, out);
+            score_item(self, x, tile, per_tile, s, isa);
+        };
+        run_items(x.b, x.m, h, reduce, threads, item)
     }
 }
 
@@ -253,23 +241,11 @@ impl FlatNet {
         let h = self.heads();
         let macs = x.b * x.m * HIDDEN * (2 * HIDDEN + h);
         let threads = threads.min((macs / MACS_PER_THREAD).max(1));
-        run_items(
-            x.b,
-            x.m,
-            h,
-            reduce,
-            threads,
-            |bi, m0, m1, out, s: &mut Scratch| {
-                let per_tile = TILE_TOKENS;
-                let mut m = m0;
-                while m < m1 {
-                    let t = per_tile.min(m1 - m);
-                    let o = &mut out[(m - m0) * h..(m - m0 + t) * h];
-                    dispatch_flat_tile(self, x, bi, m, t, o, s, isa);
-                    m += t;
-                }
-            },
-        )
+        let item = |bi: usize, m0: usize, m1: usize, out: &mut [f32], s: &mut Scratch| {
+            let tile = Tile::motions(bi, &[], m0..m1, out);
+            score_item(self, x, tile, TILE_TOKENS, s, isa);
+        };
+        run_items(x.b, x.m, h, reduce, threads, item)
     }
 }
 
@@ -358,47 +334,84 @@ where
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn dispatch_token_tile(
-    net: &TokenNet,
-    x: &TokenInputs,
+/// Motions `m0..m0 + t` of observation `bi` (with present objects `objs`;
+/// token networks only), scored into `out` (`t x H`).
+struct Tile<'a> {
     bi: usize,
-    objs: &[usize],
+    objs: &'a [usize],
     m0: usize,
     t: usize,
-    out: &mut [f32],
-    s: &mut Scratch,
-    isa: Isa,
-) {
-    match isa {
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx2Fma => {
-            // SAFETY: `Isa::Avx2Fma` is only chosen (by `detect`, or by a
-            // caller that checked) on CPUs with AVX2 and FMA.
-            unsafe { avx2::token_tile(net, x, bi, objs, m0, t, out, s) }
+    out: &'a mut [f32],
+}
+
+impl<'a> Tile<'a> {
+    fn motions(
+        bi: usize,
+        objs: &'a [usize],
+        m: std::ops::Range<usize>,
+        out: &'a mut [f32],
+    ) -> Self {
+        Tile {
+            bi,
+            objs,
+            m0: m.start,
+            t: m.len(),
+            out,
         }
-        _ => token_tile::<Portable>(net, x, bi, objs, m0, t, out, s),
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn dispatch_flat_tile(
-    net: &FlatNet,
-    x: &FlatInputs,
-    bi: usize,
-    m0: usize,
-    t: usize,
-    out: &mut [f32],
+/// A network that scores a [`Tile`] of inputs `X` with the kernels `K`.
+trait Tiled<X> {
+    fn tile<K: Kernels>(&self, x: &X, tile: Tile, s: &mut Scratch);
+}
+
+impl Tiled<TokenInputs<'_>> for TokenNet {
+    #[inline(always)]
+    fn tile<K: Kernels>(&self, x: &TokenInputs, tile: Tile, s: &mut Scratch) {
+        token_tile::<K>(self, x, tile, s)
+    }
+}
+
+impl Tiled<FlatInputs<'_>> for FlatNet {
+    #[inline(always)]
+    fn tile<K: Kernels>(&self, x: &FlatInputs, tile: Tile, s: &mut Scratch) {
+        flat_tile::<K>(self, x, tile, s)
+    }
+}
+
+/// Scores `item` in tiles of at most `per_tile` motions.
+fn score_item<X, N: Tiled<X>>(
+    net: &N,
+    x: &X,
+    item: Tile,
+    per_tile: usize,
     s: &mut Scratch,
     isa: Isa,
 ) {
-    match isa {
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx2Fma => {
-            // SAFETY: as in `dispatch_token_tile`.
-            unsafe { avx2::flat_tile(net, x, bi, m0, t, out, s) }
+    let Tile {
+        bi,
+        objs,
+        m0,
+        t,
+        out,
+    } = item;
+    let h = out.len() / t;
+    for (k, o) in out.chunks_mut(per_tile * h).enumerate() {
+        let tile = Tile {
+            bi,
+            objs,
+            m0: m0 + k * per_tile,
+            t: o.len() / h,
+            out: o,
+        };
+        match isa {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `Isa::Avx2Fma` is only chosen (by `detect`, or by a
+            // caller that checked) on CPUs with AVX2 and FMA.
+            Isa::Avx2Fma => unsafe { avx2::tile(net, x, tile, s) },
+            _ => net.tile::<Portable>(x, tile, s),
         }
-        _ => flat_tile::<Portable>(net, x, bi, m0, t, out, s),
     }
 }
 
@@ -535,17 +548,14 @@ fn add_norm_portable(x: &mut [f32], y: &[f32], rows: usize, g: &[f32], b: &[f32]
 }
 
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn token_tile<K: Kernels>(
-    net: &TokenNet,
-    x: &TokenInputs,
-    bi: usize,
-    objs: &[usize],
-    m0: usize,
-    t: usize,
-    out: &mut [f32],
-    s: &mut Scratch,
-) {
+fn token_tile<K: Kernels>(net: &TokenNet, x: &TokenInputs, tile: Tile, s: &mut Scratch) {
+    let Tile {
+        bi,
+        objs,
+        m0,
+        t,
+        out,
+    } = tile;
     let n = objs.len();
     let rows = t * n;
     // First token layer: relu(pre[object] + act[motion]).
@@ -609,16 +619,8 @@ fn token_tile<K: Kernels>(
 }
 
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn flat_tile<K: Kernels>(
-    net: &FlatNet,
-    x: &FlatInputs,
-    bi: usize,
-    m0: usize,
-    t: usize,
-    out: &mut [f32],
-    s: &mut Scratch,
-) {
+fn flat_tile<K: Kernels>(net: &FlatNet, x: &FlatInputs, tile: Tile, s: &mut Scratch) {
+    let Tile { bi, m0, t, out, .. } = tile;
     let p = &x.pre[bi * HIDDEN..(bi + 1) * HIDDEN];
     for mi in 0..t {
         let a = &x.act[(m0 + mi) * HIDDEN..(m0 + mi + 1) * HIDDEN];
@@ -674,32 +676,10 @@ mod avx2 {
         }
     }
 
+    /// [`Tiled::tile`] with the AVX2 kernels.
     #[target_feature(enable = "avx2,fma")]
-    #[allow(clippy::too_many_arguments)]
-    pub(super) unsafe fn token_tile(
-        net: &TokenNet,
-        x: &TokenInputs,
-        bi: usize,
-        objs: &[usize],
-        m0: usize,
-        t: usize,
-        out: &mut [f32],
-        s: &mut Scratch,
-    ) {
-        super::token_tile::<Avx2>(net, x, bi, objs, m0, t, out, s)
-    }
-
-    #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn flat_tile(
-        net: &FlatNet,
-        x: &FlatInputs,
-        bi: usize,
-        m0: usize,
-        t: usize,
-        out: &mut [f32],
-        s: &mut Scratch,
-    ) {
-        super::flat_tile::<Avx2>(net, x, bi, m0, t, out, s)
+    pub(super) unsafe fn tile<X, N: Tiled<X>>(net: &N, x: &X, tile: Tile, s: &mut Scratch) {
+        net.tile::<Avx2>(x, tile, s)
     }
 
     /// `out = act(bias + x W)` in register blocks of [`ROWS`] rows x 16

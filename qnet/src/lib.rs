@@ -297,11 +297,12 @@ impl QNet {
                 (tn.score(&x, reduce, isa, threads), tn.heads())
             }
             (Net::Conv(_) | Net::FusionLite(_), Encoded::Flat(pre)) => {
-                let (fnet, act) = match &self.net {
-                    Net::Conv(n) => (n.fused(), n.action_part(motions)),
-                    Net::FusionLite(n) => (n.fused(), n.action_part(motions)),
+                let mlp = match &self.net {
+                    Net::Conv(n) => n.mlp(),
+                    Net::FusionLite(n) => n.mlp(),
                     _ => unreachable!(),
                 };
+                let (fnet, act) = (mlp.fused(), mlp.action_part(motions));
                 let pre = layers::host(pre);
                 let act = layers::host(&act);
                 let x = fused::FlatInputs {
@@ -362,8 +363,8 @@ impl QNet {
     fn score(&self, enc: &Encoded, actions: Actions, train: bool) -> Tensor {
         match &self.net {
             Net::Fusion(n) => n.score(enc, actions, train),
-            Net::FusionLite(n) => n.score(enc, actions, train),
-            Net::Conv(n) => n.score(enc, actions, train),
+            Net::FusionLite(n) => n.mlp().score(enc, actions),
+            Net::Conv(n) => n.mlp().score(enc, actions),
             Net::Pose(n) => n.score(enc, actions, train),
         }
     }

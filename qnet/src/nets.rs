@@ -99,9 +99,7 @@ impl Fusion {
             .fc_raw
             .forward(&self.conv.forward(&obs.heightmap))
             .relu();
-        let pre = self.fc_pose.partial(&obs.tokens, 0, self.tdim)
-            + self.fc_pose.partial(&obs.ee, self.tdim, EE).unsqueeze(1)
-            + &self.fc_pose.b;
+        let pre = token_part(&self.fc_pose, obs, self.tdim);
         let mix = self.fc_mix.partial(&raw, 0, D) + &self.fc_mix.b;
         Encoded::Tokens {
             pre,
@@ -129,8 +127,7 @@ impl Fusion {
             unreachable!("fusion encodes tokens")
         };
         let (act, all) = actions_of(actions);
-        let a = self.fc_pose.partial(act, self.tdim + EE, ACT);
-        let h_pose = add_actions(pre, &a, all).relu(); // B x A x O x D
+        let h_pose = add_actions(pre, &self.action_part(act), all).relu(); // B x A x O x D
         let s = h_pose.size();
         let (b, na) = (s[0], s[1]);
         let mix = mix
@@ -140,6 +137,12 @@ impl Fusion {
         let h = (self.fc_mix.partial(&h_pose, D, D) + mix).relu();
         score_tokens(&self.transformer, &self.head, &h, mask, b, na, train)
     }
+}
+
+/// The observation part of a first token layer `fc` (object rows, then the
+/// tool history, then the action): `B x O x out`, bias included.
+fn token_part(fc: &Linear, obs: &ObsBatch, tdim: i64) -> Tensor {
+    fc.partial(&obs.tokens, 0, tdim) + fc.partial(&obs.ee, tdim, EE).unsqueeze(1) + &fc.b
 }
 
 /// Runs the transformer over `B*A` token sets and the head: `B x A x H`.
@@ -185,9 +188,7 @@ impl PoseOnly {
     }
 
     pub fn encode(&self, obs: &ObsBatch) -> Encoded {
-        let pre = self.fc.partial(&obs.tokens, 0, self.tdim)
-            + self.fc.partial(&obs.ee, self.tdim, EE).unsqueeze(1)
-            + &self.fc.b;
+        let pre = token_part(&self.fc, obs, self.tdim);
         Encoded::Tokens {
             pre,
             mix: None,
@@ -214,8 +215,7 @@ impl PoseOnly {
             unreachable!("pose encodes tokens")
         };
         let (act, all) = actions_of(actions);
-        let a = self.fc.partial(act, self.tdim + EE, ACT);
-        let h = add_actions(pre, &a, all).relu();
+        let h = add_actions(pre, &self.action_part(act), all).relu();
         let s = h.size();
         score_tokens(&self.transformer, &self.head, &h, mask, s[0], s[1], train)
     }
@@ -226,9 +226,7 @@ impl PoseOnly {
 pub struct ConvOnly {
     conv: ConvEncoder,
     fc_raw: Linear,
-    fc1: Linear,
-    fc2: Linear,
-    head: Linear,
+    mlp: ActionMlp,
 }
 
 impl ConvOnly {
@@ -236,9 +234,7 @@ impl ConvOnly {
         Self {
             conv: ConvEncoder::new(&(p / "conv_encoder_raw"), 2),
             fc_raw: Linear::new(&(p / "fc_encoder_raw"), 64, D),
-            fc1: Linear::new(&(p / "fc1"), D + EE + ACT, 64),
-            fc2: Linear::new(&(p / "fc2"), 64, 64),
-            head: Linear::new(&(p / "fc_output"), 64, head),
+            mlp: ActionMlp::new(p, D + EE, head),
         }
     }
 
@@ -247,28 +243,57 @@ impl ConvOnly {
             .fc_raw
             .forward(&self.conv.forward(&obs.heightmap))
             .relu();
-        Encoded::Flat(self.fc1.partial(&raw, 0, D) + self.fc1.partial(&obs.ee, D, EE) + &self.fc1.b)
+        let fc1 = &self.mlp.fc1;
+        Encoded::Flat(fc1.partial(&raw, 0, D) + fc1.partial(&obs.ee, D, EE) + &fc1.b)
     }
 
-    /// The action part of the first layer, `M x 64`.
-    pub fn action_part(&self, act: &Tensor) -> Tensor {
-        self.fc1.partial(act, D + EE, ACT)
+    /// The action MLP (scoring, the fused kernels' layers).
+    pub(crate) fn mlp(&self) -> &ActionMlp {
+        &self.mlp
+    }
+}
+
+/// The action MLP that Raw-only and fusion-lite end in: `fc1` over the
+/// observation's features (`obs_dim` columns) and the action (the last
+/// `ACT`), `fc2`, the output layer.
+#[derive(Debug)]
+pub(crate) struct ActionMlp {
+    fc1: Linear,
+    fc2: Linear,
+    head: Linear,
+    obs_dim: i64,
+}
+
+impl ActionMlp {
+    fn new(p: &Path, obs_dim: i64, head: i64) -> Self {
+        Self {
+            fc1: Linear::new(&(p / "fc1"), obs_dim + ACT, 64),
+            fc2: Linear::new(&(p / "fc2"), 64, 64),
+            head: Linear::new(&(p / "fc_output"), 64, head),
+            obs_dim,
+        }
+    }
+
+    /// The action part of `fc1`, `M x 64`.
+    pub(crate) fn action_part(&self, act: &Tensor) -> Tensor {
+        self.fc1.partial(act, self.obs_dim, ACT)
     }
 
     /// The action-dependent layers for the fused kernels.
-    pub fn fused(&self) -> FlatNet {
+    pub(crate) fn fused(&self) -> FlatNet {
         FlatNet {
             fc2: self.fc2.dense_all(),
             head: self.head.dense_all(),
         }
     }
 
-    pub fn score(&self, enc: &Encoded, actions: Actions, _train: bool) -> Tensor {
+    /// Scores `actions` from a flat encoding (`fc1`'s observation part).
+    pub(crate) fn score(&self, enc: &Encoded, actions: Actions) -> Tensor {
         let Encoded::Flat(pre) = enc else {
-            unreachable!("conv encodes flat")
+            unreachable!("the action MLP scores flat encodings")
         };
         let (act, all) = actions_of(actions);
-        let h = add_actions(pre, &self.fc1.partial(act, D + EE, ACT), all).relu();
+        let h = add_actions(pre, &self.action_part(act), all).relu();
         self.head.forward(&self.fc2.forward(&h).relu())
     }
 }
@@ -283,9 +308,7 @@ pub struct FusionLite {
     fc_pose: Linear,
     fc_mix: Linear,
     transformer: ObjectTransformer,
-    fc1: Linear,
-    fc2: Linear,
-    head: Linear,
+    mlp: ActionMlp,
     tdim: i64,
 }
 
@@ -298,9 +321,7 @@ impl FusionLite {
             fc_pose: Linear::new(&(p / "fc_encoder_pose"), tdim + EE, D),
             fc_mix: Linear::new(&(p / "fc_encoder_mix"), 2 * D, D),
             transformer: ObjectTransformer::new(&(p / "transformer_mix"), 4, D, 4, 64, dropout),
-            fc1: Linear::new(&(p / "fc1"), D + ACT, 64),
-            fc2: Linear::new(&(p / "fc2"), 64, 64),
-            head: Linear::new(&(p / "fc_output"), 64, head),
+            mlp: ActionMlp::new(p, D, head),
             tdim,
         }
     }
@@ -311,10 +332,7 @@ impl FusionLite {
             .fc_raw
             .forward(&self.conv.forward(&obs.heightmap))
             .relu();
-        let tok = (self.fc_pose.partial(&obs.tokens, 0, self.tdim)
-            + self.fc_pose.partial(&obs.ee, self.tdim, EE).unsqueeze(1)
-            + &self.fc_pose.b)
-            .relu();
+        let tok = token_part(&self.fc_pose, obs, self.tdim).relu();
         let b = obs.len();
         let h = (self.fc_mix.partial(&tok, D, D)
             + (self.fc_mix.partial(&raw, 0, D) + &self.fc_mix.b).view([b, 1, D]))
@@ -324,28 +342,11 @@ impl FusionLite {
 
     pub fn encode(&self, obs: &ObsBatch, train: bool) -> Encoded {
         let e = self.embed(obs, train);
-        Encoded::Flat(self.fc1.partial(&e, 0, D) + &self.fc1.b)
+        Encoded::Flat(self.mlp.fc1.partial(&e, 0, D) + &self.mlp.fc1.b)
     }
 
-    /// The action part of the first action layer, `M x 64`.
-    pub fn action_part(&self, act: &Tensor) -> Tensor {
-        self.fc1.partial(act, D, ACT)
-    }
-
-    /// The action-dependent layers for the fused kernels.
-    pub fn fused(&self) -> FlatNet {
-        FlatNet {
-            fc2: self.fc2.dense_all(),
-            head: self.head.dense_all(),
-        }
-    }
-
-    pub fn score(&self, enc: &Encoded, actions: Actions, _train: bool) -> Tensor {
-        let Encoded::Flat(pre) = enc else {
-            unreachable!("fusion-lite encodes flat")
-        };
-        let (act, all) = actions_of(actions);
-        let h = add_actions(pre, &self.fc1.partial(act, D, ACT), all).relu();
-        self.head.forward(&self.fc2.forward(&h).relu())
+    /// The action MLP (scoring, the fused kernels' layers).
+    pub(crate) fn mlp(&self) -> &ActionMlp {
+        &self.mlp
     }
 }

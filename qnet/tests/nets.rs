@@ -137,11 +137,11 @@ fn bad_observations_are_refused_with_the_field() {
     let e = ObsBatch::from_observations(&[&o], 7, Device::Cpu)
         .unwrap_err()
         .to_string();
-    assert!(e.contains("ee_history") && e.contains("34"), "{e}");
+    testkit::assert_contains(&e, &["ee_history", "34"]);
     let mut o = obs(1, 2);
     o.objects[9] = f32::NAN;
     let e = net.q_values_one(&o).unwrap_err().to_string();
-    assert!(e.contains("objects[9]") && e.contains("finite"), "{e}");
+    testkit::assert_contains(&e, &["objects[9]", "finite"]);
 }
 
 #[test]
@@ -171,13 +171,13 @@ fn blobs_round_trip_and_refuse_other_networks() {
         Device::Cpu,
     );
     let e = blob::load_into(&mut pose, &bytes).unwrap_err().to_string();
-    assert!(e.contains("fusion-lite") && e.contains("pose"), "{e}");
+    testkit::assert_contains(&e, &["fusion-lite", "pose"]);
     let mut other = QNet::new(
         NetConfig::new(ModelKind::FusionLite, ActionSetKind::Reference),
         Device::Cpu,
     );
     let e = blob::load_into(&mut other, &bytes).unwrap_err().to_string();
-    assert!(e.contains("action set"), "{e}");
+    testkit::assert_contains(&e, &["action set"]);
     let mut bad = bytes.clone();
     bad[100] ^= 0xff;
     assert!(blob::load_into(&mut b, &bad)

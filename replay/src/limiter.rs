@@ -13,7 +13,7 @@
 use std::sync::{Condvar, MutexGuard};
 use std::time::{Duration, Instant};
 
-use crate::error::{ReplayError, Result};
+use crate::error::{ReplayError, Result, Side};
 
 /// Where the table's writers and samplers wait until the limiter lets them
 /// go: one condition variable, used with the lock of the table's state and
@@ -171,6 +171,26 @@ impl RateLimiter {
     pub fn max_sample_batch(&self) -> Option<u64> {
         let w = 2.0 * self.cfg.error_buffer;
         (w.is_finite() && w < u64::MAX as f64).then(|| w.floor() as u64)
+    }
+
+    /// Counts a wait of `waited` on `side` that ran out, and returns the
+    /// timeout error saying why that side had to wait.
+    pub fn timed_out(&mut self, side: Side, waited: Duration) -> ReplayError {
+        let reason = match side {
+            Side::Insert => {
+                self.insert_wait += waited;
+                self.insert_block_reason()
+            }
+            Side::Sample => {
+                self.sample_wait += waited;
+                self.sample_block_reason()
+            }
+        };
+        ReplayError::Timeout {
+            side,
+            waited,
+            reason,
+        }
     }
 
     /// Why an insert has to wait (for error messages).

@@ -23,3 +23,32 @@ pub struct InsertStep {
     /// Parameter version the actor acted with.
     pub policy_version: u64,
 }
+
+impl InsertStep {
+    /// The steps of a whole episode of `len` steps as a writer sends them:
+    /// step `t` goes from observation `obs(t)` to `obs(t + 1)` (the first is
+    /// sent with step 0 only; the last step is terminal, without a next
+    /// observation), with action `t`, `reward` and parameter version
+    /// `version`. For writers that make episodes up: benchmarks, the soak
+    /// test and the test suites.
+    pub fn episode(
+        id: u64,
+        len: u32,
+        reward: f32,
+        version: u64,
+        mut obs: impl FnMut(u32) -> PackedObservation,
+    ) -> Vec<InsertStep> {
+        (0..len)
+            .map(|t| InsertStep {
+                episode: id,
+                step: t,
+                observation: (t == 0).then(|| obs(0)),
+                action: t,
+                reward,
+                terminal: t + 1 == len,
+                next_observation: (t + 1 < len).then(|| obs(t + 1)),
+                policy_version: version,
+            })
+            .collect()
+    }
+}

@@ -297,14 +297,7 @@ impl Table {
                 st.rejected += 1;
                 Some(e)
             },
-            |st, waited| {
-                st.limiter.insert_wait += waited;
-                ReplayError::Timeout {
-                    side: Side::Insert,
-                    waited,
-                    reason: st.limiter.insert_block_reason(),
-                }
-            },
+            |st, waited| st.limiter.timed_out(Side::Insert, waited),
         );
         st.limiter.insert_wait += waited?;
         let key = st.store(s);
@@ -402,14 +395,7 @@ impl Table {
                 }
                 None
             },
-            |st, waited| {
-                st.limiter.sample_wait += waited;
-                ReplayError::Timeout {
-                    side: Side::Sample,
-                    waited,
-                    reason: st.limiter.sample_block_reason(),
-                }
-            },
+            |st, waited| st.limiter.timed_out(Side::Sample, waited),
         );
         st.limiter.sample_wait += waited?;
         let out = st.draw(n);

@@ -10,65 +10,25 @@ use replay::limiter::RateLimiterConfig;
 use replay::table::{InsertStep, Table, TableConfig};
 use replay::PackedObservation;
 use replay::ReplayError;
+use testkit::grpc::{assert_too_large, channel, list_services, InProcess};
 
 fn obs(tag: f32) -> PackedObservation {
     PackedObservation::pack(&testkit::observation(0.05, tag))
 }
 
 fn episode(id: u64, len: u32) -> Vec<InsertStep> {
-    (0..len)
-        .map(|t| InsertStep {
-            episode: id,
-            step: t,
-            observation: (t == 0).then(|| obs(0.0)),
-            action: 3 * t,
-            reward: -0.01 * t as f32,
-            terminal: t + 1 == len,
-            next_observation: (t + 1 < len).then(|| obs((t + 1) as f32)),
-            policy_version: 2,
-        })
-        .collect()
-}
-
-struct Server {
-    addr: String,
-    rt: tokio::runtime::Runtime,
-    stop: Option<tokio::sync::oneshot::Sender<()>>,
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        if let Some(s) = self.stop.take() {
-            let _ = s.send(());
-        }
+    let mut steps = InsertStep::episode(id, len, 0.0, 2, |t| obs(t as f32));
+    for s in &mut steps {
+        s.action = 3 * s.step;
+        s.reward = -0.01 * s.step as f32;
     }
+    steps
 }
 
-fn start(table: TableConfig, svc: ServiceConfig) -> Server {
-    let scheme = if svc.tls.is_some() { "https" } else { "http" };
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap();
-    let listener = rt
-        .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
-        .unwrap();
-    let addr = format!("{scheme}://{}", listener.local_addr().unwrap());
-    let (tx, rx) = tokio::sync::oneshot::channel();
+fn start(table: TableConfig, svc: ServiceConfig) -> InProcess {
+    let tls = svc.tls.is_some();
     let service = ReplayService::new(Arc::new(Table::new(table).unwrap()), svc);
-    rt.spawn(async move {
-        serve(service, listener, async {
-            let _ = rx.await;
-        })
-        .await
-        .unwrap();
-    });
-    Server {
-        addr,
-        rt,
-        stop: Some(tx),
-    }
+    InProcess::start(tls, |listener, shutdown| serve(service, listener, shutdown))
 }
 
 fn small_table() -> TableConfig {
@@ -200,30 +160,6 @@ fn malformed_messages_are_rejected_and_the_stream_goes_on() {
     });
 }
 
-/// The services a server's reflection lists, sorted.
-async fn list_services(ch: tonic::transport::Channel) -> Vec<String> {
-    use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
-    use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
-    use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
-    use tonic_reflection::pb::v1::ServerReflectionRequest;
-    let req = ServerReflectionRequest {
-        host: String::new(),
-        message_request: Some(MessageRequest::ListServices(String::new())),
-    };
-    let mut stream = ServerReflectionClient::new(ch)
-        .server_reflection_info(tokio_stream::iter([req]))
-        .await
-        .unwrap()
-        .into_inner();
-    let r = stream.message().await.unwrap().unwrap();
-    let Some(MessageResponse::ListServicesResponse(l)) = r.message_response else {
-        panic!("{r:?}")
-    };
-    let mut names: Vec<String> = l.service.into_iter().map(|s| s.name).collect();
-    names.sort();
-    names
-}
-
 #[test]
 fn a_client_without_a_server_fails_after_its_retries() {
     let cfg = ClientConfig {
@@ -299,37 +235,21 @@ fn tls_serves_clients_that_trust_the_certificate_and_no_one_else() {
 
 #[test]
 fn an_oversized_message_is_refused_with_a_clear_status_and_counted() {
-    let server = start(
-        small_table(),
-        ServiceConfig {
-            max_message_bytes: 50_000,
-            ..ServiceConfig::default()
-        },
-    );
+    let svc = ServiceConfig {
+        max_message_bytes: 50_000,
+        ..ServiceConfig::default()
+    };
+    let server = start(small_table(), svc);
     let mut c = BlockingClient::connect(&server.addr, ClientConfig::default()).unwrap();
     match c.insert(&episode(1, 2)) {
         Err(ReplayError::Rpc { code, message }) => {
-            assert!(
-                matches!(
-                    code,
-                    tonic::Code::OutOfRange | tonic::Code::ResourceExhausted
-                ),
-                "{code:?}: {message}"
-            );
-            assert!(message.contains("too large"), "{message}");
+            assert_too_large(code, &message);
+            testkit::assert_contains(&message, &["too large"]);
         }
         other => panic!("{other:?}"),
     }
     assert_eq!(c.info().unwrap().rejected, 1);
     assert_eq!(c.info().unwrap().size, 0);
-}
-
-async fn channel(addr: &str) -> tonic::transport::Channel {
-    tonic::transport::Channel::from_shared(addr.to_string())
-        .unwrap()
-        .connect()
-        .await
-        .unwrap()
 }
 
 /// Batches of 4 for as long as the stream lasts, each waiting up to ten minutes.
@@ -392,10 +312,7 @@ fn a_batch_wider_than_the_rate_limiter_band_is_refused_at_once() {
     let err = c.sample(129, Duration::from_secs(30)).unwrap_err();
     assert!(t.elapsed() < Duration::from_secs(5), "{:?}", t.elapsed());
     let msg = err.to_string();
-    assert!(
-        msg.contains("can never be drawn") && msg.contains("128"),
-        "{msg}"
-    );
+    testkit::assert_contains(&msg, &["can never be drawn", "128"]);
     // Filled to the band's top (20 inserts x 4 = 80 = centre 16 + 64), the
     // widest batch is drawn.
     c.insert(&episode(2, 12)).unwrap();
@@ -404,13 +321,11 @@ fn a_batch_wider_than_the_rate_limiter_band_is_refused_at_once() {
 
 #[test]
 fn samplers_beyond_the_waiting_bound_are_refused_at_once_and_admitted_once_others_leave() {
-    let server = start(
-        small_table(),
-        ServiceConfig {
-            max_waiting_samplers: 4,
-            ..ServiceConfig::default()
-        },
-    );
+    let svc = ServiceConfig {
+        max_waiting_samplers: 4,
+        ..ServiceConfig::default()
+    };
+    let server = start(small_table(), svc);
     let rt = tokio::runtime::Runtime::new().unwrap();
     rt.block_on(async {
         let ch = channel(&server.addr).await;

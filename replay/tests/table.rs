@@ -18,18 +18,38 @@ fn obs(h: f32, tag: f32) -> PackedObservation {
 
 /// Steps of one episode of `len` steps (the last terminal); object tag = step.
 fn episode(id: u64, len: u32) -> Vec<InsertStep> {
-    (0..len)
-        .map(|t| InsertStep {
-            episode: id,
-            step: t,
-            observation: (t == 0).then(|| obs(0.1, 0.0)),
-            action: t,
-            reward: -(t as f32) / 10.0,
-            terminal: t + 1 == len,
-            next_observation: (t + 1 < len).then(|| obs(0.1, (t + 1) as f32)),
-            policy_version: 7,
-        })
-        .collect()
+    let mut steps = InsertStep::episode(id, len, 0.0, 7, |t| obs(0.1, t as f32));
+    for s in &mut steps {
+        s.reward = -(s.step as f32) / 10.0;
+    }
+    steps
+}
+
+/// A table of the default capacity whose limiter has `samples_per_insert`,
+/// `min_size_to_sample` and `error_buffer`, sampling batches of `batch`.
+fn limited(
+    samples_per_insert: f64,
+    min_size_to_sample: u64,
+    error_buffer: f64,
+    batch: usize,
+) -> TableConfig {
+    TableConfig {
+        limiter: RateLimiterConfig {
+            samples_per_insert,
+            min_size_to_sample,
+            error_buffer,
+        },
+        sample_batch: batch,
+        ..TableConfig::default()
+    }
+}
+
+/// Flips one bit of a checkpoint's table file.
+fn flip_a_bit(checkpoint: &std::path::Path) {
+    let path = checkpoint.join("table.bin");
+    let mut bytes = std::fs::read(&path).unwrap();
+    bytes[100] ^= 1;
+    std::fs::write(path, bytes).unwrap();
 }
 
 fn no_limit(capacity: usize, selector: SelectorConfig) -> TableConfig {
@@ -152,12 +172,12 @@ fn eviction_is_oldest_first_and_frees_whole_episodes() {
         .update_priorities(&[(5, 1.0), (6, f64::NAN)])
         .unwrap_err()
         .to_string();
-    assert!(e.contains("finite"), "{e}");
+    testkit::assert_contains(&e, &["finite"]);
     // Continuing an evicted episode is refused with advice.
     let mut late = episode(0, 3).remove(2);
     late.step = 2;
     let e = table.insert(late, T).unwrap_err().to_string();
-    assert!(e.contains("unknown") && e.contains("new episode"), "{e}");
+    testkit::assert_contains(&e, &["unknown", "new episode"]);
 }
 
 #[test]
@@ -173,7 +193,7 @@ fn malformed_steps_are_refused_and_counted() {
     let mut shape = s[0].clone();
     shape.next_observation.as_mut().unwrap().ee_history.pop();
     let e = table.insert(shape, T).unwrap_err().to_string();
-    assert!(e.contains("ee_history"), "{e}");
+    testkit::assert_contains(&e, &["ee_history"]);
     let mut act = s[0].clone();
     act.action = 729;
     assert!(table
@@ -184,27 +204,19 @@ fn malformed_steps_are_refused_and_counted() {
     table.insert(s.remove(0), T).unwrap();
     let skip = s.remove(1);
     let e = table.insert(skip, T).unwrap_err().to_string();
-    assert!(e.contains("out of order"), "{e}");
+    testkit::assert_contains(&e, &["out of order"]);
     let e = table
         .update_priorities(&[(0, f64::NAN)])
         .unwrap_err()
         .to_string();
-    assert!(e.contains("finite"), "{e}");
+    testkit::assert_contains(&e, &["finite"]);
     assert_eq!(table.info().rejected, 5);
     assert_eq!(table.info().size, 1);
 }
 
 #[test]
 fn the_limiter_times_out_cleanly_on_both_sides() {
-    let cfg = TableConfig {
-        limiter: RateLimiterConfig {
-            samples_per_insert: 2.0,
-            min_size_to_sample: 4,
-            error_buffer: 6.0,
-        },
-        sample_batch: 8,
-        ..TableConfig::default()
-    };
+    let cfg = limited(2.0, 4, 6.0, 8);
     let table = Table::new(cfg).unwrap();
     let t0 = Instant::now();
     match table.sample(8, Duration::from_millis(100)) {
@@ -247,13 +259,7 @@ fn the_ratio_holds_under_concurrent_writers_and_a_sampler() {
     let spi = 4.0;
     let cfg = TableConfig {
         capacity: 10_000,
-        limiter: RateLimiterConfig {
-            samples_per_insert: spi,
-            min_size_to_sample: 20,
-            error_buffer: 40.0,
-        },
-        sample_batch: 16,
-        ..TableConfig::default()
+        ..limited(spi, 20, 40.0, 16)
     };
     let table = Arc::new(Table::new(cfg).unwrap());
     let writers: Vec<_> = (0..2u64)
@@ -303,15 +309,7 @@ fn the_ratio_holds_under_concurrent_writers_and_a_sampler() {
 fn checkpoints_round_trip_and_partial_ones_are_ignored() {
     use replay::checkpoint;
     let dir = tempfile::tempdir().unwrap();
-    let cfg = TableConfig {
-        limiter: RateLimiterConfig {
-            samples_per_insert: 2.0,
-            min_size_to_sample: 3,
-            error_buffer: 100.0,
-        },
-        sample_batch: 8,
-        ..TableConfig::default()
-    };
+    let cfg = limited(2.0, 3, 100.0, 8);
     let table = Table::new(cfg).unwrap();
     for e in 0..3 {
         for s in episode(e, 3) {
@@ -369,37 +367,25 @@ fn checkpoints_round_trip_and_partial_ones_are_ignored() {
         .unwrap();
     assert_eq!((p, restored.info().size), (after_reset.clone(), 1));
     // Corruption is an error naming the checkpoint ...
-    let mut bytes = std::fs::read(after_reset.join("table.bin")).unwrap();
-    bytes[100] ^= 1;
-    std::fs::write(after_reset.join("table.bin"), bytes).unwrap();
+    flip_a_bit(&after_reset);
     let e = checkpoint::load(&after_reset, cfg)
         .err()
         .unwrap()
         .to_string();
-    assert!(e.contains("ckpt-") && e.contains("checksum"), "{e}");
+    testkit::assert_contains(&e, &["ckpt-", "checksum"]);
     // ... and a restore falls back to the newest one that loads.
     let (p, restored) = checkpoint::restore_latest(dir.path(), cfg)
         .unwrap()
         .unwrap();
     assert_eq!((p, restored.info().inserts), (good.clone(), 9));
     // When none loads, the newest one's error, not an empty table.
-    let mut bytes = std::fs::read(good.join("table.bin")).unwrap();
-    bytes[100] ^= 1;
-    std::fs::write(good.join("table.bin"), bytes).unwrap();
+    flip_a_bit(&good);
     let e = checkpoint::restore_latest(dir.path(), cfg)
         .err()
         .unwrap()
         .to_string();
-    assert!(
-        e.contains(
-            &after_reset
-                .file_name()
-                .unwrap()
-                .to_string_lossy()
-                .to_string()
-        ),
-        "{e}"
-    );
+    let name = after_reset.file_name().unwrap().to_string_lossy();
+    testkit::assert_contains(&e, &[&name]);
 }
 
 /// An open-loop observation: the heightmap and object rows of the episode,
@@ -414,18 +400,7 @@ fn open_loop(t: u32) -> PackedObservation {
 fn the_constant_part_of_an_episode_is_stored_once() {
     let cfg = no_limit(100, SelectorConfig::Uniform);
     let table = Table::new(cfg).unwrap();
-    let steps = |id: u64| {
-        (0..5u32).map(move |t| InsertStep {
-            episode: id,
-            step: t,
-            observation: (t == 0).then(|| open_loop(0)),
-            action: t,
-            reward: -0.1,
-            terminal: t == 4,
-            next_observation: (t < 4).then(|| open_loop(t + 1)),
-            policy_version: 1,
-        })
-    };
+    let steps = |id: u64| InsertStep::episode(id, 5, -0.1, 1, open_loop);
     for s in steps(0) {
         table.insert(s, T).unwrap();
     }
@@ -584,8 +559,8 @@ fn a_corrupt_or_exhausted_incarnation_record_is_a_clear_error() {
     let file = dir.path().join(checkpoint::INCARNATION_FILE);
     std::fs::write(&file, "twelve\n").unwrap();
     let e = checkpoint::open(dir.path(), cfg).err().unwrap().to_string();
-    assert!(e.contains("not a key incarnation"), "{e}");
+    testkit::assert_contains(&e, &["not a key incarnation"]);
     std::fs::write(&file, format!("{}\n", checkpoint::MAX_INCARNATION)).unwrap();
     let e = checkpoint::open(dir.path(), cfg).err().unwrap().to_string();
-    assert!(e.contains("keys would repeat"), "{e}");
+    testkit::assert_contains(&e, &["keys would repeat"]);
 }

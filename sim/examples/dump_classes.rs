@@ -20,10 +20,8 @@ fn parts(s: &SharedShape) -> Vec<Vec<[f32; 3]>> {
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
-    let set = ObjectSetSpec::parse(&args[1])
-        .expect("objects")
-        .load()
-        .expect("load");
+    let set = ObjectSetSpec::parse(&args[1]).and_then(|s| s.load());
+    let set = set.expect("the object set (first argument)");
     let classes: Vec<serde_json::Value> = set
         .classes()
         .iter()

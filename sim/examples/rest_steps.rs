@@ -9,10 +9,8 @@ use sim::pile::{largest_drift, spawn_pile, Pile, Spawn};
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
-    let set = ObjectSetSpec::parse(&args[1])
-        .expect("objects")
-        .load()
-        .expect("load");
+    let set = ObjectSetSpec::parse(&args[1]).and_then(|s| s.load());
+    let set = set.expect("the object set (first argument)");
     let count: usize = args
         .get(3)
         .map_or(usize::MAX, |c| c.parse().expect("count"));

@@ -126,21 +126,7 @@ pub fn writer(addr: &str, id: u64, episodes: u64) -> Result<WriterReport> {
 fn episode_steps(pool: &[PackedObservation], id: u64, e: u64) -> Vec<InsertStep> {
     let obs = |k: u64| pool[(k % pool.len() as u64) as usize].clone();
     let ep = id * 1_000_000_000 + e;
-    (0..5u32)
-        .map(|t| {
-            let k = ep * 8 + t as u64;
-            InsertStep {
-                episode: ep,
-                step: t,
-                observation: (t == 0).then(|| obs(k)),
-                action: t,
-                reward: -0.01,
-                terminal: t == 4,
-                next_observation: (t < 4).then(|| obs(k + 1)),
-                policy_version: 0,
-            }
-        })
-        .collect()
+    InsertStep::episode(ep, 5, -0.01, 0, |t| obs(ep * 8 + t as u64))
 }
 
 /// The shared-memory writer loop: `episodes` episodes of 5 steps published

@@ -116,7 +116,6 @@ pub(crate) fn piles_scene(a: SceneArgs) -> Result<()> {
     let info = env.episode_info().context("episode started")?;
     let tool = env.tool_pose().context("episode started")?;
     let pile = sim::pile::generate_pile(&set, seed, &pcfg)?;
-    let n = 128 * 128;
     let v = serde_json::json!({
         "seed": seed,
         "object_set": set.name(),
@@ -128,14 +127,7 @@ pub(crate) fn piles_scene(a: SceneArgs) -> Result<()> {
         })).collect::<Vec<_>>(),
         "target": info.target,
         "grasp": [tool.translation.x, tool.translation.y, tool.translation.z],
-        "observation": {
-            "grasp_xy": obs.grasp_xy,
-            "heights": &obs.heightmap[..n],
-            "target_mask": obs.heightmap[n..].iter().map(|v| u8::from(*v > 0.5)).collect::<Vec<_>>(),
-            "objects": obs.objects,
-            "object_mask": obs.object_mask,
-            "ee_history": obs.ee_history,
-        },
+        "observation": obs.to_json(),
     });
     std::fs::write(&a.out, serde_json::to_string(&v)?)
         .with_context(|| format!("writing {}", a.out.display()))?;

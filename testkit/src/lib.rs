@@ -7,6 +7,8 @@ use std::process::{Child, ChildStdout, Command, Stdio};
 use std::sync::Arc;
 use std::time::Duration;
 
+pub mod grpc;
+
 use types::{Observation, EE_HISTORY, HEIGHTMAP_SIZE, MAX_OBJECTS, POSE_DIM};
 
 /// An observation of the SafePicking shapes with 7 classes: heights `h`
@@ -161,4 +163,69 @@ pub fn spawn_announcing(mut cmd: Command, prefixes: &[&str]) -> Announced {
         out,
         values: values.into_iter().map(Option::unwrap).collect(),
     }
+}
+
+/// The replay table of the test suite's small training runs, as TOML:
+/// `[{prefix}table]` and `[{prefix}table.limiter]` (prefix `"replay."` in a
+/// training config, `""` in a replay service's own config).
+pub fn tiny_table(prefix: &str) -> String {
+    format!(
+        "[{prefix}table]\ncapacity = 5000\nsample_batch = 16\n\
+         [{prefix}table.limiter]\nsamples_per_insert = 16.0\nmin_size_to_sample = 64\nerror_buffer = 320.0\n"
+    )
+}
+
+/// Asserts that `text` contains every one of `needles`; the panic names the
+/// first one missing and shows `text`.
+#[track_caller]
+pub fn assert_contains(text: &str, needles: &[&str]) {
+    if let Some(n) = needles.iter().find(|n| !text.contains(**n)) {
+        panic!("{n:?} is not in:\n{text}");
+    }
+}
+
+/// `exe serve --checkpoint CHECKPOINT --listen 127.0.0.1:0 --metrics-listen
+/// METRICS` with standard error discarded: the policy server that the
+/// binary's tests start (`exe` is their `CARGO_BIN_EXE_safepicking`;
+/// `metrics` "" for no metrics endpoint).
+pub fn policy_server(exe: &str, checkpoint: &std::path::Path, metrics: &str) -> Command {
+    let mut cmd = Command::new(exe);
+    cmd.arg("serve")
+        .arg("--checkpoint")
+        .arg(checkpoint)
+        .args(["--listen", "127.0.0.1:0", "--metrics-listen", metrics])
+        .stderr(Stdio::null());
+    cmd
+}
+
+/// A server process started by [`serve_announcing`]; killed (and reaped)
+/// when dropped.
+pub struct Serving {
+    pub child: Child,
+    /// For each prefix asked for, what followed it on its line.
+    pub values: Vec<String>,
+}
+
+impl Drop for Serving {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// [`spawn_announcing`], then a thread keeps reading the rest of the
+/// process's standard output (so that it never blocks writing to it).
+pub fn serve_announcing(cmd: Command, prefixes: &[&str]) -> Serving {
+    let Announced {
+        child,
+        mut out,
+        values,
+    } = spawn_announcing(cmd, prefixes);
+    std::thread::spawn(move || {
+        let mut sink = String::new();
+        while out.read_line(&mut sink).map(|n| n > 0).unwrap_or(false) {
+            sink.clear();
+        }
+    });
+    Serving { child, values }
 }

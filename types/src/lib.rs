@@ -47,3 +47,35 @@ impl Observation {
         1 + self.num_classes + POSE_DIM
     }
 }
+
+/// An observation in the JSON layout of the Python client's `Observation`
+/// (the proto's fields, with the heightmap's two channels apart: `heights`
+/// in metres, `target_mask` as 0/1 bytes). Used by `safepicking piles scene`
+/// and by the client's test cases.
+#[derive(Debug, serde::Serialize)]
+pub struct ObservationJson<'a> {
+    pub grasp_xy: [f32; 2],
+    pub heights: &'a [f32],
+    pub target_mask: Vec<u8>,
+    pub objects: &'a [f32],
+    pub object_mask: &'a [bool],
+    pub ee_history: &'a [f32],
+}
+
+impl Observation {
+    /// This observation in the client's JSON layout ([`ObservationJson`]).
+    pub fn to_json(&self) -> ObservationJson<'_> {
+        let n = HEIGHTMAP_SIZE * HEIGHTMAP_SIZE;
+        ObservationJson {
+            grasp_xy: self.grasp_xy,
+            heights: &self.heightmap[..n],
+            target_mask: self.heightmap[n..2 * n]
+                .iter()
+                .map(|v| u8::from(*v > 0.5))
+                .collect(),
+            objects: &self.objects,
+            object_mask: &self.object_mask,
+            ee_history: &self.ee_history,
+        }
+    }
+}
