@@ -411,15 +411,22 @@ fn with_a_breaking_suction_a_drop_ends_the_episode_with_the_penalty() {
     assert_eq!((s.target_out_rate, s.suction_lost_rate), (0.0, 1.0));
 }
 
-/// Evaluates `baseline` (named by its `--method` name) on `seeds`.
+/// Evaluates `baseline` on `seeds`.
 fn run_baseline(
     baseline: Baseline,
     source: &PileSource,
     cfg: &EnvConfig,
     seeds: &[u64],
 ) -> sim::eval::EvalSummary {
-    let name = format!("{baseline:?}").to_lowercase();
-    evaluate(&name, source, cfg, seeds, |e, s| baseline.run(e, s), &|| {}).unwrap()
+    evaluate(
+        &baseline.to_string(),
+        source,
+        cfg,
+        seeds,
+        |e, s| baseline.run(e, s),
+        &|| {},
+    )
+    .unwrap()
 }
 
 /// The default environment with pose noise of a fixed `scale` and miss

@@ -22,7 +22,7 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use svc::telemetry::Series;
+use svc::telemetry::{Series, Snapshot};
 
 use qnet::policy::{select_action, EpsilonSchedule};
 use qnet::QNet;
@@ -30,6 +30,7 @@ use rand::SeedableRng;
 use replay::table::InsertStep;
 use replay::PackedObservation;
 use sim::{EnvConfig, Environment, PickingEnv, PileSource};
+use types::check;
 
 pub use writer::{GrpcWriter, ReplayWriter, ShmReplayWriter};
 
@@ -91,6 +92,34 @@ impl Default for EpsilonConfig {
     }
 }
 
+impl ActorConfig {
+    /// Checks the values; the message names the field.
+    pub fn validate(&self) -> Result<()> {
+        let named = |m: String| ActorError::Config(format!("actor.{m}"));
+        check::at_least_one("envs", self.envs as u64).map_err(named)?;
+        check::at_least_one("piles", self.piles).map_err(named)?;
+        if self.first_pile + self.piles > 9000 {
+            return Err(named(format!(
+                "first_pile + piles = {} reaches the evaluation seeds (9000 and up)",
+                self.first_pile + self.piles
+            )));
+        }
+        let e = self.epsilon;
+        if !(0.0..=1.0).contains(&e.start) || !(0.0..=1.0).contains(&e.end) {
+            return Err(named(format!(
+                "epsilon start {} and end {} must be in [0, 1]",
+                e.start, e.end
+            )));
+        }
+        if self.send_batch == 0 || self.max_buffered_steps < self.send_batch {
+            return Err(named(
+                "send_batch must be >= 1 and <= max_buffered_steps".into(),
+            ));
+        }
+        self.env.validate().map_err(ActorError::Sim)
+    }
+}
+
 impl Default for ActorConfig {
     fn default() -> Self {
         Self {
@@ -108,36 +137,6 @@ impl Default for ActorConfig {
     }
 }
 
-impl ActorConfig {
-    /// Checks the values; the message names the field.
-    pub fn validate(&self) -> Result<()> {
-        let bad = |m: String| Err(ActorError::Config(format!("actor.{m}")));
-        if self.envs == 0 {
-            return bad("envs must be at least 1".into());
-        }
-        if self.piles == 0 {
-            return bad("piles must be at least 1".into());
-        }
-        if self.first_pile + self.piles > 9000 {
-            return bad(format!(
-                "first_pile + piles = {} reaches the evaluation seeds (9000 and up)",
-                self.first_pile + self.piles
-            ));
-        }
-        let e = self.epsilon;
-        if !(0.0..=1.0).contains(&e.start) || !(0.0..=1.0).contains(&e.end) {
-            return bad(format!(
-                "epsilon start {} and end {} must be in [0, 1]",
-                e.start, e.end
-            ));
-        }
-        if self.send_batch == 0 || self.max_buffered_steps < self.send_batch {
-            return bad("send_batch must be >= 1 and <= max_buffered_steps".into());
-        }
-        self.env.validate().map_err(ActorError::Sim)
-    }
-}
-
 /// The newest parameters seen, shared between the follower and the actor loop.
 #[derive(Clone, Default)]
 pub struct Parameters {
@@ -145,58 +144,55 @@ pub struct Parameters {
 }
 
 impl Parameters {
-    /// Follows a parameter source on a background thread (reconnecting with backoff).
-    pub fn follow(addr: String) -> Self {
+    /// Parameters that `follow` keeps up to date (with [`Parameters::set`])
+    /// on a background thread named `name`.
+    fn followed_by(name: &str, follow: impl FnOnce(Parameters) + Send + 'static) -> Self {
         let p = Parameters::default();
-        let latest = p.latest.clone();
+        let q = p.clone();
         std::thread::Builder::new()
-            .name("actor-params".into())
-            .spawn(move || {
-                let rt = tokio::runtime::Builder::new_current_thread()
-                    .enable_all()
-                    .build()
-                    .expect("tokio runtime");
-                let _ = rt.block_on(params::follow(
-                    &addr,
-                    params::FollowConfig::default(),
-                    |v| {
-                        *latest.lock().unwrap_or_else(|e| e.into_inner()) = Some(v);
-                        true
-                    },
-                ));
-            })
+            .name(name.into())
+            .spawn(move || follow(q))
             .expect("spawning the parameter follower");
         p
+    }
+
+    /// Follows a parameter source on a background thread (reconnecting with backoff).
+    pub fn follow(addr: String) -> Self {
+        Self::followed_by("actor-params", move |p| {
+            let rt = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+                .expect("tokio runtime");
+            let cfg = params::FollowConfig::default();
+            let _ = rt.block_on(params::follow(&addr, cfg, |v| {
+                p.set(v);
+                true
+            }));
+        })
     }
 
     /// Follows parameters over iceoryx2 shared memory (same host as the
     /// learner) on a background thread that polls every 5 ms.
     pub fn follow_shm(service: String) -> Self {
-        let p = Parameters::default();
-        let latest = p.latest.clone();
-        std::thread::Builder::new()
-            .name("actor-params-shm".into())
-            .spawn(move || {
-                let sub = loop {
-                    match params::shm::ShmParamSubscriber::new(&service) {
-                        Ok(s) => break s,
-                        Err(e) => {
-                            tracing::warn!(error = %e, "parameter subscription failed; retrying");
-                            std::thread::sleep(Duration::from_secs(1));
-                        }
+        Self::followed_by("actor-params-shm", move |p| {
+            let sub = loop {
+                match params::shm::ShmParamSubscriber::new(&service) {
+                    Ok(s) => break s,
+                    Err(e) => {
+                        tracing::warn!(error = %e, "parameter subscription failed; retrying");
+                        std::thread::sleep(Duration::from_secs(1));
                     }
-                };
-                loop {
-                    match sub.latest() {
-                        Ok(Some(v)) => *latest.lock().unwrap_or_else(|e| e.into_inner()) = Some(v),
-                        Ok(None) => {}
-                        Err(e) => tracing::warn!(error = %e, "parameters over shared memory"),
-                    }
-                    std::thread::sleep(Duration::from_millis(5));
                 }
-            })
-            .expect("spawning the parameter follower");
-        p
+            };
+            loop {
+                match sub.latest() {
+                    Ok(Some(v)) => p.set(v),
+                    Ok(None) => {}
+                    Err(e) => tracing::warn!(error = %e, "parameters over shared memory"),
+                }
+                std::thread::sleep(Duration::from_millis(5));
+            }
+        })
     }
 
     /// Sets the newest parameters (in-process sources and tests).
@@ -250,10 +246,10 @@ pub struct ActorStatus {
     pub env_steps_per_s: f64,
 }
 
-impl ActorStatus {
+impl Snapshot for ActorStatus {
     /// The `safepicking_actor_*` series of this snapshot (the one list of their names).
-    fn series(&self) -> [Series; 13] {
-        [
+    fn series(&self) -> Vec<Series> {
+        vec![
             Series::counter(
                 "safepicking_actor_env_steps_total",
                 "Environment steps.",
@@ -320,16 +316,6 @@ impl ActorStatus {
                 self.env_steps_per_s,
             ),
         ]
-    }
-
-    /// Describes the `safepicking_actor_*` families (once the process's recorder is installed).
-    pub fn describe() {
-        Self::default().series().iter().for_each(Series::describe);
-    }
-
-    /// Records this status as the `safepicking_actor_*` families.
-    pub fn record(&self) {
-        self.series().iter().for_each(Series::record);
     }
 }
 

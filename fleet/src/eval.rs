@@ -4,7 +4,7 @@
 
 use std::path::PathBuf;
 use std::sync::Mutex;
-use svc::telemetry::Series;
+use svc::telemetry::{Series, Snapshot};
 
 use qnet::policy::select_action;
 use qnet::QNet;
@@ -48,10 +48,10 @@ pub struct EvalPoint {
     pub failures: usize,
 }
 
-impl EvalPoint {
+impl Snapshot for EvalPoint {
     /// The `safepicking_eval_*` series of this snapshot (the one list of their names).
-    fn series(&self) -> [Series; 6] {
-        [
+    fn series(&self) -> Vec<Series> {
+        vec![
             Series::gauge(
                 "safepicking_eval_iteration",
                 "Learner iteration (parameter version) of the latest evaluation.",
@@ -83,16 +83,6 @@ impl EvalPoint {
                 self.failures as f64,
             ),
         ]
-    }
-
-    /// Describes the `safepicking_eval_*` gauges (once the process's recorder is installed).
-    pub fn describe() {
-        Self::default().series().iter().for_each(Series::describe);
-    }
-
-    /// Records this point as the `safepicking_eval_*` gauges.
-    pub fn record(&self) {
-        self.series().iter().for_each(Series::record);
     }
 }
 

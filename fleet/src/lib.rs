@@ -20,6 +20,7 @@ use actor::{ActorConfig, ActorStatus};
 use learner::worker::{LearnerConfig, LearnerStatus};
 use replay::grpc::runner::ServeConfig;
 use replay::shm::ShmConfig;
+use svc::telemetry::Snapshot;
 
 /// Errors of the launcher.
 #[derive(Debug, thiserror::Error)]
@@ -51,6 +52,17 @@ pub enum FleetError {
 }
 
 pub type Result<T, E = FleetError> = std::result::Result<T, E>;
+
+/// Starts a thread named `name` running `f`.
+fn spawn_named<T: Send + 'static>(
+    name: &str,
+    f: impl FnOnce() -> T + Send + 'static,
+) -> Result<std::thread::JoinHandle<T>> {
+    std::thread::Builder::new()
+        .name(name.into())
+        .spawn(f)
+        .map_err(io(format!("spawning the {name} thread")))
+}
 
 fn io(what: impl Into<String>) -> impl FnOnce(std::io::Error) -> FleetError {
     let what = what.into();
@@ -455,45 +467,41 @@ pub fn train(
             progress.clone(),
             learner_stop.clone(),
         );
-        std::thread::Builder::new()
-            .name("learner".into())
-            .spawn(move || {
-                // Same-host actors get parameters over shared memory too.
-                let shm = match (&cfg2.transport, &cfg2.replay.shm) {
-                    (Transport::Shm, Some(s)) => Some(shm_param_thread(params_service(&s.service))),
-                    _ => None,
-                };
-                let sink = Sinks { grpc: src, shm };
-                learner::worker::run(
-                    &cfg2.learner,
-                    &addr,
-                    replay::grpc::client::ClientConfig::default(),
-                    &cfg2.run_dir.join("checkpoints"),
-                    &sink,
-                    &ls,
-                    |s| p.lock().unwrap_or_else(|e| e.into_inner()).learner = s.clone(),
-                )
-            })
-            .map_err(io("spawning the learner"))?
+        spawn_named("learner", move || {
+            // Same-host actors get parameters over shared memory too.
+            let shm = match (&cfg2.transport, &cfg2.replay.shm) {
+                (Transport::Shm, Some(s)) => Some(shm_param_thread(params_service(&s.service))),
+                _ => None,
+            };
+            let sink = Sinks { grpc: src, shm };
+            learner::worker::run(
+                &cfg2.learner,
+                &addr,
+                replay::grpc::client::ClientConfig::default(),
+                &cfg2.run_dir.join("checkpoints"),
+                &sink,
+                &ls,
+                |s| p.lock().unwrap_or_else(|e| e.into_inner()).learner = s.clone(),
+            )
+        })?
     };
 
     // The evaluation actor: a thread that evaluates each `eval.every`-th version.
-    let eval_thread = (cfg.eval.every > 0).then(|| {
-        let (cfg2, src, p, ls) = (
-            cfg.clone(),
-            source.clone(),
-            progress.clone(),
-            learner_stop.clone(),
-        );
-        std::thread::Builder::new()
-            .name("eval".into())
-            .spawn(move || {
+    let eval_thread = (cfg.eval.every > 0)
+        .then(|| {
+            let (cfg2, src, p, ls) = (
+                cfg.clone(),
+                source.clone(),
+                progress.clone(),
+                learner_stop.clone(),
+            );
+            spawn_named("eval", move || {
                 eval_loop(&cfg2, &|| src.latest(), &ls, |point| {
                     p.lock().unwrap_or_else(|e| e.into_inner()).eval = Some(point)
                 })
             })
-            .expect("spawning the evaluation thread")
-    });
+        })
+        .transpose()?;
 
     {
         let p = progress.clone();

@@ -7,7 +7,7 @@
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
-use svc::telemetry::Series;
+use svc::telemetry::{Series, Snapshot};
 
 use qnet::{ModelKind, NetConfig};
 use replay::grpc::client::{BlockingClient, ClientConfig};
@@ -16,6 +16,7 @@ use tch::Device;
 
 use crate::dqn::{Batch, Dqn, DqnConfig, TransitionRef};
 use crate::error::{LearnerError, Result};
+use types::check;
 
 /// The `[learner]` section of the experiment config.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -65,21 +66,13 @@ impl Default for LearnerConfig {
 impl LearnerConfig {
     /// Checks the values; the message names the field.
     pub fn validate(&self) -> Result<()> {
-        let bad = |m: String| Err(LearnerError::Config(format!("learner.{m}")));
-        if self.batch == 0 {
-            return bad("batch must be at least 1".into());
-        }
-        if self.publish_every == 0 || self.checkpoint_every == 0 {
-            return bad("publish_every and checkpoint_every must be at least 1".into());
-        }
-        if !(self.sample_timeout_s > 0.0 && self.sample_timeout_s.is_finite()) {
-            return bad(format!(
-                "sample_timeout_s {} must be > 0",
-                self.sample_timeout_s
-            ));
-        }
+        let named = |m: String| LearnerError::Config(format!("learner.{m}"));
+        check::at_least_one("batch", self.batch as u64).map_err(named)?;
+        check::at_least_one("publish_every", self.publish_every).map_err(named)?;
+        check::at_least_one("checkpoint_every", self.checkpoint_every).map_err(named)?;
+        check::positive("sample_timeout_s", self.sample_timeout_s).map_err(named)?;
         if !(0.0..1.0).contains(&self.dropout) {
-            return bad(format!("dropout {} must be in [0, 1)", self.dropout));
+            return Err(named(format!("dropout {} must be in [0, 1)", self.dropout)));
         }
         self.dqn.validate()
     }
@@ -114,10 +107,10 @@ pub struct LearnerStatus {
     pub checkpoint: Option<PathBuf>,
 }
 
-impl LearnerStatus {
+impl Snapshot for LearnerStatus {
     /// The `safepicking_learner_*` series of this snapshot (the one list of their names).
-    fn series(&self) -> [Series; 7] {
-        [
+    fn series(&self) -> Vec<Series> {
+        vec![
             Series::counter(
                 "safepicking_learner_iterations_total",
                 "Updates done.",
@@ -154,16 +147,6 @@ impl LearnerStatus {
                 self.started_at as f64,
             ),
         ]
-    }
-
-    /// Describes the `safepicking_learner_*` families (once the process's recorder is installed).
-    pub fn describe() {
-        Self::default().series().iter().for_each(Series::describe);
-    }
-
-    /// Records this status as the `safepicking_learner_*` families.
-    pub fn record(&self) {
-        self.series().iter().for_each(Series::record);
     }
 }
 

@@ -47,6 +47,7 @@ use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFac
 use crate::codec::{decode_step, encode_step, encoded_step_len, UninitCursor};
 use crate::error::{ReplayError, Result};
 use crate::table::{InsertStep, Table};
+use types::check;
 
 /// Settings shared by the writers and the service of one table; both sides
 /// must agree on them (the service is opened with the same settings).
@@ -84,25 +85,14 @@ impl Default for ShmConfig {
 impl ShmConfig {
     /// Checks the values.
     pub fn validate(&self) -> Result<()> {
-        let bad = |m: String| Err(ReplayError::Config(format!("shm: {m}")));
+        let named = |m: String| ReplayError::Config(format!("shm: {m}"));
         if self.service.is_empty() {
-            return bad("service name is empty".into());
+            return Err(named("service name is empty".into()));
         }
-        if self.max_publishers == 0 || self.queue == 0 {
-            return bad("max_publishers and queue must be at least 1".into());
-        }
-        if !(self.send_timeout_s > 0.0 && self.send_timeout_s.is_finite()) {
-            return bad(format!(
-                "send_timeout_s {} must be > 0",
-                self.send_timeout_s
-            ));
-        }
-        if !(self.cleanup_interval_s > 0.0 && self.cleanup_interval_s.is_finite()) {
-            return bad(format!(
-                "cleanup_interval_s {} must be > 0",
-                self.cleanup_interval_s
-            ));
-        }
+        check::at_least_one("max_publishers", self.max_publishers as u64).map_err(named)?;
+        check::at_least_one("queue", self.queue as u64).map_err(named)?;
+        check::positive("send_timeout_s", self.send_timeout_s).map_err(named)?;
+        check::positive("cleanup_interval_s", self.cleanup_interval_s).map_err(named)?;
         Ok(())
     }
 

@@ -31,6 +31,14 @@ fn start(table: TableConfig, svc: ServiceConfig) -> InProcess {
     InProcess::start(tls, |listener, shutdown| serve(service, listener, shutdown))
 }
 
+/// [`start`] on [`small_table`] with the default service config as `f`
+/// changes it.
+fn start_with(f: impl FnOnce(&mut ServiceConfig)) -> InProcess {
+    let mut svc = ServiceConfig::default();
+    f(&mut svc);
+    start(small_table(), svc)
+}
+
 fn small_table() -> TableConfig {
     TableConfig {
         capacity: 1000,
@@ -235,11 +243,7 @@ fn tls_serves_clients_that_trust_the_certificate_and_no_one_else() {
 
 #[test]
 fn an_oversized_message_is_refused_with_a_clear_status_and_counted() {
-    let svc = ServiceConfig {
-        max_message_bytes: 50_000,
-        ..ServiceConfig::default()
-    };
-    let server = start(small_table(), svc);
+    let server = start_with(|s| s.max_message_bytes = 50_000);
     let mut c = BlockingClient::connect(&server.addr, ClientConfig::default()).unwrap();
     match c.insert(&episode(1, 2)) {
         Err(ReplayError::Rpc { code, message }) => {
@@ -321,11 +325,7 @@ fn a_batch_wider_than_the_rate_limiter_band_is_refused_at_once() {
 
 #[test]
 fn samplers_beyond_the_waiting_bound_are_refused_at_once_and_admitted_once_others_leave() {
-    let svc = ServiceConfig {
-        max_waiting_samplers: 4,
-        ..ServiceConfig::default()
-    };
-    let server = start(small_table(), svc);
+    let server = start_with(|s| s.max_waiting_samplers = 4);
     let rt = tokio::runtime::Runtime::new().unwrap();
     rt.block_on(async {
         let ch = channel(&server.addr).await;

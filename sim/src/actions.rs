@@ -30,27 +30,12 @@ pub enum ActionSetKind {
     Reference,
 }
 
-impl std::str::FromStr for ActionSetKind {
-    type Err = SimError;
-    fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "paper" => Ok(Self::Paper),
-            "reference" => Ok(Self::Reference),
-            _ => Err(SimError::Config(format!(
-                "unknown action set {s:?}: expected `paper` or `reference`"
-            ))),
-        }
-    }
-}
-
-impl std::fmt::Display for ActionSetKind {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            Self::Paper => "paper",
-            Self::Reference => "reference",
-        })
-    }
-}
+named!(
+    ActionSetKind,
+    "action set",
+    Paper = "paper",
+    Reference = "reference"
+);
 
 /// A decoded action.
 #[derive(Clone, Copy, Debug, PartialEq)]

@@ -1,7 +1,7 @@
 //! Baseline extraction methods that need no learning (DESIGN.md section 2).
 
 use crate::env::{EpisodeInfo, Finish, PickingEnv};
-use crate::error::{Result, SimError};
+use crate::error::Result;
 use crate::panda::HOME;
 use crate::rrt::{plan, EstimatedScene, RrtConfig};
 use crate::Environment;
@@ -20,29 +20,13 @@ pub enum Baseline {
     RrtConnect,
 }
 
-impl std::str::FromStr for Baseline {
-    type Err = SimError;
-    fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "naive" => Ok(Self::Naive),
-            "heuristic" => Ok(Self::Heuristic),
-            "rrt-connect" => Ok(Self::RrtConnect),
-            _ => Err(SimError::Config(format!(
-                "unknown method {s:?}: expected naive, heuristic or rrt-connect"
-            ))),
-        }
-    }
-}
-
-impl std::fmt::Display for Baseline {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            Self::Naive => "naive",
-            Self::Heuristic => "heuristic",
-            Self::RrtConnect => "rrt-connect",
-        })
-    }
-}
+named!(
+    Baseline,
+    "method",
+    Naive = "naive",
+    Heuristic = "heuristic",
+    RrtConnect = "rrt-connect"
+);
 
 impl Baseline {
     /// Runs one episode on pile `seed` and returns its metrics.

@@ -321,6 +321,22 @@ pub struct PickingEnv {
     episode: Option<Episode>,
 }
 
+/// The episode in progress (`&Episode` or `&mut Episode`); the error names
+/// the call (`before_reset`, e.g. "step before reset") when none started,
+/// and says so when it has finished.
+fn in_progress<E: std::borrow::Borrow<Episode>>(
+    ep: Option<E>,
+    before_reset: &'static str,
+) -> Result<E> {
+    let ep = ep.ok_or(SimError::EpisodeState(before_reset))?;
+    if ep.borrow().done {
+        return Err(SimError::EpisodeState(
+            "episode already finished; call reset",
+        ));
+    }
+    Ok(ep)
+}
+
 impl PickingEnv {
     /// Starts an episode on a given scene instead of a pile seed (robot
     /// code planning from perceived poses): `objects` at rest, `target` one of
@@ -431,15 +447,7 @@ impl PickingEnv {
     ) -> Result<EpisodeInfo> {
         let cfg = self.cfg.clone();
         let panda = self.panda.clone();
-        let ep = self
-            .episode
-            .as_mut()
-            .ok_or(SimError::EpisodeState("finish before reset"))?;
-        if ep.done {
-            return Err(SimError::EpisodeState(
-                "episode already finished; call reset",
-            ));
-        }
+        let ep = in_progress(self.episode.as_mut(), "finish before reset")?;
         let before = ep.non_target_path();
         motion(ep, &panda, &cfg)?;
         ep.episode_return -= ep.non_target_path() - before;
@@ -739,15 +747,7 @@ impl Environment for PickingEnv {
 
     fn step(&mut self, action: usize) -> Result<StepOutcome> {
         let a = self.actions.decode(action)?;
-        let ep = self
-            .episode
-            .as_ref()
-            .ok_or(SimError::EpisodeState("step before reset"))?;
-        if ep.done {
-            return Err(SimError::EpisodeState(
-                "episode already finished; call reset",
-            ));
-        }
+        let ep = in_progress(self.episode.as_ref(), "step before reset")?;
         let solution = self.solve_action(ep, &a);
         let cfg = self.cfg.clone();
         let panda = self.panda.clone();

@@ -380,25 +380,29 @@ mod tests {
         EvalSummary::from_results(method, "ycb7", 4, eps, BTreeMap::new(), 1.0)
     }
 
+    /// A summary of episodes given as (seed, translation, target out).
+    fn summary_of(method: &str, eps: &[(u64, f32, bool)]) -> EvalSummary {
+        summary(
+            method,
+            eps.iter().map(|&(s, t, o)| episode(s, t, o)).collect(),
+        )
+    }
+
     #[test]
     fn every_method_is_counted_on_the_same_piles() {
         let mut s = vec![
             // Heuristic has no episode on pile 2 (a motion timeout, say).
-            summary(
+            summary_of(
                 "heuristic",
-                vec![
-                    episode(1, 0.5, true),
-                    episode(3, 0.5, true),
-                    episode(4, 0.5, true),
-                ],
+                &[(1, 0.5, true), (3, 0.5, true), (4, 0.5, true)],
             ),
-            summary(
+            summary_of(
                 "learned:x@1",
-                vec![
-                    episode(1, 0.1, true),
-                    episode(2, 9.0, true),
-                    episode(3, 0.1, false),
-                    episode(4, 0.1, false),
+                &[
+                    (1, 0.1, true),
+                    (2, 9.0, true),
+                    (3, 0.1, false),
+                    (4, 0.1, false),
                 ],
             ),
         ];

@@ -188,6 +188,23 @@ impl Series {
     }
 }
 
+/// A status snapshot (an actor's, a learner's, an evaluation point) that
+/// exports itself as a fixed list of [`Series`].
+pub trait Snapshot: Default {
+    /// Every series of this snapshot: the one list of their names.
+    fn series(&self) -> Vec<Series>;
+
+    /// Describes the families (once the process's recorder is installed).
+    fn describe() {
+        Self::default().series().iter().for_each(Series::describe);
+    }
+
+    /// Sets the families to this snapshot's values.
+    fn record(&self) {
+        self.series().iter().for_each(Series::record);
+    }
+}
+
 /// Whether a service is ready for work (its `/ready` answer). Cheap to
 /// clone; clones share the flag; thread-safe.
 #[derive(Clone, Debug, Default)]

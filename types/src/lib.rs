@@ -79,3 +79,26 @@ impl Observation {
         }
     }
 }
+
+/// Configuration checks whose messages name the field. Each returns the
+/// message as `Err`; callers wrap it in their error type with their
+/// section's prefix (`actor.`, `learner.`, ...).
+pub mod check {
+    /// `name` is at least 1.
+    pub fn at_least_one(name: &str, v: u64) -> Result<(), String> {
+        if v >= 1 {
+            Ok(())
+        } else {
+            Err(format!("{name} must be at least 1"))
+        }
+    }
+
+    /// `name` is a positive finite number.
+    pub fn positive(name: &str, v: f64) -> Result<(), String> {
+        if v > 0.0 && v.is_finite() {
+            Ok(())
+        } else {
+            Err(format!("{name} {v} must be > 0"))
+        }
+    }
+}

@@ -36,6 +36,43 @@ fn read_pile(path: &std::path::Path) -> Vec<Obj> {
         .collect()
 }
 
+/// Inserts class `c` at `pose` as a dynamic body of its convex parts and
+/// returns its handle: the same code for both releases, whose point type
+/// (`$point`), identity pose and pose setter differ.
+macro_rules! insert_body {
+    ($bodies:expr, $colliders:expr, $c:expr, $pose:expr, $point:ty, $identity:expr, $set_pose:ident) => {{
+        let parts: Vec<_> = $c
+            .parts
+            .iter()
+            .map(|p| {
+                let pts: Vec<$point> = p.iter().map(|v| <$point>::new(v[0], v[1], v[2])).collect();
+                ($identity, SharedShape::convex_hull(&pts).expect("hull"))
+            })
+            .collect();
+        let shape = if parts.len() == 1 {
+            parts[0].1.clone()
+        } else {
+            SharedShape::compound(parts)
+        };
+        let volume = shape.mass_properties(1.0).mass();
+        let b = $bodies.insert(
+            RigidBodyBuilder::dynamic()
+                .$set_pose($pose)
+                .linear_damping(0.04)
+                .angular_damping(0.04)
+                .can_sleep(false),
+        );
+        $colliders.insert_with_parent(
+            ColliderBuilder::new(shape)
+                .density($c.mass / volume)
+                .friction($c.friction),
+            b,
+            &mut $bodies,
+        );
+        b
+    }};
+}
+
 /// Returns (seconds, largest drift in m).
 fn run22(classes: &[Class], pile: &[Obj]) -> (f64, f32) {
     use r22::prelude::*;
@@ -54,36 +91,14 @@ fn run22(classes: &[Class], pile: &[Obj]) -> (f64, f32) {
             o.quat[3], o.quat[0], o.quat[1], o.quat[2],
         ));
         let pose = Isometry::from_parts(Translation::new(o.pos[0], o.pos[1], o.pos[2]), q);
-        let parts: Vec<(Isometry<f32>, SharedShape)> = c
-            .parts
-            .iter()
-            .map(|p| {
-                let pts: Vec<Point<f32>> = p.iter().map(|v| Point::new(v[0], v[1], v[2])).collect();
-                (
-                    Isometry::identity(),
-                    SharedShape::convex_hull(&pts).expect("hull"),
-                )
-            })
-            .collect();
-        let shape = if parts.len() == 1 {
-            parts[0].1.clone()
-        } else {
-            SharedShape::compound(parts)
-        };
-        let volume = shape.mass_properties(1.0).mass();
-        let b = bodies.insert(
-            RigidBodyBuilder::dynamic()
-                .position(pose)
-                .linear_damping(0.04)
-                .angular_damping(0.04)
-                .can_sleep(false),
-        );
-        colliders.insert_with_parent(
-            ColliderBuilder::new(shape)
-                .density(c.mass / volume)
-                .friction(c.friction),
-            b,
-            &mut bodies,
+        let b = insert_body!(
+            bodies,
+            colliders,
+            c,
+            pose,
+            Point<f32>,
+            Isometry::identity(),
+            position
         );
         handles.push(b);
     }
@@ -152,37 +167,7 @@ fn run36(classes: &[Class], pile: &[Obj]) -> (f64, f32) {
             Vector::new(o.pos[0], o.pos[1], o.pos[2]),
             Rotation::from_xyzw(o.quat[0], o.quat[1], o.quat[2], o.quat[3]).normalize(),
         );
-        let parts: Vec<(Pose, SharedShape)> = c
-            .parts
-            .iter()
-            .map(|p| {
-                let pts: Vec<Vector> = p.iter().map(|v| Vector::new(v[0], v[1], v[2])).collect();
-                (
-                    Pose::IDENTITY,
-                    SharedShape::convex_hull(&pts).expect("hull"),
-                )
-            })
-            .collect();
-        let shape = if parts.len() == 1 {
-            parts[0].1.clone()
-        } else {
-            SharedShape::compound(parts)
-        };
-        let volume = shape.mass_properties(1.0).mass();
-        let b = w.bodies.insert(
-            RigidBodyBuilder::dynamic()
-                .pose(pose)
-                .linear_damping(0.04)
-                .angular_damping(0.04)
-                .can_sleep(false),
-        );
-        w.colliders.insert_with_parent(
-            ColliderBuilder::new(shape)
-                .density(c.mass / volume)
-                .friction(c.friction),
-            b,
-            &mut w.bodies,
-        );
+        let b = insert_body!(w.bodies, w.colliders, c, pose, Vector, Pose::IDENTITY, pose);
         handles.push(b);
     }
     let t = Instant::now();
