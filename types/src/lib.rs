@@ -2,6 +2,8 @@
 //! makes it: the observation the policy sees (DESIGN.md section 2,
 //! "Observations") and its dimensions. `sim` renders observations, `replay`
 //! stores them, `qnet` batches them; none of those needs the others for it.
+//! Also the observation's JSON layout for the Python client and the checks
+//! that every configuration section uses ([`check`]).
 
 use std::sync::Arc;
 
@@ -100,5 +102,47 @@ pub mod check {
         } else {
             Err(format!("{name} {v} must be > 0"))
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn checks_name_the_field() {
+        assert_eq!(check::at_least_one("envs", 1), Ok(()));
+        assert_eq!(
+            check::at_least_one("envs", 0),
+            Err("envs must be at least 1".into())
+        );
+        assert_eq!(check::positive("t", 0.5), Ok(()));
+        for bad in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+            let e = check::positive("t", bad).unwrap_err();
+            assert!(e.starts_with("t ") && e.ends_with("must be > 0"), "{e}");
+        }
+    }
+
+    #[test]
+    fn the_json_layout_splits_the_heightmap_channels() {
+        let n = HEIGHTMAP_SIZE * HEIGHTMAP_SIZE;
+        let mut map = vec![0.25f32; 2 * n];
+        map[n..].fill(0.0);
+        map[n + 7] = 1.0;
+        let obs = Observation {
+            heightmap: map.into(),
+            objects: vec![0.0; MAX_OBJECTS * (1 + 7 + POSE_DIM)],
+            object_mask: vec![false; MAX_OBJECTS],
+            ee_history: vec![0.0; EE_HISTORY * POSE_DIM],
+            num_classes: 7,
+            grasp_xy: [0.5, -0.1],
+        };
+        let j = obs.to_json();
+        assert_eq!(j.heights.len(), n);
+        assert!(j.heights.iter().all(|h| *h == 0.25));
+        assert_eq!(j.target_mask.len(), n);
+        assert_eq!(j.target_mask.iter().map(|m| *m as usize).sum::<usize>(), 1);
+        assert_eq!(j.target_mask[7], 1);
+        assert_eq!(j.grasp_xy, [0.5, -0.1]);
     }
 }
