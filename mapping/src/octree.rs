@@ -1,0 +1,470 @@
+//! An occupancy octree as OctoMap keeps one (Hornung et al. 2013), with the
+//! numbers MoreFusion's object maps use: each leaf holds the log-odds of
+//! being occupied, a hit adds `logit(hit)`, a miss adds `logit(miss)`, and
+//! the result is clamped to `[logit(clamp_min), logit(clamp_max)]` so that
+//! the map can change its mind. An inner node holds the largest log-odds
+//! of its children (OctoMap's `updateInnerOccupancy`), so a query at any
+//! depth is conservative. Cells nobody observed are unknown (`None`).
+//!
+//! Keys address the leaves of a 16-level tree: `key = floor(x / res) +
+//! 2^15` per axis, so a tree of 0.01 m cells spans +-327 m around the
+//! origin. Not thread-safe for writing (`&mut self`); reads are `&self`.
+
+use std::collections::HashSet;
+
+use nalgebra::{Point3, Vector3};
+
+/// Levels below the root; leaves are at this depth.
+pub const DEPTH: u32 = 16;
+const CENTER: i64 = 1 << (DEPTH - 1);
+
+/// A leaf's address: one 16-bit index per axis.
+pub type Key = [u16; 3];
+
+/// The log-odds of probability `p`.
+pub fn logit(p: f32) -> f32 {
+    (p / (1.0 - p)).ln()
+}
+
+/// The probability of log-odds `l`.
+pub fn probability(l: f32) -> f32 {
+    1.0 / (1.0 + (-l).exp())
+}
+
+/// How one measurement changes a cell (probabilities).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SensorModel {
+    /// A ray ended in the cell.
+    pub hit: f32,
+    /// A ray passed through the cell.
+    pub miss: f32,
+    /// The clamping range of the cell's belief.
+    pub clamp_min: f32,
+    pub clamp_max: f32,
+    /// Above this probability a cell counts as occupied.
+    pub occupied: f32,
+}
+
+impl Default for SensorModel {
+    /// OctoMap's and MoreFusion's numbers.
+    fn default() -> Self {
+        Self {
+            hit: 0.7,
+            miss: 0.4,
+            clamp_min: 0.12,
+            clamp_max: 0.97,
+            occupied: 0.5,
+        }
+    }
+}
+
+#[derive(Clone, Debug, Default)]
+struct Node {
+    log_odds: f32,
+    children: Option<Box<[Option<Node>; 8]>>,
+}
+
+/// The octree; see the module documentation.
+#[derive(Clone, Debug)]
+pub struct OccupancyOctree {
+    resolution: f64,
+    model: SensorModel,
+    root: Option<Node>,
+    leaves: usize,
+}
+
+impl OccupancyOctree {
+    /// An empty map of `resolution`-metre cells. Panics unless the
+    /// resolution is positive and finite and the model's probabilities are
+    /// in (0, 1) with `clamp_min <= clamp_max`.
+    pub fn new(resolution: f64, model: SensorModel) -> Self {
+        assert!(
+            resolution > 0.0 && resolution.is_finite(),
+            "resolution {resolution}"
+        );
+        let p = [
+            model.hit,
+            model.miss,
+            model.clamp_min,
+            model.clamp_max,
+            model.occupied,
+        ];
+        assert!(p.iter().all(|p| *p > 0.0 && *p < 1.0), "{model:?}");
+        assert!(model.clamp_min <= model.clamp_max, "{model:?}");
+        Self {
+            resolution,
+            model,
+            root: None,
+            leaves: 0,
+        }
+    }
+
+    pub fn resolution(&self) -> f64 {
+        self.resolution
+    }
+
+    /// Leaves observed at least once.
+    pub fn len(&self) -> usize {
+        self.leaves
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.leaves == 0
+    }
+
+    /// The leaf holding `p`; `None` outside the tree's span.
+    pub fn key(&self, p: &Point3<f64>) -> Option<Key> {
+        let mut k = [0u16; 3];
+        for (i, c) in p.iter().enumerate() {
+            let v = (c / self.resolution).floor();
+            if !v.is_finite() {
+                return None;
+            }
+            k[i] = u16::try_from(v as i64 + CENTER).ok()?;
+        }
+        Some(k)
+    }
+
+    /// The centre of leaf `k`.
+    pub fn center(&self, k: Key) -> Point3<f64> {
+        let c = |i: usize| ((k[i] as i64 - CENTER) as f64 + 0.5) * self.resolution;
+        Point3::new(c(0), c(1), c(2))
+    }
+
+    /// Adds one measurement to leaf `k` (a hit or a miss) and returns its
+    /// new log-odds.
+    pub fn update(&mut self, k: Key, hit: bool) -> f32 {
+        let m = self.model;
+        let delta = logit(if hit { m.hit } else { m.miss });
+        let (lo, hi) = (logit(m.clamp_min), logit(m.clamp_max));
+        let mut created = false;
+        let root = self.root.get_or_insert_with(Node::default);
+        let l = update_node(
+            root,
+            k,
+            0,
+            &mut |v: f32| (v + delta).clamp(lo, hi),
+            &mut created,
+        );
+        self.leaves += usize::from(created);
+        l
+    }
+
+    /// The log-odds of leaf `k`, `None` if it was never observed.
+    pub fn log_odds(&self, k: Key) -> Option<f32> {
+        let mut node = self.root.as_ref()?;
+        for d in 0..DEPTH {
+            node = node.children.as_ref()?[child_index(k, d)].as_ref()?;
+        }
+        Some(node.log_odds)
+    }
+
+    /// The occupancy probability at `p`, `None` where unknown.
+    pub fn probability_at(&self, p: &Point3<f64>) -> Option<f32> {
+        self.log_odds(self.key(p)?).map(probability)
+    }
+
+    /// Whether `p` is occupied, `None` where unknown.
+    pub fn is_occupied(&self, p: &Point3<f64>) -> Option<bool> {
+        self.probability_at(p).map(|q| q > self.model.occupied)
+    }
+
+    /// The largest log-odds in the subtree of depth `depth` (0 = root)
+    /// that holds leaf `k`: what OctoMap answers at a coarser level.
+    pub fn max_log_odds_at_depth(&self, k: Key, depth: u32) -> Option<f32> {
+        let mut node = self.root.as_ref()?;
+        for d in 0..depth.min(DEPTH) {
+            node = node.children.as_ref()?[child_index(k, d)].as_ref()?;
+        }
+        Some(node.log_odds)
+    }
+
+    /// The leaves a ray from `origin` to `end` passes through before the
+    /// one holding `end` (a 3-D digital differential analyser over the
+    /// cells, Amanatides and Woo), in order. Empty when both are in one
+    /// cell or either is outside the tree.
+    pub fn ray_keys(&self, origin: &Point3<f64>, end: &Point3<f64>) -> Vec<Key> {
+        let (Some(mut k), Some(k_end)) = (self.key(origin), self.key(end)) else {
+            return Vec::new();
+        };
+        let dir: Vector3<f64> = end - origin;
+        let length = dir.norm();
+        if k == k_end || length == 0.0 {
+            return Vec::new();
+        }
+        let dir = dir / length;
+        let mut step = [0i32; 3];
+        let mut t_max = [f64::INFINITY; 3];
+        let mut t_delta = [f64::INFINITY; 3];
+        for i in 0..3 {
+            if dir[i] == 0.0 {
+                continue;
+            }
+            step[i] = if dir[i] > 0.0 { 1 } else { -1 };
+            let c = self.center(k)[i];
+            let border = c + step[i] as f64 * self.resolution * 0.5;
+            t_max[i] = (border - origin[i]) / dir[i];
+            t_delta[i] = self.resolution / dir[i].abs();
+        }
+        let mut out = Vec::new();
+        loop {
+            out.push(k);
+            let i = (0..3)
+                .min_by(|a, b| t_max[*a].total_cmp(&t_max[*b]))
+                .expect("three axes");
+            if t_max[i] > length {
+                break;
+            }
+            let next = k[i] as i32 + step[i];
+            let Ok(next) = u16::try_from(next) else { break };
+            k[i] = next;
+            t_max[i] += t_delta[i];
+            if k == k_end {
+                break;
+            }
+        }
+        out
+    }
+
+    /// Integrates one view: for every point (a ray from `origin`, at most
+    /// `max_range` long when given; longer rays mark free space only up to
+    /// that range), the cells passed are missed and the end cell is hit.
+    /// As in OctoMap's `insertPointCloud`, each cell changes at most once
+    /// per view, and a cell both passed and hit counts as hit.
+    pub fn insert_view(
+        &mut self,
+        origin: &Point3<f64>,
+        points: &[Point3<f64>],
+        max_range: Option<f64>,
+    ) {
+        let mut free = HashSet::new();
+        let mut occupied = HashSet::new();
+        for p in points {
+            let d = p - origin;
+            match max_range {
+                Some(r) if d.norm() > r => {
+                    let end = origin + d * (r / d.norm());
+                    free.extend(self.ray_keys(origin, &end));
+                }
+                _ => {
+                    free.extend(self.ray_keys(origin, p));
+                    occupied.extend(self.key(p));
+                }
+            }
+        }
+        for k in free.difference(&occupied).copied().collect::<Vec<_>>() {
+            self.update(k, false);
+        }
+        for k in occupied {
+            self.update(k, true);
+        }
+    }
+
+    /// Every observed leaf whose probability is above the occupied
+    /// threshold, with its log-odds.
+    pub fn occupied_leaves(&self) -> Vec<(Key, f32)> {
+        let mut out = Vec::new();
+        if let Some(root) = &self.root {
+            collect(root, [0; 3], 0, logit(self.model.occupied), &mut out);
+        }
+        out
+    }
+}
+
+/// Which child of a node at depth `d` holds leaf `k`.
+fn child_index(k: Key, d: u32) -> usize {
+    let bit = DEPTH - 1 - d;
+    (0..3).map(|i| (((k[i] >> bit) & 1) as usize) << i).sum()
+}
+
+fn update_node(
+    node: &mut Node,
+    k: Key,
+    d: u32,
+    f: &mut impl FnMut(f32) -> f32,
+    created: &mut bool,
+) -> f32 {
+    if d == DEPTH {
+        node.log_odds = f(node.log_odds);
+        return node.log_odds;
+    }
+    let children = node.children.get_or_insert_with(Default::default);
+    let slot = &mut children[child_index(k, d)];
+    if slot.is_none() {
+        *created |= d + 1 == DEPTH;
+        *slot = Some(Node::default());
+    }
+    let l = update_node(slot.as_mut().expect("just made"), k, d + 1, f, created);
+    node.log_odds = children
+        .iter()
+        .flatten()
+        .map(|c| c.log_odds)
+        .fold(f32::NEG_INFINITY, f32::max);
+    l
+}
+
+fn collect(node: &Node, k: Key, d: u32, threshold: f32, out: &mut Vec<(Key, f32)>) {
+    if node.log_odds <= threshold {
+        return; // the largest value below: nothing occupied here
+    }
+    let Some(children) = &node.children else {
+        out.push((k, node.log_odds));
+        return;
+    };
+    let bit = DEPTH - 1 - d;
+    for (i, c) in children.iter().enumerate() {
+        if let Some(c) = c {
+            let mut ck = k;
+            for (a, key) in ck.iter_mut().enumerate() {
+                *key |= (((i >> a) & 1) as u16) << bit;
+            }
+            collect(c, ck, d + 1, threshold, out);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn map() -> OccupancyOctree {
+        OccupancyOctree::new(0.01, SensorModel::default())
+    }
+
+    fn close(a: f32, b: f32) -> bool {
+        (a - b).abs() < 1e-4
+    }
+
+    #[test]
+    fn log_odds_updates_and_clamping_match_hand_computed_values() {
+        let mut m = map();
+        let k = m.key(&Point3::new(0.1, 0.2, 0.3)).unwrap();
+        assert_eq!(m.log_odds(k), None);
+        // logit(0.7) = ln(7/3) = 0.847298
+        assert!(close(m.update(k, true), 0.847_298));
+        assert!(close(m.update(k, true), 1.694_596));
+        // A miss: + logit(0.4) = ln(2/3) = -0.405465.
+        assert!(close(m.update(k, false), 1.289_131));
+        // Hits saturate at logit(0.97) = ln(97/3) = 3.476099.
+        for _ in 0..10 {
+            m.update(k, true);
+        }
+        assert!(close(m.log_odds(k).unwrap(), 3.476_099));
+        // One miss after saturation: 3.476099 - 0.405465.
+        assert!(close(m.update(k, false), 3.070_634));
+        // Misses saturate at logit(0.12) = ln(12/88) = -1.992430.
+        for _ in 0..20 {
+            m.update(k, false);
+        }
+        assert!(close(m.log_odds(k).unwrap(), -1.992_43));
+        assert_eq!(m.is_occupied(&Point3::new(0.1, 0.2, 0.3)), Some(false));
+        assert_eq!(m.len(), 1);
+    }
+
+    #[test]
+    fn keys_and_centres_round_trip() {
+        let m = map();
+        for p in [[0.0, 0.0, 0.0], [-0.005, 0.123, 4.56], [-3.0, 2.0, -0.001]] {
+            let p = Point3::new(p[0], p[1], p[2]);
+            let c = m.center(m.key(&p).unwrap());
+            assert!((c - p).abs().max() <= 0.005 + 1e-12, "{p} -> {c}");
+            assert_eq!(m.key(&c), m.key(&p));
+        }
+        assert_eq!(m.key(&Point3::new(400.0, 0.0, 0.0)), None);
+        assert_eq!(m.key(&Point3::new(f64::NAN, 0.0, 0.0)), None);
+    }
+
+    #[test]
+    fn a_ray_frees_the_cells_it_passes_and_stops_before_its_end() {
+        let m = map();
+        let o = Point3::new(0.0005, 0.0055, 0.0055);
+        let e = Point3::new(0.1005, 0.0055, 0.0055);
+        let keys = m.ray_keys(&o, &e);
+        assert_eq!(keys.len(), 10);
+        for (i, k) in keys.iter().enumerate() {
+            assert_eq!(
+                *k,
+                m.key(&Point3::new(0.005 + 0.01 * i as f64, 0.005, 0.005))
+                    .unwrap()
+            );
+        }
+        // Diagonal rays: consecutive cells touch by a face, and the end is excluded.
+        let e = Point3::new(-0.0731, 0.0423, -0.0587);
+        let keys = m.ray_keys(&o, &e);
+        assert_eq!(keys[0], m.key(&o).unwrap());
+        assert!(!keys.contains(&m.key(&e).unwrap()));
+        for w in keys.windows(2) {
+            let d: i32 = (0..3)
+                .map(|i| (w[0][i] as i32 - w[1][i] as i32).abs())
+                .sum();
+            assert_eq!(d, 1, "{:?} -> {:?}", w[0], w[1]);
+        }
+        let last = keys.last().unwrap();
+        let ke = m.key(&e).unwrap();
+        let d: i32 = (0..3).map(|i| (last[i] as i32 - ke[i] as i32).abs()).sum();
+        assert_eq!(d, 1);
+        assert!(m.ray_keys(&o, &o).is_empty());
+    }
+
+    #[test]
+    fn a_view_marks_free_space_and_hits_once_each_and_hits_win() {
+        let mut m = map();
+        let o = Point3::new(0.0, 0.0, 0.5);
+        // Two rays: one ends at a surface at z = 0.1; the second passes
+        // through that cell on its way to z = 0.0, in the same view.
+        let hit = Point3::new(0.0, 0.0, 0.1);
+        let deeper = Point3::new(0.0, 0.0, 0.0);
+        m.insert_view(&o, &[hit, deeper, hit], None);
+        let kh = m.key(&hit).unwrap();
+        assert!(
+            close(m.log_odds(kh).unwrap(), logit(0.7)),
+            "hit once, not missed"
+        );
+        let free = m.key(&Point3::new(0.0, 0.0, 0.3)).unwrap();
+        assert!(close(m.log_odds(free).unwrap(), logit(0.4)), "missed once");
+        assert_eq!(m.is_occupied(&deeper), Some(true));
+        // Outside max range: free space up to the range only, no hit.
+        let mut m = map();
+        m.insert_view(&o, &[deeper], Some(0.2));
+        assert_eq!(m.log_odds(m.key(&deeper).unwrap()), None);
+        assert!(m
+            .log_odds(m.key(&Point3::new(0.0, 0.0, 0.35)).unwrap())
+            .is_some());
+        assert_eq!(
+            m.log_odds(m.key(&Point3::new(0.0, 0.0, 0.25)).unwrap()),
+            None
+        );
+        assert!(m.occupied_leaves().is_empty());
+    }
+
+    #[test]
+    fn inner_nodes_hold_the_largest_child_and_occupied_leaves_are_listed() {
+        let mut m = map();
+        let a = m.key(&Point3::new(0.001, 0.001, 0.001)).unwrap();
+        let b = m.key(&Point3::new(0.011, 0.001, 0.001)).unwrap();
+        m.update(a, true);
+        m.update(b, false);
+        // a and b share their parent (depth 15).
+        assert!(close(
+            m.max_log_odds_at_depth(a, DEPTH - 1).unwrap(),
+            logit(0.7)
+        ));
+        assert!(close(m.max_log_odds_at_depth(b, 0).unwrap(), logit(0.7)));
+        m.update(a, false);
+        m.update(a, false);
+        let l = logit(0.7) + 2.0 * logit(0.4);
+        assert!(close(
+            m.max_log_odds_at_depth(b, DEPTH - 1).unwrap(),
+            l.max(logit(0.4))
+        ));
+        let c = m.key(&Point3::new(-0.2, 0.3, 0.1)).unwrap();
+        m.update(c, true);
+        m.update(a, true);
+        let mut occ: Vec<Key> = m.occupied_leaves().into_iter().map(|(k, _)| k).collect();
+        occ.sort();
+        let mut want = vec![a, c];
+        want.sort();
+        assert_eq!(occ, want);
+        assert_eq!(m.len(), 3);
+    }
+}
