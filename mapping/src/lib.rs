@@ -5,7 +5,13 @@
 //! - [`octree`]: an occupancy octree with OctoMap's log-odds sensor model
 //!   (hit 0.7, miss 0.4, clamped to 0.12-0.97, 0.01 m cells by default):
 //!   free space along each ray, occupied at its end.
+//! - [`tracking`]: object identities across views, by matching each view's
+//!   detections with the mapped objects rendered into it (IoU >= 0.4 or
+//!   coverage >= 0.9, confidence >= 0.75, nothing new from the image's
+//!   outer 10 %).
 
 pub mod octree;
+pub mod tracking;
 
 pub use octree::{Key, OccupancyOctree, SensorModel};
+pub use tracking::{Assignment, Detection, Mask, Tracker, TrackingConfig};
