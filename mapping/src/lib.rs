@@ -9,9 +9,14 @@
 //!   detections with the mapped objects rendered into it (IoU >= 0.4 or
 //!   coverage >= 0.9, confidence >= 0.75, nothing new from the image's
 //!   outer 10 %).
+//! - [`map`]: the object-level map that fuses views (free space in the
+//!   background's octree, each ray's end in its object's), renders itself
+//!   into a view for tracking, and gives the planner its heightmap.
 
+pub mod map;
 pub mod octree;
 pub mod tracking;
 
+pub use map::{Frame, MapConfig, MappedObject, ObjectMap};
 pub use octree::{Key, OccupancyOctree, SensorModel};
 pub use tracking::{Assignment, Detection, Mask, Tracker, TrackingConfig};

@@ -38,6 +38,7 @@ macro_rules! named {
 
 pub mod actions;
 pub mod baselines;
+pub mod camera;
 pub mod env;
 pub mod error;
 pub mod eval;

@@ -50,6 +50,57 @@ impl Observation {
     }
 }
 
+/// Pinhole camera intrinsics (pixels). Rays and points are in the optical
+/// frame: x right, y down, z forward.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Intrinsics {
+    pub width: usize,
+    pub height: usize,
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+}
+
+impl Intrinsics {
+    /// The RealSense D435's colour-aligned depth (615 px focal length at
+    /// 640 x 480, a 55 x 43 degree field of view), scaled to `width` x
+    /// `height` (the same aspect ratio keeps the field of view).
+    pub fn d435(width: usize, height: usize) -> Self {
+        Self {
+            width,
+            height,
+            fx: 615.0 * width as f64 / 640.0,
+            fy: 615.0 * height as f64 / 480.0,
+            cx: width as f64 / 2.0,
+            cy: height as f64 / 2.0,
+        }
+    }
+
+    /// The unit ray through the centre of pixel (column `u`, row `v`).
+    pub fn ray(&self, u: usize, v: usize) -> [f64; 3] {
+        let d = [
+            (u as f64 + 0.5 - self.cx) / self.fx,
+            (v as f64 + 0.5 - self.cy) / self.fy,
+            1.0,
+        ];
+        let n = (d[0] * d[0] + d[1] * d[1] + 1.0).sqrt();
+        d.map(|c| c / n)
+    }
+
+    /// The pixel (column, row) that point `p` projects to, if it is in
+    /// front of the camera and inside the image.
+    pub fn project(&self, p: [f64; 3]) -> Option<(usize, usize)> {
+        if p[2] <= 0.0 {
+            return None;
+        }
+        let u = self.fx * p[0] / p[2] + self.cx;
+        let v = self.fy * p[1] / p[2] + self.cy;
+        (u >= 0.0 && v >= 0.0 && u < self.width as f64 && v < self.height as f64)
+            .then_some((u as usize, v as usize))
+    }
+}
+
 /// An observation in the JSON layout of the Python client's `Observation`
 /// (the proto's fields, with the heightmap's two channels apart: `heights`
 /// in metres, `target_mask` as 0/1 bytes). Used by `safepicking piles scene`

@@ -1,0 +1,267 @@
+//! The object-level map (MoreFusion's `OctomapServer`): one occupancy
+//! octree for the background and one per mapped object. Each view's rays
+//! mark free space in the background map; a ray's end marks the object
+//! its pixel's detection belongs to (after [`Tracker`] matched the
+//! detection with the map rendered into the view), or the background.
+//! From the map come the outputs the planner reads: the heightmap with the
+//! target's mask, and each object's occupied cells.
+
+use std::collections::{HashMap, HashSet};
+
+use nalgebra::{Isometry3, Point3, Vector3};
+use types::Intrinsics;
+
+use crate::octree::{OccupancyOctree, SensorModel};
+use crate::tracking::{Assignment, Detection, Mask, Tracker, TrackingConfig};
+
+/// How views are fused.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MapConfig {
+    /// Cell size (m); MoreFusion's object maps: 0.01.
+    pub resolution: f64,
+    pub sensor: SensorModel,
+    pub tracking: TrackingConfig,
+    /// Longer rays mark free space up to this range only (m).
+    pub max_range: f64,
+}
+
+impl Default for MapConfig {
+    fn default() -> Self {
+        Self {
+            resolution: 0.01,
+            sensor: SensorModel::default(),
+            tracking: TrackingConfig::default(),
+            max_range: 2.0,
+        }
+    }
+}
+
+/// One depth view with its detections.
+#[derive(Clone, Copy, Debug)]
+pub struct Frame<'a> {
+    pub intrinsics: Intrinsics,
+    /// Optical frame to world.
+    pub pose: Isometry3<f64>,
+    /// Each pixel's world point (row-major), `None` where the camera
+    /// returned nothing.
+    pub points: &'a [Option<Point3<f64>>],
+    pub detections: &'a [Detection],
+}
+
+/// A mapped object.
+#[derive(Clone, Debug)]
+pub struct MappedObject {
+    pub id: u32,
+    /// The class of its first detection.
+    pub class: usize,
+    pub cells: OccupancyOctree,
+    /// Views it was detected in.
+    pub views: usize,
+}
+
+/// The map; see the module documentation.
+#[derive(Clone, Debug)]
+pub struct ObjectMap {
+    cfg: MapConfig,
+    background: OccupancyOctree,
+    objects: Vec<MappedObject>,
+    tracker: Tracker,
+}
+
+impl ObjectMap {
+    pub fn new(cfg: MapConfig) -> Self {
+        Self {
+            cfg,
+            background: OccupancyOctree::new(cfg.resolution, cfg.sensor),
+            objects: Vec::new(),
+            tracker: Tracker::new(cfg.tracking),
+        }
+    }
+
+    pub fn objects(&self) -> &[MappedObject] {
+        &self.objects
+    }
+
+    /// Free space and the background's surfaces.
+    pub fn background(&self) -> &OccupancyOctree {
+        &self.background
+    }
+
+    /// Renders the mapped objects into a view by casting each pixel's ray
+    /// through the map's cells (as MoreFusion casts rays into its object
+    /// octrees): the first occupied cell of any object owns the pixel. With
+    /// `observed` (each pixel's depth along the optical axis, NaN for no
+    /// return), only the cells within two cells of the observed surface
+    /// count: objects hidden by something unmapped do not show, and the
+    /// corner of a neighbour's cell that a ray grazes on its way does not
+    /// take the pixel. One mask per object that shows.
+    pub fn render(
+        &self,
+        intrinsics: &Intrinsics,
+        pose: &Isometry3<f64>,
+        observed: Option<&[f64]>,
+    ) -> Vec<(u32, Mask)> {
+        let (w, h) = (intrinsics.width, intrinsics.height);
+        let mut owner_of: HashMap<crate::Key, (usize, f32)> = HashMap::new();
+        for (o, obj) in self.objects.iter().enumerate() {
+            for (k, l) in obj.cells.occupied_leaves() {
+                let e = owner_of.entry(k).or_insert((o, l));
+                if l > e.1 {
+                    *e = (o, l);
+                }
+            }
+        }
+        let mut masks: Vec<Option<Mask>> = vec![None; self.objects.len()];
+        if owner_of.is_empty() {
+            return Vec::new();
+        }
+        let origin = Point3::from(pose.translation.vector);
+        let slack = 2.0 * self.cfg.resolution;
+        for v in 0..h {
+            for u in 0..w {
+                let i = v * w + u;
+                let ray = intrinsics.ray(u, v);
+                let seen = observed.map(|z| z[i] / ray[2]).filter(|r| r.is_finite());
+                let range =
+                    seen.map_or(self.cfg.max_range, |r| (r + slack).min(self.cfg.max_range));
+                let near = seen.map_or(0.0, |r| r - slack);
+                let end = origin + pose.rotation * Vector3::from(ray) * range;
+                let mut keys = self.background.ray_keys(&origin, &end);
+                keys.extend(self.background.key(&end));
+                let cells = keys
+                    .iter()
+                    .filter(|k| (self.background.center(**k) - origin).norm() >= near);
+                if let Some((o, _)) = cells.filter_map(|k| owner_of.get(k)).next() {
+                    masks[*o].get_or_insert_with(|| Mask::new(w, h)).pixels[i] = true;
+                }
+            }
+        }
+        masks
+            .into_iter()
+            .enumerate()
+            .filter_map(|(o, m)| Some((self.objects[o].id, m?)))
+            .collect()
+    }
+
+    /// Fuses one view: tracks its detections against the map, then marks
+    /// free space along every ray and each ray's end in its object's map
+    /// (or the background's). Returns what became of each detection.
+    /// Panics if `frame.points` or a detection's mask is not of the
+    /// image's size.
+    pub fn integrate(&mut self, frame: &Frame) -> Vec<Assignment> {
+        let (w, h) = (frame.intrinsics.width, frame.intrinsics.height);
+        assert_eq!(frame.points.len(), w * h, "one point per pixel");
+        let inv = frame.pose.inverse();
+        let observed: Vec<f64> = frame
+            .points
+            .iter()
+            .map(|p| p.map_or(f64::NAN, |p| (inv * p).z))
+            .collect();
+        let rendered = self.render(&frame.intrinsics, &frame.pose, Some(&observed));
+        let assigned = self.tracker.assign(&rendered, frame.detections);
+        // Each pixel's object (an index into `self.objects`).
+        let mut label: Vec<Option<usize>> = vec![None; w * h];
+        for (det, a) in frame.detections.iter().zip(&assigned) {
+            let id = match *a {
+                Assignment::Existing(id) | Assignment::New(id) => id,
+                Assignment::LowConfidence | Assignment::AtEdge => continue,
+            };
+            let o = match self.objects.iter().position(|m| m.id == id) {
+                Some(o) => o,
+                None => {
+                    self.objects.push(MappedObject {
+                        id,
+                        class: det.class,
+                        cells: OccupancyOctree::new(self.cfg.resolution, self.cfg.sensor),
+                        views: 0,
+                    });
+                    self.objects.len() - 1
+                }
+            };
+            self.objects[o].views += 1;
+            assert_eq!(det.mask.pixels.len(), w * h, "mask of the image's size");
+            for (l, m) in label.iter_mut().zip(&det.mask.pixels) {
+                if *m {
+                    *l = Some(o);
+                }
+            }
+        }
+        let origin = Point3::from(frame.pose.translation.vector);
+        let mut free = HashSet::new();
+        let mut hits: Vec<HashSet<crate::Key>> = vec![HashSet::new(); self.objects.len() + 1];
+        for (p, l) in frame.points.iter().zip(&label) {
+            let Some(p) = p else { continue };
+            let d: Vector3<f64> = p - origin;
+            if d.norm() > self.cfg.max_range {
+                let end = origin + d * (self.cfg.max_range / d.norm());
+                free.extend(self.background.ray_keys(&origin, &end));
+                continue;
+            }
+            free.extend(self.background.ray_keys(&origin, p));
+            let slot = l.map_or(self.objects.len(), |o| o);
+            hits[slot].extend(self.background.key(p));
+        }
+        // A cell that ends a ray in this view is not also missed (OctoMap).
+        let ended: HashSet<crate::Key> = hits.iter().flatten().copied().collect();
+        for k in free.difference(&ended) {
+            self.background.update(*k, false);
+        }
+        let bg = hits.pop().expect("the background's slot");
+        for k in bg {
+            self.background.update(k, true);
+        }
+        for (obj, cells) in self.objects.iter_mut().zip(hits) {
+            for k in cells {
+                obj.cells.update(k, true);
+            }
+        }
+        assigned
+    }
+
+    /// The `size x size` heightmap of the mapped objects centred at `center`
+    /// with `resolution`-metre pixels (rows along -y, columns along +x, as
+    /// the simulator's): the centre height of the highest occupied cell
+    /// over each pixel (an unbiased estimate of the surface in it, within
+    /// half a cell; 0 where no object is mapped), and which object that
+    /// cell belongs to (an index into [`ObjectMap::objects`]).
+    pub fn heightmap(
+        &self,
+        center: [f64; 2],
+        size: usize,
+        resolution: f64,
+    ) -> (Vec<f32>, Vec<Option<usize>>) {
+        let mut heights = vec![0.0f32; size * size];
+        let mut owner = vec![None; size * size];
+        let half = size as f64 / 2.0;
+        let r = self.cfg.resolution / 2.0;
+        for (o, obj) in self.objects.iter().enumerate() {
+            for (k, _) in obj.cells.occupied_leaves() {
+                let c = obj.cells.center(k);
+                let top = c.z as f32;
+                // The pixels whose centres lie over the cell.
+                let col = |x: f64| (x - center[0]) / resolution + half - 0.5;
+                let row = |y: f64| (center[1] - y) / resolution + half - 0.5;
+                let span = |a: f64, b: f64| {
+                    let (lo, hi) = (a.ceil().max(0.0), b.floor().min(size as f64 - 1.0));
+                    (lo <= hi).then_some(lo as usize..=hi as usize)
+                };
+                let (Some(cols), Some(rows)) = (
+                    span(col(c.x - r), col(c.x + r)),
+                    span(row(c.y + r), row(c.y - r)),
+                ) else {
+                    continue;
+                };
+                for row in rows {
+                    for col in cols.clone() {
+                        let i = row * size + col;
+                        if top > heights[i] {
+                            heights[i] = top;
+                            owner[i] = Some(o);
+                        }
+                    }
+                }
+            }
+        }
+        (heights, owner)
+    }
+}
