@@ -12,8 +12,11 @@
 //! - [`map`]: the object-level map that fuses views (free space in the
 //!   background's octree, each ray's end in its object's), renders itself
 //!   into a view for tracking, and gives the planner its heightmap.
+//! - [`metric`]: the paper's real-world safety metric, the change between
+//!   heightmaps scanned before and after an extraction.
 
 pub mod map;
+pub mod metric;
 pub mod octree;
 pub mod tracking;
 
