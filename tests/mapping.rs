@@ -1,75 +1,62 @@
-//! The object-level map on a simulated pile: views from the wrist camera's
-//! scan positions with the simulator's own instance masks as detections
-//! (a perfect detector), fused; each object keeps one identity across the
-//! views and the map's heightmap matches the simulator's.
+//! The object-level map on a simulated pile: the wrist camera's scan
+//! trajectory over the bin, detections from the simulated detector over
+//! the simulator's instance images, fused by `mapping::ObjectMap`. With a
+//! perfect camera and detector every object keeps one identity over the
+//! views and the map's heightmap matches the simulator's; with depth noise
+//! and an imperfect detector the map still follows the pile.
 
-use mapping::{Assignment, Detection, Frame, MapConfig, Mask, ObjectMap};
+use std::collections::{BTreeMap, BTreeSet};
+
+use mapping::{Assignment, DetectorNoise, Frame, MapConfig, ObjectMap};
+use rand::SeedableRng;
 use rapier3d::na::Point3;
-use sim::camera::{render, scan_trajectory, Intrinsics};
+use sim::camera::{render, scan_trajectory, DepthNoise, Intrinsics};
 use sim::objects::ObjectSetSpec;
 use sim::pile::{generate_pile, spawn_pile, PileConfig, Spawn};
 
-#[test]
-fn a_scanned_pile_is_mapped_with_stable_identities_and_its_heightmap() {
+/// What a scan of pile `seed` gave: the identities each pile object got,
+/// and the heightmap's error against the simulator's over the object
+/// pixels (mean, share within 1.5 cm).
+struct Scan {
+    identities: Vec<BTreeSet<u32>>,
+    mapped: usize,
+    mean_error: f32,
+    within: f32,
+}
+
+fn scan(seed: u64, depth: Option<DepthNoise>, detector: DetectorNoise) -> Scan {
     let set = ObjectSetSpec::Ycb7.load().unwrap();
-    let pile = generate_pile(&set, 9000, &PileConfig::default()).unwrap();
+    let pile = generate_pile(&set, seed, &PileConfig::default()).unwrap();
     let (world, handles) = spawn_pile(&set, &pile.objects, Spawn::Asleep);
     let colliders: Vec<_> = handles.iter().map(|h| h.1).collect();
+    let classes: Vec<usize> = pile.objects.iter().map(|o| o.class as usize).collect();
     let k = Intrinsics::d435(160, 120);
-    let at = Point3::new(0.5, 0.0, 0.05);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let mut map = ObjectMap::new(MapConfig::default());
-    // Which mapped identity each pile object got, view after view.
-    let mut identity = vec![None; colliders.len()];
-    // The first view from straight above, then 24 around a circle of
-    // 0.15 m (4 cm apart).
-    for pose in scan_trajectory(at, 0.15, 0.7, 25) {
-        let view = render(&world, &colliders, &pose, k, 2.0);
-        let points: Vec<_> = (0..view.range.len())
-            .map(|i| view.point(i).map(|p| Point3::new(p.x, p.y, p.z)))
-            .collect();
-        let mut seen = Vec::new();
-        let mut detections = Vec::new();
-        for obj in 0..colliders.len() {
-            let mut mask = Mask::new(k.width, k.height);
-            for (m, i) in mask.pixels.iter_mut().zip(&view.instance) {
-                *m = *i == Some(obj);
-            }
-            if mask.area() >= 20 {
-                seen.push(obj);
-                detections.push(Detection {
-                    mask,
-                    class: pile.objects[obj].class as usize,
-                    confidence: 1.0,
-                });
-            }
+    let mut identities = vec![BTreeSet::new(); colliders.len()];
+    // The first view from straight above, then 24 around the bin (4 cm apart).
+    for pose in scan_trajectory(Point3::new(0.5, 0.0, 0.05), 0.15, 0.7, 25) {
+        let mut view = render(&world, &colliders, &pose, k, 2.0);
+        if let Some(noise) = depth {
+            noise.apply(&mut view, &mut rng);
         }
+        let points: Vec<_> = (0..view.range.len()).map(|i| view.point(i)).collect();
+        let (objects, detections): (Vec<usize>, Vec<_>) = detector
+            .detect(&view.instance, k.width, &classes, &mut rng)
+            .into_iter()
+            .unzip();
         let frame = Frame {
             intrinsics: k,
             pose,
             points: &points,
             detections: &detections,
         };
-        for (obj, a) in seen.iter().zip(map.integrate(&frame)) {
-            let id = match a {
-                Assignment::Existing(id) | Assignment::New(id) => id,
-                Assignment::AtEdge => continue,
-                Assignment::LowConfidence => unreachable!("confidence 1"),
-            };
-            let was = identity[*obj].get_or_insert(id);
-            assert_eq!(*was, id, "object {obj} changed identity");
+        for (obj, a) in objects.iter().zip(map.integrate(&frame)) {
+            if let Assignment::Existing(id) | Assignment::New(id) = a {
+                identities[*obj].insert(id);
+            }
         }
     }
-    // One identity per object, none shared.
-    let ids: Vec<u32> = identity.iter().flatten().copied().collect();
-    let mut unique = ids.clone();
-    unique.sort();
-    unique.dedup();
-    assert_eq!(unique.len(), ids.len(), "{identity:?}");
-    assert_eq!(map.objects().len(), ids.len());
-    assert!(ids.len() >= colliders.len() - 1, "{identity:?}");
-    // The map's heightmap against the simulator's (4 mm pixels, 1 cm cells:
-    // a cell's centre is within 5 mm of the surface in it; unseen pixels
-    // count as errors).
     let truth =
         sim::observation::render_heightmap(&world, &colliders, None, [0.5, 0.0], 128, 0.004);
     let (mapped, _) = map.heightmap([0.5, 0.0], 128, 0.004);
@@ -78,14 +65,57 @@ fn a_scanned_pile_is_mapped_with_stable_identities_and_its_heightmap() {
         .iter()
         .map(|i| (mapped[*i] - truth[*i]).abs())
         .collect();
-    let mean = errors.iter().sum::<f32>() / errors.len() as f32;
-    let within = errors.iter().filter(|e| **e <= 0.015).count() as f32 / errors.len() as f32;
+    let s = Scan {
+        identities,
+        mapped: map.objects().len(),
+        mean_error: errors.iter().sum::<f32>() / errors.len() as f32,
+        within: errors.iter().filter(|e| **e <= 0.015).count() as f32 / errors.len() as f32,
+    };
     eprintln!(
-        "{} objects mapped; heightmap over {} object pixels: mean error {:.4} m, {:.1} % within 1.5 cm",
-        ids.len(),
+        "pile {seed}: {} objects mapped for {} in the pile; identities {:?}; heightmap over {} object pixels: mean error {:.4} m, {:.1} % within 1.5 cm",
+        s.mapped,
+        colliders.len(),
+        s.identities,
         object_pixels.len(),
-        mean,
-        100.0 * within
+        s.mean_error,
+        100.0 * s.within
     );
-    assert!(mean < 0.01 && within > 0.85, "mean {mean}, within {within}");
+    s
+}
+
+#[test]
+fn a_scanned_pile_is_mapped_with_stable_identities_and_its_heightmap() {
+    let s = scan(9000, None, DetectorNoise::perfect());
+    // One identity per object, none shared, every object but at most one
+    // (always at the image's border) mapped.
+    let mut owner = BTreeMap::new();
+    for (obj, ids) in s.identities.iter().enumerate() {
+        assert!(ids.len() <= 1, "object {obj} changed identity: {ids:?}");
+        for id in ids {
+            assert_eq!(owner.insert(*id, obj), None, "identity {id} shared");
+        }
+    }
+    assert_eq!(s.mapped, owner.len());
+    assert!(owner.len() + 1 >= s.identities.len(), "{:?}", s.identities);
+    // 4 mm pixels, 1 cm cells: a cell's centre is within 5 mm of the
+    // surface in it; pixels never seen count as errors.
+    assert!(
+        s.mean_error < 0.01 && s.within > 0.85,
+        "{} {}",
+        s.mean_error,
+        s.within
+    );
+}
+
+#[test]
+fn depth_noise_and_an_imperfect_detector_still_map_the_pile() {
+    let s = scan(9001, Some(DepthNoise::default()), DetectorNoise::default());
+    let split = s.identities.iter().filter(|ids| ids.len() > 1).count();
+    assert!(split <= 1, "{:?}", s.identities);
+    assert!(
+        s.mean_error < 0.015 && s.within > 0.75,
+        "{} {}",
+        s.mean_error,
+        s.within
+    );
 }

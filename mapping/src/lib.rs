@@ -2,6 +2,8 @@
 //! system (section III, after MoreFusion): per-object occupancy maps fused
 //! over several views. Synchronous and pure Rust.
 //!
+//! - [`detector`]: a simulated instance detector (missed objects, eroded
+//!   masks, confidence scores) over the simulator's instance images.
 //! - [`octree`]: an occupancy octree with OctoMap's log-odds sensor model
 //!   (hit 0.7, miss 0.4, clamped to 0.12-0.97, 0.01 m cells by default):
 //!   free space along each ray, occupied at its end.
@@ -15,11 +17,13 @@
 //! - [`metric`]: the paper's real-world safety metric, the change between
 //!   heightmaps scanned before and after an extraction.
 
+pub mod detector;
 pub mod map;
 pub mod metric;
 pub mod octree;
 pub mod tracking;
 
+pub use detector::DetectorNoise;
 pub use map::{Frame, MapConfig, MappedObject, ObjectMap};
 pub use octree::{Key, OccupancyOctree, SensorModel};
 pub use tracking::{Assignment, Detection, Mask, Tracker, TrackingConfig};
