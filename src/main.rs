@@ -113,6 +113,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Probe { url } => probe(&url),
         Command::Bench(BenchCommand::Serve(a)) => bench_serve(a),
         Command::Bench(BenchCommand::Fleet(a)) => bench_fleet(a),
+        Command::Bench(BenchCommand::Map(a)) => bench_map(a),
         Command::Bench(BenchCommand::Replay(a)) => bench_replay(a),
         Command::Bench(BenchCommand::ReplayWriter {
             addr,

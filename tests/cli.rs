@@ -196,6 +196,19 @@ fn bench_sim_writes_the_documented_keys() {
 }
 
 #[test]
+fn bench_map_writes_the_documented_keys() {
+    let v = bench(
+        "map --views 3 --width 64",
+        "| map (s) |",
+        &["map_s", "views", "rays_per_s", "objects"],
+    );
+    assert_eq!(v["views"], 3);
+    let (ok, _, stderr) = run(&["bench", "map", "--views", "0"]);
+    assert!(!ok);
+    testkit::assert_contains(&stderr, &["--views must be at least 1"]);
+}
+
+#[test]
 fn bench_sim_refuses_the_pybullet_anchor_on_the_built_in_set() {
     let (ok, _, stderr) = run(&["bench", "sim", "--piles", "1", "--pybullet", "python3"]);
     assert!(!ok);

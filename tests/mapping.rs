@@ -1,86 +1,67 @@
-//! The object-level map on a simulated pile: the wrist camera's scan
-//! trajectory over the bin, detections from the simulated detector over
-//! the simulator's instance images, fused by `mapping::ObjectMap`. With a
+//! The object-level map on a simulated pile (`fleet::perception`): the
+//! wrist camera's scan trajectory over the bin, detections from the
+//! simulated detector over the simulator's instance images, fused by
+//! `mapping::ObjectMap`. With a
 //! perfect camera and detector every object keeps one identity over the
 //! views and the map's heightmap matches the simulator's; with depth noise
 //! and an imperfect detector the map still follows the pile.
 
 use std::collections::{BTreeMap, BTreeSet};
 
-use mapping::{Assignment, DetectorNoise, Frame, MapConfig, ObjectMap};
+use fleet::perception::{scan_pile, ScanConfig};
+use mapping::DetectorNoise;
 use rand::SeedableRng;
-use rapier3d::na::Point3;
-use sim::camera::{render, scan_trajectory, DepthNoise, Intrinsics};
+use sim::camera::DepthNoise;
 use sim::objects::ObjectSetSpec;
 use sim::pile::{generate_pile, spawn_pile, PileConfig, Spawn};
 
 /// What a scan of pile `seed` gave: the identities each pile object got,
 /// and the heightmap's error against the simulator's over the object
 /// pixels (mean, share within 1.5 cm).
-struct Scan {
+struct Scanned {
     identities: Vec<BTreeSet<u32>>,
     mapped: usize,
     mean_error: f32,
     within: f32,
 }
 
-fn scan(seed: u64, depth: Option<DepthNoise>, detector: DetectorNoise) -> Scan {
+fn scan(seed: u64, depth_noise: Option<DepthNoise>, detector: DetectorNoise) -> Scanned {
     let set = ObjectSetSpec::Ycb7.load().unwrap();
     let pile = generate_pile(&set, seed, &PileConfig::default()).unwrap();
     let (world, handles) = spawn_pile(&set, &pile.objects, Spawn::Asleep);
     let colliders: Vec<_> = handles.iter().map(|h| h.1).collect();
     let classes: Vec<usize> = pile.objects.iter().map(|o| o.class as usize).collect();
-    let k = Intrinsics::d435(160, 120);
+    let cfg = ScanConfig {
+        depth_noise,
+        detector,
+        ..ScanConfig::default()
+    };
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let mut map = ObjectMap::new(MapConfig::default());
-    let mut identities = vec![BTreeSet::new(); colliders.len()];
-    // The first view from straight above, then 24 around the bin (4 cm apart).
-    for pose in scan_trajectory(Point3::new(0.5, 0.0, 0.05), 0.15, 0.7, 25) {
-        let mut view = render(&world, &colliders, &pose, k, 2.0);
-        if let Some(noise) = depth {
-            noise.apply(&mut view, &mut rng);
-        }
-        let points: Vec<_> = (0..view.range.len()).map(|i| view.point(i)).collect();
-        let (objects, detections): (Vec<usize>, Vec<_>) = detector
-            .detect(&view.instance, k.width, &classes, &mut rng)
-            .into_iter()
-            .unzip();
-        let frame = Frame {
-            intrinsics: k,
-            pose,
-            points: &points,
-            detections: &detections,
-        };
-        for (obj, a) in objects.iter().zip(map.integrate(&frame)) {
-            if let Assignment::Existing(id) | Assignment::New(id) = a {
-                identities[*obj].insert(id);
-            }
-        }
-    }
+    let s = scan_pile(&world, &colliders, &classes, &cfg, &mut rng);
     let truth =
         sim::observation::render_heightmap(&world, &colliders, None, [0.5, 0.0], 128, 0.004);
-    let (mapped, _) = map.heightmap([0.5, 0.0], 128, 0.004);
+    let (mapped, _) = s.map.heightmap([0.5, 0.0], 128, 0.004);
     let object_pixels: Vec<usize> = (0..128 * 128).filter(|i| truth[*i] > 0.01).collect();
     let errors: Vec<f32> = object_pixels
         .iter()
         .map(|i| (mapped[*i] - truth[*i]).abs())
         .collect();
-    let s = Scan {
-        identities,
-        mapped: map.objects().len(),
+    let out = Scanned {
+        mapped: s.map.objects().len(),
         mean_error: errors.iter().sum::<f32>() / errors.len() as f32,
         within: errors.iter().filter(|e| **e <= 0.015).count() as f32 / errors.len() as f32,
+        identities: s.identities,
     };
     eprintln!(
         "pile {seed}: {} objects mapped for {} in the pile; identities {:?}; heightmap over {} object pixels: mean error {:.4} m, {:.1} % within 1.5 cm",
-        s.mapped,
+        out.mapped,
         colliders.len(),
-        s.identities,
+        out.identities,
         object_pixels.len(),
-        s.mean_error,
-        100.0 * s.within
+        out.mean_error,
+        100.0 * out.within
     );
-    s
+    out
 }
 
 #[test]

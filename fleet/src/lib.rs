@@ -5,6 +5,7 @@
 
 pub mod compare;
 pub mod eval;
+pub mod perception;
 pub mod plot;
 pub mod runlog;
 pub mod soak;

@@ -23,6 +23,8 @@ pub(crate) enum BenchCommand {
     Serve(BenchServeArgs),
     /// The training fleet: env steps/s, updates/s, policy lag, parameter latency.
     Fleet(BenchFleetArgs),
+    /// Object-level mapping of one pile from the wrist camera's scan, on one thread.
+    Map(BenchMapArgs),
     /// (internal) One writer process of `bench replay`.
     #[command(hide = true)]
     ReplayWriter {
@@ -37,6 +39,21 @@ pub(crate) enum BenchCommand {
         #[arg(long)]
         episodes: u64,
     },
+}
+
+#[derive(Args)]
+pub(crate) struct BenchMapArgs {
+    /// The pile (generated with the default procedure on the built-in set).
+    #[arg(long, default_value_t = 9000)]
+    seed: u64,
+    /// Views of the scan trajectory.
+    #[arg(long, default_value_t = 25)]
+    views: usize,
+    /// Image width in pixels (height: three quarters of it).
+    #[arg(long, default_value_t = 160)]
+    width: usize,
+    #[arg(long)]
+    json: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -516,6 +533,61 @@ pub(crate) fn bench_serve(a: BenchServeArgs) -> Result<()> {
         std::fs::write(&path, serde_json::to_string_pretty(&v)?)
             .with_context(|| format!("writing {}", path.display()))?;
         println!("\nwrote {}", path.display());
+    }
+    Ok(())
+}
+
+pub(crate) fn bench_map(a: BenchMapArgs) -> Result<()> {
+    use rand::SeedableRng;
+    if a.views == 0 || a.width < 8 {
+        bail!("--views must be at least 1 and --width at least 8");
+    }
+    let set = ObjectSetSpec::Ycb7.load()?;
+    let pile = sim::pile::generate_pile(&set, a.seed, &sim::pile::PileConfig::default())?;
+    let (world, handles) = sim::pile::spawn_pile(&set, &pile.objects, sim::pile::Spawn::Asleep);
+    let colliders: Vec<_> = handles.iter().map(|h| h.1).collect();
+    let classes: Vec<usize> = pile.objects.iter().map(|o| o.class as usize).collect();
+    let cfg = fleet::perception::ScanConfig {
+        views: a.views,
+        intrinsics: sim::camera::Intrinsics::d435(a.width, a.width * 3 / 4),
+        ..fleet::perception::ScanConfig::default()
+    };
+    eprintln!(
+        "mapping pile {} ({} objects) from {} views of {} x {} pixels on one thread",
+        a.seed,
+        colliders.len(),
+        cfg.views,
+        cfg.intrinsics.width,
+        cfg.intrinsics.height
+    );
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(a.seed);
+    let s = fleet::perception::scan_pile(&world, &colliders, &classes, &cfg, &mut rng);
+    let tracked = s.identities.iter().filter(|ids| ids.len() == 1).count();
+    let v = serde_json::json!({
+        "map_s": s.map_s,
+        "render_s": s.render_s,
+        "views": cfg.views,
+        "rays": s.rays,
+        "rays_per_s": s.rays as f64 / s.map_s.max(1e-9),
+        "objects": colliders.len(),
+        "objects_mapped": s.map.objects().len(),
+        "objects_with_one_identity": tracked,
+    });
+    println!("| map (s) | render (s) | views | rays/s | objects | mapped | one identity |");
+    println!("|---|---|---|---|---|---|---|");
+    println!(
+        "| {:.3} | {:.3} | {} | {:.0} | {} | {} | {} |",
+        s.map_s,
+        s.render_s,
+        cfg.views,
+        v["rays_per_s"].as_f64().unwrap_or(0.0),
+        colliders.len(),
+        s.map.objects().len(),
+        tracked
+    );
+    if let Some(path) = a.json {
+        std::fs::write(&path, serde_json::to_string_pretty(&v)?)
+            .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
 }
