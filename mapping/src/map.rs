@@ -6,12 +6,10 @@
 //! From the map come the outputs the planner reads: the heightmap with the
 //! target's mask, and each object's occupied cells.
 
-use std::collections::{HashMap, HashSet};
-
 use nalgebra::{Isometry3, Point3, Vector3};
 use types::Intrinsics;
 
-use crate::octree::{OccupancyOctree, SensorModel};
+use crate::octree::{KeyMap, KeySet, OccupancyOctree, SensorModel};
 use crate::tracking::{Assignment, Detection, Mask, Tracker, TrackingConfig};
 
 /// How views are fused.
@@ -102,7 +100,7 @@ impl ObjectMap {
         observed: Option<&[f64]>,
     ) -> Vec<(u32, Mask)> {
         let (w, h) = (intrinsics.width, intrinsics.height);
-        let mut owner_of: HashMap<crate::Key, (usize, f32)> = HashMap::new();
+        let mut owner_of: KeyMap<(usize, f32)> = KeyMap::default();
         for (o, obj) in self.objects.iter().enumerate() {
             for (k, l) in obj.cells.occupied_leaves() {
                 let e = owner_of.entry(k).or_insert((o, l));
@@ -187,8 +185,8 @@ impl ObjectMap {
             }
         }
         let origin = Point3::from(frame.pose.translation.vector);
-        let mut free = HashSet::new();
-        let mut hits: Vec<HashSet<crate::Key>> = vec![HashSet::new(); self.objects.len() + 1];
+        let mut free = KeySet::default();
+        let mut hits: Vec<KeySet> = vec![KeySet::default(); self.objects.len() + 1];
         for (p, l) in frame.points.iter().zip(&label) {
             let Some(p) = p else { continue };
             let d: Vector3<f64> = p - origin;
@@ -202,7 +200,7 @@ impl ObjectMap {
             hits[slot].extend(self.background.key(p));
         }
         // A cell that ends a ray in this view is not also missed (OctoMap).
-        let ended: HashSet<crate::Key> = hits.iter().flatten().copied().collect();
+        let ended: KeySet = hits.iter().flatten().copied().collect();
         for k in free.difference(&ended) {
             self.background.update(*k, false);
         }

@@ -10,7 +10,8 @@
 //! 2^15` per axis, so a tree of 0.01 m cells spans +-327 m around the
 //! origin. Not thread-safe for writing (`&mut self`); reads are `&self`.
 
-use std::collections::HashSet;
+use std::collections::{HashMap, HashSet};
+use std::hash::{BuildHasherDefault, Hasher};
 
 use nalgebra::{Point3, Vector3};
 
@@ -20,6 +21,37 @@ const CENTER: i64 = 1 << (DEPTH - 1);
 
 /// A leaf's address: one 16-bit index per axis.
 pub type Key = [u16; 3];
+
+/// Sets and maps of keys with a multiplicative hash of the packed key (the
+/// keys are small integers: SipHash's protection against chosen keys buys
+/// nothing here and costs most of a view's update time).
+pub type KeySet = HashSet<Key, BuildHasherDefault<KeyHasher>>;
+pub type KeyMap<V> = HashMap<Key, V, BuildHasherDefault<KeyHasher>>;
+
+/// The hasher of [`KeySet`] and [`KeyMap`] (Fibonacci hashing of the 48
+/// key bits).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct KeyHasher(u64);
+
+impl Hasher for KeyHasher {
+    fn finish(&self) -> u64 {
+        self.0 ^ (self.0 >> 29)
+    }
+
+    fn write(&mut self, bytes: &[u8]) {
+        for b in bytes {
+            self.0 = (self.0.rotate_left(8) ^ *b as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        }
+    }
+
+    fn write_u16(&mut self, v: u16) {
+        self.0 = (self.0.rotate_left(16) ^ v as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    }
+
+    fn write_usize(&mut self, v: usize) {
+        self.0 = (self.0 ^ v as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    }
+}
 
 /// The log-odds of probability `p`.
 pub fn logit(p: f32) -> f32 {
@@ -237,8 +269,8 @@ impl OccupancyOctree {
         points: &[Point3<f64>],
         max_range: Option<f64>,
     ) {
-        let mut free = HashSet::new();
-        let mut occupied = HashSet::new();
+        let mut free = KeySet::default();
+        let mut occupied = KeySet::default();
         for p in points {
             let d = p - origin;
             match max_range {
