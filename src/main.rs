@@ -10,6 +10,7 @@ mod commands;
 use commands::bench::*;
 use commands::common::*;
 use commands::eval::*;
+use commands::map::*;
 use commands::piles::*;
 use commands::policy_serve::*;
 use commands::processes::*;
@@ -34,6 +35,9 @@ enum Command {
     Piles(PilesCommand),
     /// Evaluate extraction methods on unseen piles and print the paper's table.
     Eval(EvalArgs),
+    /// Scan one pile with the simulated wrist camera, map it (objects,
+    /// poses, heightmap) and show what was found against the truth.
+    Map(MapArgs),
     /// Benchmarks.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -101,6 +105,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Piles(PilesCommand::Generate(a)) => piles_generate(a),
         Command::Piles(PilesCommand::Scene(a)) => piles_scene(a),
         Command::Eval(a) => eval(a),
+        Command::Map(a) => map(a),
         Command::Bench(BenchCommand::Sim(a)) => bench_sim(a),
         Command::Bench(BenchCommand::Learner(a)) => bench_learner(a),
         Command::Replay(ReplayCommand::Serve(a)) => replay_serve(a),

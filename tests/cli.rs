@@ -209,6 +209,71 @@ fn bench_map_writes_the_documented_keys() {
 }
 
 #[test]
+fn map_shows_the_mapped_pile_against_the_truth() {
+    let dir = tempfile::tempdir().unwrap();
+    let (ok, stdout, stderr) = run_in(
+        dir.path(),
+        "map --seed 9000 --views 10 --json @map.json --png @map.png",
+    );
+    assert!(ok, "{stderr}");
+    testkit::assert_contains(
+        &stdout,
+        &[
+            "pile 9000: 8 objects",
+            "| mapped | class |",
+            "heightmap of the bin",
+        ],
+    );
+    let v = read_json(&dir.path().join("map.json"));
+    let objects = v["objects"].as_array().unwrap();
+    assert_eq!(
+        objects.len() as u64,
+        v["quality"]["mapped"].as_u64().unwrap()
+    );
+    assert!(v["quality"]["detected"].as_u64().unwrap() >= 5, "{v}");
+    assert!(v["heightmap_mean_error"].as_f64().unwrap() < 0.02, "{v}");
+    assert!(std::fs::metadata(dir.path().join("map.png")).unwrap().len() > 1000);
+    let (ok, _, stderr) = run(&["map", "--views", "0"]);
+    assert!(!ok);
+    testkit::assert_contains(&stderr, &["--views must be at least 1"]);
+}
+
+#[test]
+fn eval_with_mapped_perception_reports_the_mapping_quality() {
+    let dir = tempfile::tempdir().unwrap();
+    let (ok, stdout, stderr) = run_in(
+        dir.path(),
+        "eval --method heuristic,learned --perception mapped --valid 2 --piles 9000..9100 --piles-dir @piles --json @eval.json --threads 2",
+    );
+    assert!(ok, "{stderr}");
+    testkit::assert_contains(
+        &stdout,
+        &[
+            "perception mapped",
+            "heightmap change (cm^2)",
+            "Mapping on the same",
+            "| piles | visible objects | detected (recall) |",
+        ],
+    );
+    let rows = read_json(&dir.path().join("eval.json"));
+    let rows = rows.as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    assert_eq!(result_seeds(&rows[0]), result_seeds(&rows[1]));
+    let q = read_json(&dir.path().join("eval.mapping.json"));
+    let q = q.as_object().unwrap();
+    assert_eq!(q.len(), result_seeds(&rows[0]).len());
+    for m in q.values() {
+        assert!(m["detected"].as_u64().unwrap() <= m["visible"].as_u64().unwrap());
+    }
+    let (ok, _, stderr) = run_in(
+        dir.path(),
+        "eval --perception mapped --noise --piles 9000..9001 --piles-dir @piles",
+    );
+    assert!(!ok);
+    testkit::assert_contains(&stderr, &["--perception mapped has its own noise"]);
+}
+
+#[test]
 fn bench_sim_refuses_the_pybullet_anchor_on_the_built_in_set() {
     let (ok, _, stderr) = run(&["bench", "sim", "--piles", "1", "--pybullet", "python3"]);
     assert!(!ok);

@@ -8,12 +8,12 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 
-use fleet::perception::{scan_pile, ScanConfig};
+use fleet::perception::{class_models, scan_pile, ScanConfig};
 use mapping::DetectorNoise;
 use rand::SeedableRng;
 use sim::camera::DepthNoise;
 use sim::objects::ObjectSetSpec;
-use sim::pile::{generate_pile, spawn_pile, PileConfig, Spawn};
+use sim::pile::{generate_pile, spawn_pile, PileConfig, PileObject, Spawn};
 
 /// What a scan of pile `seed` gave: the identities each pile object got,
 /// and the heightmap's error against the simulator's over the object
@@ -37,7 +37,7 @@ fn scan(seed: u64, depth_noise: Option<DepthNoise>, detector: DetectorNoise) -> 
         ..ScanConfig::default()
     };
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let s = scan_pile(&world, &colliders, &classes, &cfg, &mut rng);
+    let s = scan_pile(&world, &colliders, &classes, &[], &cfg, &mut rng);
     let truth =
         sim::observation::render_heightmap(&world, &colliders, None, [0.5, 0.0], 128, 0.004);
     let (mapped, _) = s.map.heightmap([0.5, 0.0], 128, 0.004);
@@ -50,7 +50,11 @@ fn scan(seed: u64, depth_noise: Option<DepthNoise>, detector: DetectorNoise) -> 
         mapped: s.map.objects().len(),
         mean_error: errors.iter().sum::<f32>() / errors.len() as f32,
         within: errors.iter().filter(|e| **e <= 0.015).count() as f32 / errors.len() as f32,
-        identities: s.identities,
+        identities: s
+            .identities
+            .iter()
+            .map(|ids| ids.keys().copied().collect())
+            .collect(),
     };
     eprintln!(
         "pile {seed}: {} objects mapped for {} in the pile; identities {:?}; heightmap over {} object pixels: mean error {:.4} m, {:.1} % within 1.5 cm",
@@ -99,4 +103,72 @@ fn depth_noise_and_an_imperfect_detector_still_map_the_pile() {
         s.mean_error,
         s.within
     );
+}
+
+/// Each class alone at a known pose above the ground, scanned with a
+/// perfect camera and detector and registered against its model: the
+/// estimate is within tolerance of the truth (ADD-S for the classes the
+/// models say are symmetric), and it replaces the object by its model only
+/// after two estimation rounds agreed.
+#[test]
+fn each_class_pose_is_recovered_and_replaced_only_after_agreeing_estimates() {
+    use rand::Rng;
+    use rapier3d::na::{Isometry3, Translation3, UnitQuaternion};
+    let set = ObjectSetSpec::Ycb7.load().unwrap();
+    let cfg = ScanConfig {
+        depth_noise: None,
+        detector: DetectorNoise::perfect(),
+        ..ScanConfig::default()
+    };
+    let models = class_models(&set, cfg.intrinsics);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    for class in 0..set.len() {
+        let truth = Isometry3::from_parts(
+            Translation3::new(0.5, 0.01, 0.12),
+            UnitQuaternion::from_euler_angles(
+                rng.gen_range(-3.0..3.0),
+                rng.gen_range(-1.5..1.5),
+                rng.gen_range(-3.0..3.0),
+            ),
+        );
+        let q = truth.rotation.cast::<f32>().into_inner();
+        let object = PileObject {
+            class: class as u16,
+            position: [0.5, 0.01, 0.12],
+            rotation: [q.i, q.j, q.k, q.w],
+            visibility: 1.0,
+        };
+        let (world, handles) = spawn_pile(&set, &[object], Spawn::Asleep);
+        let colliders = [handles[0].1];
+        let scan = |every: usize, rng: &mut rand_chacha::ChaCha8Rng| {
+            let cfg = ScanConfig {
+                estimate_every: every,
+                ..cfg
+            };
+            scan_pile(&world, &colliders, &[class], &models, &cfg, rng)
+        };
+        let s = scan(5, &mut rng);
+        let name = &set.classes()[class].name;
+        let obj = &s.map.objects()[0];
+        let e = obj.estimate.expect("estimated");
+        let model = &models[class];
+        let (add, add_s) = (model.add(&truth, &e.pose), model.add_s(&truth, &e.pose));
+        eprintln!(
+            "{name}: symmetric {}, replaced {}, inliers {:.2}, in free {:.3}, ADD {add:.4} m, ADD-S {add_s:.4} m",
+            model.symmetric, obj.replaced, e.inliers, e.in_free
+        );
+        if model.symmetric {
+            assert!(add_s < 0.01, "{name}: ADD-S {add_s}");
+        } else {
+            assert!(add < 0.02, "{name}: ADD {add}");
+        }
+        assert!(obj.replaced, "{name}: estimates from 5 rounds never agreed");
+        // One round only (after the last view): nothing to agree with.
+        let s = scan(25, &mut rng);
+        assert!(s.map.objects()[0].estimate.is_some());
+        assert!(
+            !s.map.objects()[0].replaced,
+            "{name}: replaced after one estimate"
+        );
+    }
 }

@@ -354,6 +354,67 @@ fn curves<T: serde::de::DeserializeOwned + serde::Serialize>(
     Ok(written)
 }
 
+/// One image of [`heightmaps`]: a `size x size` heightmap (m, row-major,
+/// rows along -y), coloured by owner where `owner` is given (an object
+/// index per pixel, `PALETTE` colours, brighter higher up), grey by height
+/// otherwise.
+pub struct HeightmapPanel<'a> {
+    pub title: &'a str,
+    pub heights: &'a [f32],
+    pub owner: Option<&'a [Option<usize>]>,
+}
+
+/// Draws `panels` side by side into `path` (3 screen pixels per map
+/// pixel, the height scale shared), each with its title. Panics if a
+/// panel's lengths differ from `size * size`.
+pub fn heightmaps(path: &Path, size: usize, panels: &[HeightmapPanel]) -> Result<(), PlotError> {
+    font()?;
+    let e = draw_error(path);
+    let scale = 3u32;
+    let side = size as u32 * scale;
+    let (w, h) = (panels.len().max(1) as u32 * (side + 20) + 20, side + 60);
+    let top = panels
+        .iter()
+        .flat_map(|p| p.heights.iter())
+        .fold(0.0f32, |a, v| a.max(*v))
+        .max(1e-3);
+    let root = BitMapBackend::new(path, (w, h)).into_drawing_area();
+    root.fill(&WHITE).map_err(|x| e(x.to_string()))?;
+    for (k, p) in panels.iter().enumerate() {
+        assert_eq!(p.heights.len(), size * size, "size x size heights");
+        let x0 = 20 + k as i32 * (side as i32 + 20);
+        let y0 = 40;
+        root.draw(&Text::new(p.title, (x0, 12), ("sans-serif", 16)))
+            .map_err(|x| e(x.to_string()))?;
+        for (i, v) in p.heights.iter().enumerate() {
+            let (r, c) = ((i / size) as i32, (i % size) as i32);
+            let t = (v / top).clamp(0.0, 1.0) as f64;
+            let colour = match p.owner.and_then(|o| o[i]) {
+                Some(o) => {
+                    let base = PALETTE[o % PALETTE.len()];
+                    let f = 0.35 + 0.65 * t;
+                    RGBColor(
+                        (base.0 as f64 * f) as u8,
+                        (base.1 as f64 * f) as u8,
+                        (base.2 as f64 * f) as u8,
+                    )
+                }
+                None => {
+                    let g = (30.0 + 225.0 * t) as u8;
+                    RGBColor(g, g, g)
+                }
+            };
+            let (px, py) = (x0 + c * scale as i32, y0 + r * scale as i32);
+            root.draw(&Rectangle::new(
+                [(px, py), (px + scale as i32, py + scale as i32)],
+                colour.filled(),
+            ))
+            .map_err(|x| e(x.to_string()))?;
+        }
+    }
+    root.present().map_err(|x| e(x.to_string()))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -14,6 +14,10 @@
 //! - [`map`]: the object-level map that fuses views (free space in the
 //!   background's octree, each ray's end in its object's), renders itself
 //!   into a view for tracking, and gives the planner its heightmap.
+//! - [`pose`]: pose estimation of a mapped object against its class's
+//!   model (ICP from several starts, scored by inliers and by model points
+//!   in known-free space) and the agreement rule for replacing it by the
+//!   model (ADD < 0.02 m, ADD-S < 0.01 m for symmetric classes).
 //! - [`metric`]: the paper's real-world safety metric, the change between
 //!   heightmaps scanned before and after an extraction.
 
@@ -21,9 +25,11 @@ pub mod detector;
 pub mod map;
 pub mod metric;
 pub mod octree;
+pub mod pose;
 pub mod tracking;
 
 pub use detector::DetectorNoise;
 pub use map::{Frame, MapConfig, MappedObject, ObjectMap};
-pub use octree::{Key, OccupancyOctree, SensorModel};
+pub use octree::{Key, Limits, OccupancyOctree, SensorModel};
+pub use pose::{Agreement, Model, PoseConfig, PoseEstimate};
 pub use tracking::{Assignment, Detection, Mask, Tracker, TrackingConfig};

@@ -9,7 +9,8 @@
 use nalgebra::{Isometry3, Point3, Vector3};
 use types::Intrinsics;
 
-use crate::octree::{KeyMap, KeySet, OccupancyOctree, SensorModel};
+use crate::octree::{Key, KeyMap, Limits, OccupancyOctree, SensorModel};
+use crate::pose::{estimate_pose, Agreement, Model, PoseConfig, PoseEstimate};
 use crate::tracking::{Assignment, Detection, Mask, Tracker, TrackingConfig};
 
 /// How views are fused.
@@ -21,6 +22,20 @@ pub struct MapConfig {
     pub tracking: TrackingConfig,
     /// Longer rays mark free space up to this range only (m).
     pub max_range: f64,
+    /// Only this box (world frame, min and max corners, m) is mapped, as
+    /// with OctoMap's bounding-box limit: rays count only where they pass
+    /// through it. The default holds the bin and what stands in it.
+    pub bounds: Option<[[f64; 3]; 2]>,
+}
+
+impl MapConfig {
+    /// The range and box limits of one view's update.
+    pub fn limits(&self) -> Limits {
+        Limits {
+            max_range: Some(self.max_range),
+            bounds: self.bounds.map(|[a, b]| [Point3::from(a), Point3::from(b)]),
+        }
+    }
 }
 
 impl Default for MapConfig {
@@ -30,6 +45,7 @@ impl Default for MapConfig {
             sensor: SensorModel::default(),
             tracking: TrackingConfig::default(),
             max_range: 2.0,
+            bounds: Some([[0.15, -0.35, -0.05], [0.85, 0.35, 0.45]]),
         }
     }
 }
@@ -55,6 +71,22 @@ pub struct MappedObject {
     pub cells: OccupancyOctree,
     /// Views it was detected in.
     pub views: usize,
+    /// The latest pose estimate against its class's model.
+    pub estimate: Option<PoseEstimate>,
+    /// Replaced by its model: two successive estimates agreed, and the
+    /// pose is [`MappedObject::estimate`]'s from then on.
+    pub replaced: bool,
+}
+
+impl MappedObject {
+    /// The centres of its occupied cells (its mapped surface).
+    pub fn surface(&self) -> Vec<Point3<f64>> {
+        self.cells
+            .occupied_leaves()
+            .into_iter()
+            .map(|(k, _)| self.cells.center(k))
+            .collect()
+    }
 }
 
 /// The map; see the module documentation.
@@ -123,14 +155,23 @@ impl ObjectMap {
                 let range =
                     seen.map_or(self.cfg.max_range, |r| (r + slack).min(self.cfg.max_range));
                 let near = seen.map_or(0.0, |r| r - slack);
-                let end = origin + pose.rotation * Vector3::from(ray) * range;
-                let mut keys = self.background.ray_keys(&origin, &end);
-                keys.extend(self.background.key(&end));
-                let cells = keys
-                    .iter()
-                    .filter(|k| (self.background.center(**k) - origin).norm() >= near);
-                if let Some((o, _)) = cells.filter_map(|k| owner_of.get(k)).next() {
-                    masks[*o].get_or_insert_with(|| Mask::new(w, h)).pixels[i] = true;
+                let dir = pose.rotation * Vector3::from(ray);
+                let end = origin + dir * range;
+                // The walk starts a cell before `near`, so that the cell
+                // holding `near` is among those tested.
+                let start = origin + dir * (near - self.cfg.resolution).max(0.0);
+                let mut owner = None;
+                let mut test = |k: Key| {
+                    if owner.is_none() && (self.background.center(k) - origin).norm() >= near {
+                        owner = owner_of.get(&k).map(|(o, _)| *o);
+                    }
+                };
+                self.background.walk_ray(&start, &end, &mut test);
+                if let Some(k) = self.background.key(&end) {
+                    test(k);
+                }
+                if let Some(o) = owner {
+                    masks[o].get_or_insert_with(|| Mask::new(w, h)).pixels[i] = true;
                 }
             }
         }
@@ -172,6 +213,8 @@ impl ObjectMap {
                         class: det.class,
                         cells: OccupancyOctree::new(self.cfg.resolution, self.cfg.sensor),
                         views: 0,
+                        estimate: None,
+                        replaced: false,
                     });
                     self.objects.len() - 1
                 }
@@ -185,81 +228,120 @@ impl ObjectMap {
             }
         }
         let origin = Point3::from(frame.pose.translation.vector);
-        let mut free = KeySet::default();
-        let mut hits: Vec<KeySet> = vec![KeySet::default(); self.objects.len() + 1];
-        for (p, l) in frame.points.iter().zip(&label) {
-            let Some(p) = p else { continue };
-            let d: Vector3<f64> = p - origin;
-            if d.norm() > self.cfg.max_range {
-                let end = origin + d * (self.cfg.max_range / d.norm());
-                free.extend(self.background.ray_keys(&origin, &end));
-                continue;
-            }
-            free.extend(self.background.ray_keys(&origin, p));
-            let slot = l.map_or(self.objects.len(), |o| o);
-            hits[slot].extend(self.background.key(p));
-        }
-        // A cell that ends a ray in this view is not also missed (OctoMap).
-        let ended: KeySet = hits.iter().flatten().copied().collect();
-        for k in free.difference(&ended) {
-            self.background.update(*k, false);
-        }
-        let bg = hits.pop().expect("the background's slot");
-        for k in bg {
-            self.background.update(k, true);
-        }
-        for (obj, cells) in self.objects.iter_mut().zip(hits) {
-            for k in cells {
-                obj.cells.update(k, true);
-            }
+        let background = self.objects.len();
+        let points = frame
+            .points
+            .iter()
+            .zip(&label)
+            .filter_map(|(p, l)| Some((*p.as_ref()?, l.unwrap_or(background))));
+        let mut cells =
+            self.background
+                .view_cells(&origin, points, background + 1, &self.cfg.limits());
+        self.background.apply_view(&cells.free, false);
+        let bg = cells.hits.pop().expect("the background's slot");
+        self.background.apply_view(&bg, true);
+        for (obj, hits) in self.objects.iter_mut().zip(&cells.hits) {
+            obj.cells.apply_view(hits, true);
         }
         assigned
     }
 
+    /// One round of pose estimation (MoreFusion's CAD alignment): every
+    /// object seen in at least `min_views` views and not yet replaced is
+    /// registered against `models[class]` (objects of a class without a
+    /// model are skipped); it is replaced by its model when this estimate
+    /// agrees with the previous round's. Space counts as known free where
+    /// the background map says free and the object's own map does not say
+    /// occupied.
+    pub fn estimate_poses(
+        &mut self,
+        models: &[Model],
+        cfg: &PoseConfig,
+        agreement: &Agreement,
+        min_views: usize,
+    ) {
+        let background = &self.background;
+        for obj in self.objects.iter_mut() {
+            if obj.replaced || obj.views < min_views {
+                continue;
+            }
+            let Some(model) = models.get(obj.class) else {
+                continue;
+            };
+            let cells = &obj.cells;
+            let is_free = |p: &Point3<f64>| {
+                background.log_odds_at(p).is_some_and(|l| l < 0.0)
+                    && cells.is_occupied(p) != Some(true)
+            };
+            let Some(e) = estimate_pose(&obj.surface(), model, is_free, cfg) else {
+                continue;
+            };
+            if let Some(prev) = obj.estimate {
+                obj.replaced = agreement.agree(model, &prev.pose, &e.pose);
+            }
+            obj.estimate = Some(e);
+        }
+    }
+
     /// The `size x size` heightmap of the mapped objects centred at `center`
-    /// with `resolution`-metre pixels (rows along -y, columns along +x, as
-    /// the simulator's): the centre height of the highest occupied cell
-    /// over each pixel (an unbiased estimate of the surface in it, within
-    /// half a cell; 0 where no object is mapped), and which object that
-    /// cell belongs to (an index into [`ObjectMap::objects`]).
+    /// ([`heightmap_of`] over their occupied cells), and which object each
+    /// pixel's height belongs to (an index into [`ObjectMap::objects`]).
     pub fn heightmap(
         &self,
         center: [f64; 2],
         size: usize,
         resolution: f64,
     ) -> (Vec<f32>, Vec<Option<usize>>) {
-        let mut heights = vec![0.0f32; size * size];
-        let mut owner = vec![None; size * size];
-        let half = size as f64 / 2.0;
-        let r = self.cfg.resolution / 2.0;
-        for (o, obj) in self.objects.iter().enumerate() {
-            for (k, _) in obj.cells.occupied_leaves() {
-                let c = obj.cells.center(k);
-                let top = c.z as f32;
-                // The pixels whose centres lie over the cell.
-                let col = |x: f64| (x - center[0]) / resolution + half - 0.5;
-                let row = |y: f64| (center[1] - y) / resolution + half - 0.5;
-                let span = |a: f64, b: f64| {
-                    let (lo, hi) = (a.ceil().max(0.0), b.floor().min(size as f64 - 1.0));
-                    (lo <= hi).then_some(lo as usize..=hi as usize)
-                };
-                let (Some(cols), Some(rows)) = (
-                    span(col(c.x - r), col(c.x + r)),
-                    span(row(c.y + r), row(c.y - r)),
-                ) else {
-                    continue;
-                };
-                for row in rows {
-                    for col in cols.clone() {
-                        let i = row * size + col;
-                        if top > heights[i] {
-                            heights[i] = top;
-                            owner[i] = Some(o);
-                        }
+        let surfaces: Vec<Vec<Point3<f64>>> =
+            self.objects.iter().map(MappedObject::surface).collect();
+        let refs: Vec<&[Point3<f64>]> = surfaces.iter().map(Vec::as_slice).collect();
+        heightmap_of(&refs, self.cfg.resolution, center, size, resolution)
+    }
+}
+
+/// The `size x size` heightmap centred at `center` with `resolution`-metre
+/// pixels (rows along -y, columns along +x, as the simulator's) of cells of
+/// size `cell` centred at the points of `surfaces` (one list per object):
+/// the centre height of the highest cell over each pixel (an unbiased
+/// estimate of the surface in it, within half a cell; 0 where none is), and
+/// which object that cell belongs to (an index into `surfaces`).
+pub fn heightmap_of(
+    surfaces: &[&[Point3<f64>]],
+    cell: f64,
+    center: [f64; 2],
+    size: usize,
+    resolution: f64,
+) -> (Vec<f32>, Vec<Option<usize>>) {
+    let mut heights = vec![0.0f32; size * size];
+    let mut owner = vec![None; size * size];
+    let half = size as f64 / 2.0;
+    let r = cell / 2.0;
+    // The pixels whose centres lie over a cell.
+    let col = |x: f64| (x - center[0]) / resolution + half - 0.5;
+    let row = |y: f64| (center[1] - y) / resolution + half - 0.5;
+    let span = |a: f64, b: f64| {
+        let (lo, hi) = (a.ceil().max(0.0), b.floor().min(size as f64 - 1.0));
+        (lo <= hi).then_some(lo as usize..=hi as usize)
+    };
+    for (o, points) in surfaces.iter().enumerate() {
+        for c in points.iter() {
+            let top = c.z as f32;
+            let (Some(cols), Some(rows)) = (
+                span(col(c.x - r), col(c.x + r)),
+                span(row(c.y + r), row(c.y - r)),
+            ) else {
+                continue;
+            };
+            for row in rows {
+                for col in cols.clone() {
+                    let i = row * size + col;
+                    if top > heights[i] {
+                        heights[i] = top;
+                        owner[i] = Some(o);
                     }
                 }
             }
         }
-        (heights, owner)
     }
+    (heights, owner)
 }

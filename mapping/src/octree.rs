@@ -191,6 +191,11 @@ impl OccupancyOctree {
         Some(node.log_odds)
     }
 
+    /// The log-odds at `p`, `None` where unknown or outside the tree.
+    pub fn log_odds_at(&self, p: &Point3<f64>) -> Option<f32> {
+        self.log_odds(self.key(p)?)
+    }
+
     /// The occupancy probability at `p`, `None` where unknown.
     pub fn probability_at(&self, p: &Point3<f64>) -> Option<f32> {
         self.log_odds(self.key(p)?).map(probability)
@@ -216,13 +221,21 @@ impl OccupancyOctree {
     /// cells, Amanatides and Woo), in order. Empty when both are in one
     /// cell or either is outside the tree.
     pub fn ray_keys(&self, origin: &Point3<f64>, end: &Point3<f64>) -> Vec<Key> {
+        let mut out = Vec::new();
+        self.walk_ray(origin, end, |k| out.push(k));
+        out
+    }
+
+    /// Calls `f` on each key [`OccupancyOctree::ray_keys`] lists, in order,
+    /// without collecting them.
+    pub fn walk_ray(&self, origin: &Point3<f64>, end: &Point3<f64>, mut f: impl FnMut(Key)) {
         let (Some(mut k), Some(k_end)) = (self.key(origin), self.key(end)) else {
-            return Vec::new();
+            return;
         };
         let dir: Vector3<f64> = end - origin;
         let length = dir.norm();
         if k == k_end || length == 0.0 {
-            return Vec::new();
+            return;
         }
         let dir = dir / length;
         let mut step = [0i32; 3];
@@ -238,58 +251,133 @@ impl OccupancyOctree {
             t_max[i] = (border - origin[i]) / dir[i];
             t_delta[i] = self.resolution / dir[i].abs();
         }
-        let mut out = Vec::new();
-        loop {
-            out.push(k);
-            let i = (0..3)
-                .min_by(|a, b| t_max[*a].total_cmp(&t_max[*b]))
-                .expect("three axes");
+        // A DDA moves one cell along one axis per step: the end cell is
+        // the Manhattan distance away (capped there if rounding strays).
+        let steps: u32 = (0..3).map(|i| k[i].abs_diff(k_end[i]) as u32).sum();
+        for _ in 0..steps {
+            f(k);
+            // The axis whose border comes first (selects, not branches:
+            // the choice is unpredictable).
+            let i01 = usize::from(t_max[1] < t_max[0]);
+            let i = if t_max[2] < t_max[i01] { 2 } else { i01 };
             if t_max[i] > length {
                 break;
             }
-            let next = k[i] as i32 + step[i];
-            let Ok(next) = u16::try_from(next) else { break };
-            k[i] = next;
+            k[i] = k[i].wrapping_add_signed(step[i] as i16);
             t_max[i] += t_delta[i];
-            if k == k_end {
-                break;
-            }
         }
-        out
     }
 
-    /// Integrates one view: for every point (a ray from `origin`, at most
-    /// `max_range` long when given; longer rays mark free space only up to
-    /// that range), the cells passed are missed and the end cell is hit.
-    /// As in OctoMap's `insertPointCloud`, each cell changes at most once
-    /// per view, and a cell both passed and hit counts as hit.
+    /// What one view measures, each cell at most once as in OctoMap's
+    /// `insertPointCloud`: for every point (a ray from `origin` with a
+    /// label below `labels`), the cells the ray passes are free and its end
+    /// cell is a hit of that label; within `limits` (a ray longer than the
+    /// range frees cells up to it and hits nothing; outside the box nothing
+    /// counts). A cell that ends any ray is not free. As OctoMap's
+    /// `discretize` option does, rays ending in the same cell are cast
+    /// once, to its centre (a view's pixels are several per cell, and the
+    /// cells near the camera are passed by thousands of rays). Panics on a
+    /// label `>= labels`.
+    pub fn view_cells(
+        &self,
+        origin: &Point3<f64>,
+        points: impl IntoIterator<Item = (Point3<f64>, usize)>,
+        labels: usize,
+        limits: &Limits,
+    ) -> ViewCells {
+        let inside = |p: &Point3<f64>| {
+            limits
+                .bounds
+                .is_none_or(|[lo, hi]| (0..3).all(|i| p[i] >= lo[i] && p[i] <= hi[i]))
+        };
+        let mut hits = vec![KeySet::default(); labels];
+        let mut ends: Vec<Key> = Vec::new();
+        for (p, label) in points {
+            let d = p - origin;
+            let end = match limits.max_range {
+                Some(r) if d.norm() > r => origin + d * (r / d.norm()),
+                _ => {
+                    if inside(&p) {
+                        hits[label].extend(self.key(&p));
+                    }
+                    p
+                }
+            };
+            ends.extend(self.key(&end));
+        }
+        ends.sort_unstable();
+        ends.dedup();
+        // Each ray's part inside the box.
+        let segments: Vec<(Point3<f64>, Point3<f64>)> = ends
+            .iter()
+            .filter_map(|k| {
+                let end = self.center(*k);
+                match &limits.bounds {
+                    None => Some((*origin, end)),
+                    Some(b) => clip(origin, &end, b),
+                }
+            })
+            .collect();
+        let corners: Vec<Point3<f64>> = segments.iter().flat_map(|(a, b)| [*a, *b]).collect();
+        let mut marks = CellMarks::around(self, &corners);
+        for (a, b) in &segments {
+            self.walk_ray(a, b, |k| marks.mark(k, FREE));
+        }
+        for k in hits.iter().flatten() {
+            marks.mark(*k, HIT);
+        }
+        ViewCells {
+            free: marks.with(FREE),
+            hits,
+        }
+    }
+
+    /// Integrates one view of unlabelled points ([`OccupancyOctree::view_cells`]):
+    /// the free cells are missed, the end cells hit.
     pub fn insert_view(
         &mut self,
         origin: &Point3<f64>,
         points: &[Point3<f64>],
         max_range: Option<f64>,
     ) {
-        let mut free = KeySet::default();
-        let mut occupied = KeySet::default();
-        for p in points {
-            let d = p - origin;
-            match max_range {
-                Some(r) if d.norm() > r => {
-                    let end = origin + d * (r / d.norm());
-                    free.extend(self.ray_keys(origin, &end));
-                }
-                _ => {
-                    free.extend(self.ray_keys(origin, p));
-                    occupied.extend(self.key(p));
-                }
-            }
+        let limits = Limits {
+            max_range,
+            bounds: None,
+        };
+        let cells = self.view_cells(origin, points.iter().map(|p| (*p, 0)), 1, &limits);
+        self.apply_view(&cells.free, false);
+        for hits in &cells.hits {
+            self.apply_view(hits, true);
         }
-        for k in free.difference(&occupied).copied().collect::<Vec<_>>() {
-            self.update(k, false);
+    }
+
+    /// One measurement for each distinct key of `keys` (a repeated key
+    /// counts once), the same as [`OccupancyOctree::update`] on each but in
+    /// one pass over the tree: the keys in Morton order are the tree's
+    /// depth-first order, so each node on their paths is visited and its
+    /// largest child recomputed once, not once per leaf below it.
+    pub fn apply_view<'a>(&mut self, keys: impl IntoIterator<Item = &'a Key>, hit: bool) {
+        let mut keys: Vec<Key> = keys.into_iter().copied().collect();
+        if keys.is_empty() {
+            return;
         }
-        for k in occupied {
-            self.update(k, true);
-        }
+        let mut coded: Vec<(u64, Key)> = keys.iter().map(|k| (morton(*k), *k)).collect();
+        coded.sort_unstable();
+        coded.dedup();
+        keys = coded.into_iter().map(|(_, k)| k).collect();
+        let m = self.model;
+        let delta = logit(if hit { m.hit } else { m.miss });
+        let (lo, hi) = (logit(m.clamp_min), logit(m.clamp_max));
+        let mut created = 0;
+        let root = self.root.get_or_insert_with(Node::default);
+        update_batch(
+            root,
+            &keys,
+            0,
+            &|v: f32| (v + delta).clamp(lo, hi),
+            &mut created,
+        );
+        self.leaves += created;
     }
 
     /// Every observed leaf whose probability is above the occupied
@@ -301,6 +389,146 @@ impl OccupancyOctree {
         }
         out
     }
+}
+
+/// What of a view counts ([`OccupancyOctree::view_cells`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Limits {
+    /// Longer rays free space up to this range and hit nothing (m).
+    pub max_range: Option<f64>,
+    /// Min and max corners of the box that is mapped (world frame, m).
+    pub bounds: Option<[Point3<f64>; 2]>,
+}
+
+/// The part of the segment `a`-`b` inside the box `[lo, hi]` (slab
+/// method), `None` if it misses the box.
+fn clip(
+    a: &Point3<f64>,
+    b: &Point3<f64>,
+    [lo, hi]: &[Point3<f64>; 2],
+) -> Option<(Point3<f64>, Point3<f64>)> {
+    let d = b - a;
+    let (mut t0, mut t1) = (0.0f64, 1.0f64);
+    for i in 0..3 {
+        if d[i].abs() < 1e-12 {
+            if a[i] < lo[i] || a[i] > hi[i] {
+                return None;
+            }
+            continue;
+        }
+        let (u, v) = ((lo[i] - a[i]) / d[i], (hi[i] - a[i]) / d[i]);
+        t0 = t0.max(u.min(v));
+        t1 = t1.min(u.max(v));
+    }
+    (t0 <= t1).then(|| (a + d * t0, a + d * t1))
+}
+
+/// One view's measurements ([`OccupancyOctree::view_cells`]).
+#[derive(Clone, Debug, Default)]
+pub struct ViewCells {
+    /// Cells some ray passed and none ended in.
+    pub free: Vec<Key>,
+    /// Per label, the cells its rays ended in.
+    pub hits: Vec<KeySet>,
+}
+
+const FREE: u8 = 1;
+const HIT: u8 = 2;
+
+/// A view's marks per cell (the larger mark wins): a dense grid over the
+/// box that holds every ray of the view when that box is small (the usual
+/// case: a camera over a bin), a hash map otherwise. Marking a dense cell
+/// is a byte store, against a hash insert per cell per ray.
+enum CellMarks {
+    Dense {
+        min: [u16; 3],
+        dims: [usize; 3],
+        cells: Vec<u8>,
+    },
+    Sparse(KeyMap<u8>),
+}
+
+impl CellMarks {
+    /// Most cells of a dense grid (16 MB).
+    const DENSE_MAX: usize = 1 << 24;
+
+    fn around(tree: &OccupancyOctree, points: &[Point3<f64>]) -> Self {
+        let keys = points.iter().filter_map(|p| tree.key(p));
+        let (mut lo, mut hi) = ([u16::MAX; 3], [0u16; 3]);
+        for k in keys {
+            for i in 0..3 {
+                lo[i] = lo[i].min(k[i]);
+                hi[i] = hi[i].max(k[i]);
+            }
+        }
+        if lo[0] > hi[0] {
+            return CellMarks::Sparse(KeyMap::default());
+        }
+        let dims = [0, 1, 2].map(|i| (hi[i] - lo[i]) as usize + 1);
+        let n = dims.iter().product::<usize>();
+        if n > Self::DENSE_MAX {
+            return CellMarks::Sparse(KeyMap::default());
+        }
+        CellMarks::Dense {
+            min: lo,
+            dims,
+            cells: vec![0; n],
+        }
+    }
+
+    fn mark(&mut self, k: Key, mark: u8) {
+        match self {
+            CellMarks::Dense { min, dims, cells } => {
+                let x = k[0].wrapping_sub(min[0]) as usize;
+                let y = k[1].wrapping_sub(min[1]) as usize;
+                let z = k[2].wrapping_sub(min[2]) as usize;
+                if x < dims[0] && y < dims[1] && z < dims[2] {
+                    let c = &mut cells[(z * dims[1] + y) * dims[0] + x];
+                    *c = (*c).max(mark);
+                }
+            }
+            CellMarks::Sparse(m) => {
+                let c = m.entry(k).or_insert(0);
+                *c = (*c).max(mark);
+            }
+        }
+    }
+
+    fn with(&self, mark: u8) -> Vec<Key> {
+        match self {
+            CellMarks::Dense { min, dims, cells } => {
+                let mut out = Vec::new();
+                for (j, c) in cells.iter().enumerate() {
+                    if *c == mark {
+                        let x = j % dims[0];
+                        let y = (j / dims[0]) % dims[1];
+                        let z = j / (dims[0] * dims[1]);
+                        out.push([min[0] + x as u16, min[1] + y as u16, min[2] + z as u16]);
+                    }
+                }
+                out
+            }
+            CellMarks::Sparse(m) => m
+                .iter()
+                .filter(|(_, c)| **c == mark)
+                .map(|(k, _)| *k)
+                .collect(),
+        }
+    }
+}
+
+/// The Morton (Z-order) code of a key: leaves close in the tree are close
+/// in this order.
+fn morton(k: Key) -> u64 {
+    // Two zero bits after each of the 16 bits (the classic magic masks).
+    let spread = |v: u16| {
+        let mut x = v as u64;
+        x = (x | (x << 16)) & 0x0000_FF00_00FF;
+        x = (x | (x << 8)) & 0x00F0_0F00_F00F;
+        x = (x | (x << 4)) & 0x0C30_C30C_30C3;
+        (x | (x << 2)) & 0x2492_4924_9249
+    };
+    spread(k[0]) | (spread(k[1]) << 1) | (spread(k[2]) << 2)
 }
 
 /// Which child of a node at depth `d` holds leaf `k`.
@@ -333,6 +561,48 @@ fn update_node(
         .map(|c| c.log_odds)
         .fold(f32::NEG_INFINITY, f32::max);
     l
+}
+
+/// [`update_node`] for every key of `keys` below `node` (at depth `d`;
+/// distinct, in Morton order, so each child's keys are one run).
+fn update_batch(
+    node: &mut Node,
+    keys: &[Key],
+    d: u32,
+    f: &impl Fn(f32) -> f32,
+    created: &mut usize,
+) {
+    if d == DEPTH {
+        node.log_odds = f(node.log_odds);
+        return;
+    }
+    let children = node.children.get_or_insert_with(Default::default);
+    let mut i = 0;
+    while i < keys.len() {
+        let c = child_index(keys[i], d);
+        let run = keys[i..]
+            .iter()
+            .position(|k| child_index(*k, d) != c)
+            .map_or(keys.len(), |n| i + n);
+        let slot = &mut children[c];
+        if slot.is_none() {
+            *created += usize::from(d + 1 == DEPTH);
+            *slot = Some(Node::default());
+        }
+        update_batch(
+            slot.as_mut().expect("just made"),
+            &keys[i..run],
+            d + 1,
+            f,
+            created,
+        );
+        i = run;
+    }
+    node.log_odds = children
+        .iter()
+        .flatten()
+        .map(|c| c.log_odds)
+        .fold(f32::NEG_INFINITY, f32::max);
 }
 
 fn collect(node: &Node, k: Key, d: u32, threshold: f32, out: &mut Vec<(Key, f32)>) {
@@ -467,6 +737,64 @@ mod tests {
             None
         );
         assert!(m.occupied_leaves().is_empty());
+    }
+
+    #[test]
+    fn a_batch_of_updates_equals_them_one_by_one() {
+        let mut one = map();
+        let mut batch = map();
+        let keys: Vec<Key> = (0..500u32)
+            .map(|i| {
+                let h = i.wrapping_mul(2_654_435_761);
+                [
+                    32768 + (h % 37) as u16,
+                    32760 + ((h >> 8) % 23) as u16,
+                    32700 + ((h >> 16) % 41) as u16,
+                ]
+            })
+            .collect();
+        for (round, hit) in [true, false, true, true].into_iter().enumerate() {
+            let part = &keys[round * 50..];
+            let mut distinct = part.to_vec();
+            distinct.sort();
+            distinct.dedup();
+            for k in &distinct {
+                one.update(*k, hit);
+            }
+            batch.apply_view(part, hit);
+        }
+        assert_eq!(one.len(), batch.len());
+        for k in &keys {
+            assert_eq!(one.log_odds(*k), batch.log_odds(*k));
+            for d in [0, 5, 12, DEPTH - 1] {
+                assert_eq!(
+                    one.max_log_odds_at_depth(*k, d),
+                    batch.max_log_odds_at_depth(*k, d)
+                );
+            }
+        }
+        assert_eq!(one.occupied_leaves(), batch.occupied_leaves());
+    }
+
+    #[test]
+    fn morton_codes_interleave_the_key_bits() {
+        let slow = |k: Key| {
+            (0..16).fold(0u64, |acc, b| {
+                (0..3).fold(acc, |acc, a| {
+                    acc | (((k[a] as u64 >> b) & 1) << (3 * b + a))
+                })
+            })
+        };
+        for k in [
+            [0, 0, 0],
+            [1, 0, 0],
+            [0, 1, 0],
+            [0, 0, 1],
+            [0xFFFF, 0x1234, 0x8001],
+            [32768, 32767, 12345],
+        ] {
+            assert_eq!(morton(k), slow(k), "{k:?}");
+        }
     }
 
     #[test]

@@ -88,6 +88,44 @@ pub fn scan_trajectory(
         .collect()
 }
 
+/// Where the wrist camera sits on the arm: its optical frame in the tool
+/// tip's frame (the hand-eye calibration). The default puts a D435 beside
+/// the suction tool as on the reference robot: 6 cm off the tool axis and
+/// 5 cm back from the tip, looking along the tool axis.
+pub fn default_hand_eye() -> Isometry3<f64> {
+    Isometry3::translation(0.06, 0.0, -0.05)
+}
+
+/// The scan as the arm makes it: for each wanted camera pose of `views`,
+/// the joint configuration whose forward kinematics with `hand_eye` puts
+/// the camera there (IK seeded by the previous view's solution, from
+/// home), and the camera pose those joints give. Views the arm cannot
+/// reach are left out.
+pub fn arm_views(
+    panda: &crate::panda::Panda,
+    hand_eye: &Isometry3<f64>,
+    views: &[Isometry3<f64>],
+) -> Vec<(crate::panda::Joints, Isometry3<f64>)> {
+    let params = crate::panda::IkParams::default();
+    let mut seed = crate::panda::HOME;
+    let to_tool = hand_eye.inverse();
+    let mut out = Vec::with_capacity(views.len());
+    // The image's roll about the optical axis does not matter to the map:
+    // quarter turns of it are tried where the wrist cannot reach the first.
+    let rolls = [0.0, 0.5, -0.5, 1.0]
+        .map(|t: f64| Isometry3::rotation(Vector3::z() * t * std::f64::consts::PI));
+    for v in views {
+        let reached = rolls
+            .iter()
+            .find_map(|roll| panda.ik_with_restarts(&(v * roll * to_tool), &seed, &params));
+        if let Some(q) = reached {
+            seed = q;
+            out.push((q, panda.tool_pose(&q) * hand_eye));
+        }
+    }
+    out
+}
+
 /// Renders `colliders` of `world` (the arm is not among them) from `pose`,
 /// up to `max_range` m.
 pub fn render(

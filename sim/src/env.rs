@@ -20,6 +20,7 @@ use crate::observation::{
     ObjectState, Observation, EE_HISTORY, HEIGHTMAP_RESOLUTION, HEIGHTMAP_SIZE,
 };
 use crate::panda::{to_f32, ArmBodies, IkParams, Joints, Panda, HOME};
+use crate::perception::{PerceivedPile, Perception, Scene};
 use crate::pile::{generate_pile, spawn_pile, Pile, PileCache, PileConfig, PileObject, Spawn};
 use crate::world::{PhysicsWorld, DT};
 
@@ -108,7 +109,22 @@ pub struct EpisodeInfo {
     /// A planner found no path and the episode fell back to the straight
     /// motion home (RRT-Connect).
     pub planner_fallback: bool,
+    /// The paper's real-world metric (section V-C), from exact top-down
+    /// scans of the bin before the grasp and at the end: the area (m^2)
+    /// and volume (m^3) whose height changed by more than 1 cm, outside
+    /// the target's region (its mask grown by 2 cm); the target itself is
+    /// not in the second scan. Zero until the episode is done.
+    pub heightmap_change_area: f32,
+    pub heightmap_change_volume: f32,
 }
+
+/// The bin scans of [`EpisodeInfo::heightmap_change_area`]: `size x size`
+/// pixels of `resolution` m centred at the bin.
+const CHANGE_SCAN: (usize, f32, [f32; 2]) = (128, 0.004, [0.5, 0.0]);
+/// The target mask's growth (pixels of the change scan: 2 cm) and the
+/// height change that counts (m).
+const CHANGE_DILATE: usize = 5;
+const CHANGE_THRESHOLD: f64 = 0.01;
 
 /// How the episode's end motion is made. Every motion of it counts in the
 /// metrics and the return.
@@ -170,6 +186,13 @@ pub struct EnvConfig {
     /// the reference pays it on terminate and forces terminate at the last
     /// step, so every valid episode gets it).
     pub terminate_bonus: f32,
+    /// Where the observation comes from: the ground truth (the default;
+    /// with `noise`), or a perception stack run on the pile before the
+    /// grasp, whose heightmap, pose rows and grasp point then replace the
+    /// simulator's (`noise` is not applied to them). Set by code, never
+    /// read from a file.
+    #[serde(skip)]
+    pub perception: Perception,
 }
 
 impl Default for EnvConfig {
@@ -189,6 +212,7 @@ impl Default for EnvConfig {
             lift_moves: 10,
             lift_height: 0.5,
             terminate_bonus: 1.0,
+            perception: Perception::default(),
         }
     }
 }
@@ -305,6 +329,10 @@ struct Episode {
     /// The pose rows and mask, estimated once after the grasp (open loop,
     /// as the reference's `object_poses_init`).
     pose_rows: (Vec<f32>, Vec<bool>),
+    /// The bin scanned before the grasp (heights, then the target mask).
+    scan_before: Vec<f32>,
+    /// The change between it and the scan at the end, once done.
+    change: mapping::metric::HeightmapDifference,
     obs: Observation,
 }
 
@@ -525,6 +553,27 @@ impl PickingEnv {
             })
             .collect();
         let colliders: Vec<ColliderHandle> = handles.iter().map(|h| h.1).collect();
+        // A perception stack looks at the pile before the arm is in the scene.
+        let perceived: Option<Box<dyn PerceivedPile>> = match &self.cfg.perception.0 {
+            Some(p) => {
+                let classes: Vec<usize> = objects.iter().map(|o| o.class).collect();
+                let seen = p.perceive(&Scene {
+                    world: &world,
+                    colliders: &colliders,
+                    classes: &classes,
+                    target,
+                    seed,
+                })?;
+                if grasp.is_none() && seen.grasp_point().is_none() {
+                    return Err(SimError::NotPerceived { seed });
+                }
+                Some(seen)
+            }
+            None => None,
+        };
+        let grasp = grasp.or_else(|| perceived.as_ref().and_then(|p| p.grasp_point()));
+        let (size, res, centre) = CHANGE_SCAN;
+        let scan_before = render_heightmap(&world, &colliders, Some(target), centre, size, res);
         let arm = ArmBodies::spawn(&mut world, &self.panda, &HOME);
 
         // Grasp candidates on the target's visible surface: the point nearest
@@ -593,6 +642,8 @@ impl PickingEnv {
             episode_return: 0.0,
             start_steps: 0,
             pose_rows: (Vec::new(), Vec::new()),
+            scan_before,
+            change: Default::default(),
             obs: Observation {
                 heightmap: Arc::from(Vec::new()),
                 objects: Vec::new(),
@@ -648,14 +699,17 @@ impl PickingEnv {
 
         // The heightmap is captured once, before the grasp, centred at the grasp point.
         ep.grasp_xy = [s.point.x, s.point.y];
-        ep.heightmap = Arc::from(render_heightmap(
-            &ep.world,
-            &ep.colliders,
-            Some(target),
-            ep.grasp_xy,
-            HEIGHTMAP_SIZE,
-            HEIGHTMAP_RESOLUTION,
-        ));
+        ep.heightmap = Arc::from(match &perceived {
+            Some(p) => p.heightmap(ep.grasp_xy, HEIGHTMAP_SIZE, HEIGHTMAP_RESOLUTION),
+            None => render_heightmap(
+                &ep.world,
+                &ep.colliders,
+                Some(target),
+                ep.grasp_xy,
+                HEIGHTMAP_SIZE,
+                HEIGHTMAP_RESOLUTION,
+            ),
+        });
 
         // Pre-grasp, then approach along the tool axis until contact.
         ep.arm.set_joints(&mut ep.world, &self.panda, &q_pre, true);
@@ -714,7 +768,10 @@ impl PickingEnv {
         ));
         // The pose observation, estimated once with the target grasped;
         // noise and misses are drawn here and nowhere else.
-        ep.pose_rows = ep.estimate_poses(noise, &mut noise_rng);
+        ep.pose_rows = match &perceived {
+            Some(p) => p.pose_rows(ep.grasp_xy, set.len()),
+            None => ep.estimate_poses(noise, &mut noise_rng),
+        };
         ep.refresh_observation();
         Ok(ep)
     }
@@ -831,6 +888,8 @@ impl Episode {
             episode_return: self.episode_return,
             physics_steps: self.world.steps - self.start_steps,
             planner_fallback: false,
+            heightmap_change_area: self.change.area as f32,
+            heightmap_change_volume: self.change.volume as f32,
         }
     }
 
@@ -929,15 +988,37 @@ impl Episode {
             return self.end_dropped();
         }
         self.target_out = self.suction.is_some() && self.target_clear(0.0);
-        self.done = true;
+        self.end();
         Ok(())
     }
 
     /// Ends the episode where the target dropped: a failed extraction.
     fn end_dropped(&mut self) -> Result<()> {
         self.target_out = false;
-        self.done = true;
+        self.end();
         Ok(())
+    }
+
+    /// Marks the episode done and measures the heightmap change.
+    fn end(&mut self) {
+        self.done = true;
+        let (size, res, centre) = CHANGE_SCAN;
+        let others: Vec<ColliderHandle> = (0..self.colliders.len())
+            .filter(|i| *i != self.target)
+            .map(|i| self.colliders[i])
+            .collect();
+        let after = render_heightmap(&self.world, &others, None, centre, size, res);
+        let n = size * size;
+        let target: Vec<bool> = self.scan_before[n..].iter().map(|m| *m > 0.5).collect();
+        self.change = mapping::metric::heightmap_difference(
+            &self.scan_before[..n],
+            &after[..n],
+            &target,
+            size,
+            res as f64,
+            CHANGE_DILATE,
+            CHANGE_THRESHOLD,
+        );
     }
 
     fn tool_target_distance(&self) -> f32 {

@@ -34,6 +34,9 @@ pub enum SimError {
     /// No grasp candidate had an IK solution free of collisions with contact.
     #[error("pile {seed}: none of {tried} grasp candidates was reachable without collision")]
     NoGrasp { seed: u64, tried: usize },
+    /// The perception stack did not find the target in its map of the pile.
+    #[error("pile {seed}: the perception stack did not find the target")]
+    NotPerceived { seed: u64 },
     /// A motion needed more physics steps than its limit allows.
     #[error("motion timed out: it needs {needed} physics steps, the limit is {limit}")]
     MotionTimeout { needed: usize, limit: usize },

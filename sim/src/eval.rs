@@ -53,6 +53,14 @@ pub struct EvalSummary {
     pub translation: Stat,
     /// Sum of non-target peak speeds (m/s).
     pub velocity: Stat,
+    /// The heightmap-difference metric (the paper's real-world one):
+    /// area (m^2) and volume (m^3) changed by more than 1 cm outside the
+    /// target's region ([`EpisodeInfo::heightmap_change_area`]).
+    pub heightmap_change_area: Stat,
+    pub heightmap_change_volume: Stat,
+    /// Pearson correlation of the changed area with the translation over
+    /// the episodes (0 for fewer than 3 or no spread).
+    pub change_translation_correlation: f64,
     /// Fraction of episodes that ended with the target out of the pile
     /// (the extraction rate).
     pub target_out_rate: f64,
@@ -78,6 +86,7 @@ pub fn failure_reason(e: &SimError) -> Option<&'static str> {
     match e {
         SimError::NoTarget { .. } => Some("no target with 0.2 < visibility < 0.9"),
         SimError::NoGrasp { .. } => Some("no reachable grasp"),
+        SimError::NotPerceived { .. } => Some("target not found by perception"),
         SimError::MotionTimeout { .. } => Some("motion timeout"),
         SimError::PileGeneration { .. } => Some("pile generation failed"),
         _ => None,
@@ -157,6 +166,14 @@ impl EvalSummary {
         results.sort_by_key(|r| r.seed);
         let tr: Vec<f64> = results.iter().map(|r| r.translation as f64).collect();
         let ve: Vec<f64> = results.iter().map(|r| r.velocity as f64).collect();
+        let area: Vec<f64> = results
+            .iter()
+            .map(|r| r.heightmap_change_area as f64)
+            .collect();
+        let volume: Vec<f64> = results
+            .iter()
+            .map(|r| r.heightmap_change_volume as f64)
+            .collect();
         let rate = |f: fn(&EpisodeInfo) -> bool| {
             if results.is_empty() {
                 0.0
@@ -171,6 +188,9 @@ impl EvalSummary {
             episodes: results.len(),
             translation: Stat::of(&tr),
             velocity: Stat::of(&ve),
+            heightmap_change_area: Stat::of(&area),
+            heightmap_change_volume: Stat::of(&volume),
+            change_translation_correlation: correlation(&area, &tr),
             target_out_rate: rate(|r| r.target_out),
             suction_lost_rate: rate(|r| r.suction_lost),
             extracts_less_than_heuristic: None,
@@ -198,6 +218,29 @@ impl EvalSummary {
             self.seconds + more.seconds,
         );
     }
+}
+
+/// Pearson's correlation of `a` and `b` (equal lengths); 0 for fewer than
+/// 3 values or when either has no spread.
+pub fn correlation(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len().min(b.len());
+    if n < 3 {
+        return 0.0;
+    }
+    let (ma, mb) = (
+        a[..n].iter().sum::<f64>() / n as f64,
+        b[..n].iter().sum::<f64>() / n as f64,
+    );
+    let (mut sab, mut saa, mut sbb) = (0.0, 0.0, 0.0);
+    for (x, y) in a[..n].iter().zip(&b[..n]) {
+        sab += (x - ma) * (y - mb);
+        saa += (x - ma).powi(2);
+        sbb += (y - mb).powi(2);
+    }
+    if saa <= 0.0 || sbb <= 0.0 {
+        return 0.0;
+    }
+    sab / (saa * sbb).sqrt()
 }
 
 /// The seeds on which every summary has a finished episode, ascending.
@@ -305,8 +348,8 @@ pub fn valid_seeds(
 /// A markdown table in the layout of the paper's Table I, one row per summary.
 pub fn markdown_table(summaries: &[EvalSummary]) -> String {
     let mut s = String::from(
-        "| method | episodes | translation (m) | velocity (m/s) | extracted | suction lost | planner fallback | failures |\n\
-         |---|---|---|---|---|---|---|---|\n",
+        "| method | episodes | translation (m) | velocity (m/s) | heightmap change (cm^2) | r(change, translation) | extracted | suction lost | planner fallback | failures |\n\
+         |---|---|---|---|---|---|---|---|---|---|\n",
     );
     for e in summaries {
         let failed: usize = e.failures.values().sum();
@@ -317,11 +360,14 @@ pub fn markdown_table(summaries: &[EvalSummary]) -> String {
             .collect::<Vec<_>>()
             .join("; ");
         s.push_str(&format!(
-            "| {} | {} | {} | {} | {:.1} %{} | {:.1} % | {} | {}{} |\n",
+            "| {} | {} | {} | {} | {:.1} ± {:.1} | {:.2} | {:.1} %{} | {:.1} % | {} | {}{} |\n",
             e.method,
             e.episodes,
             e.translation,
             e.velocity,
+            1e4 * e.heightmap_change_area.mean,
+            1e4 * e.heightmap_change_area.ci95,
+            e.change_translation_correlation,
             100.0 * e.target_out_rate,
             if e.extracts_less_than_heuristic == Some(true) {
                 " (below Heuristic)"
@@ -373,6 +419,8 @@ mod tests {
             episode_return: -translation,
             physics_steps: 100,
             planner_fallback: false,
+            heightmap_change_area: translation / 10.0,
+            heightmap_change_volume: translation / 100.0,
         }
     }
 

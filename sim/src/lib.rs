@@ -46,6 +46,7 @@ pub mod grasp;
 pub mod objects;
 pub mod observation;
 pub mod panda;
+pub mod perception;
 pub mod pile;
 pub mod raycast;
 pub mod rrt;

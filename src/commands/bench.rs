@@ -560,30 +560,36 @@ pub(crate) fn bench_map(a: BenchMapArgs) -> Result<()> {
         cfg.intrinsics.width,
         cfg.intrinsics.height
     );
+    let models = fleet::perception::class_models(&set, cfg.intrinsics);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(a.seed);
-    let s = fleet::perception::scan_pile(&world, &colliders, &classes, &cfg, &mut rng);
+    let s = fleet::perception::scan_pile(&world, &colliders, &classes, &models, &cfg, &mut rng);
     let tracked = s.identities.iter().filter(|ids| ids.len() == 1).count();
+    let replaced = s.map.objects().iter().filter(|o| o.replaced).count();
     let v = serde_json::json!({
         "map_s": s.map_s,
+        "pose_s": s.pose_s,
         "render_s": s.render_s,
-        "views": cfg.views,
+        "views": s.views,
         "rays": s.rays,
         "rays_per_s": s.rays as f64 / s.map_s.max(1e-9),
         "objects": colliders.len(),
         "objects_mapped": s.map.objects().len(),
         "objects_with_one_identity": tracked,
+        "objects_replaced": replaced,
     });
-    println!("| map (s) | render (s) | views | rays/s | objects | mapped | one identity |");
-    println!("|---|---|---|---|---|---|---|");
+    println!("| map (s) | poses (s) | render (s) | views | rays/s | objects | mapped | one identity | replaced |");
+    println!("|---|---|---|---|---|---|---|---|---|");
     println!(
-        "| {:.3} | {:.3} | {} | {:.0} | {} | {} | {} |",
+        "| {:.3} | {:.3} | {:.3} | {} | {:.0} | {} | {} | {} | {} |",
         s.map_s,
+        s.pose_s,
         s.render_s,
-        cfg.views,
+        s.views,
         v["rays_per_s"].as_f64().unwrap_or(0.0),
         colliders.len(),
         s.map.objects().len(),
-        tracked
+        tracked,
+        replaced
     );
     if let Some(path) = a.json {
         std::fs::write(&path, serde_json::to_string_pretty(&v)?)

@@ -9,8 +9,13 @@ use sim::actions::ActionSetKind;
 use sim::baselines::Baseline;
 use sim::eval::{markdown_table, EvalSummary};
 use sim::observation::NoiseConfig;
+use sim::perception::Perception;
 use sim::pile::{PileCache, PileConfig};
 use sim::{EnvConfig, PileSource};
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+use fleet::perception::{MappedPerceiver, MappingQuality, ScanConfig};
 
 use crate::commands::common::*;
 
@@ -41,7 +46,15 @@ pub(crate) struct EvalArgs {
     /// Evaluate with the reference pose noise (scale 0.3, miss thresholds 0.2-0.5).
     #[arg(long)]
     noise: bool,
-    /// Write the summaries (with every episode) as JSON here.
+    /// Where the observations come from: `truth` (the simulator's poses and
+    /// heightmap, with `--noise` if given) or `mapped` (each pile scanned
+    /// by the simulated wrist camera and mapped: the map's heightmap, pose
+    /// estimates and grasp point; the mapping quality is reported too).
+    #[arg(long, default_value = "truth", value_parser = ["truth", "mapped"])]
+    perception: String,
+    /// Write the summaries (with every episode) as JSON here (with
+    /// `--perception mapped`, the mapping quality per pile beside it, as
+    /// NAME.mapping.json).
     #[arg(long)]
     json: Option<PathBuf>,
     /// Write a bar chart (translation and velocity, mean +- 95 % interval) here (PNG).
@@ -107,9 +120,23 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
     let dir = a.piles_dir.clone().unwrap_or_else(|| default_cache(&set));
     let cache = PileCache::new(&dir, set, PileConfig::default())?;
     let source = PileSource::Cache(cache);
+    let mapped = (a.perception == "mapped").then(|| {
+        Arc::new(MappedPerceiver::new(
+            source.object_set(),
+            ScanConfig::default(),
+        ))
+    });
+    if mapped.is_some() && a.noise {
+        bail!("--noise applies to the ground-truth poses; --perception mapped has its own noise");
+    }
     let cfg = EnvConfig {
         action_set: a.actions,
         noise: a.noise.then_some(NoiseConfig::EVALUATION),
+        perception: Perception(
+            mapped
+                .clone()
+                .map(|p| p as Arc<dyn sim::perception::Perceiver>),
+        ),
         ..EnvConfig::default()
     };
     if a.valid == Some(0) {
@@ -130,7 +157,7 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
         seeds[seeds.len() - 1]
     );
     println!(
-        "Object set {}, piles {} ({}), action set {}, noise {}\n",
+        "Object set {}, piles {} ({}), action set {}, noise {}, perception {}\n",
         source.object_set().name(),
         match a.valid {
             Some(_) => format!("first {} common valid from {first}", seeds.len()),
@@ -138,13 +165,32 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
         },
         seeds.len(),
         a.actions,
-        if a.noise { "on" } else { "off" }
+        if a.noise { "on" } else { "off" },
+        a.perception
     );
     print!("{}", markdown_table(&summaries));
+    let quality = mapped.map(|m| {
+        let mut q = m.qualities();
+        q.retain(|seed, _| seeds.binary_search(seed).is_ok());
+        q
+    });
+    if let Some(q) = &quality {
+        println!(
+            "\nMapping on the same {} piles:\n\n{}",
+            q.len(),
+            mapping_table(q)
+        );
+    }
     if let Some(path) = a.json {
         std::fs::write(&path, serde_json::to_string_pretty(&summaries)?)
             .with_context(|| format!("writing {}", path.display()))?;
         println!("\nwrote {}", path.display());
+        if let Some(q) = &quality {
+            let path = path.with_extension("mapping.json");
+            std::fs::write(&path, serde_json::to_string_pretty(q)?)
+                .with_context(|| format!("writing {}", path.display()))?;
+            println!("wrote {}", path.display());
+        }
     }
     if let Some(path) = a.png {
         let bars = |f: &dyn Fn(&EvalSummary) -> (f64, f64)| summaries.iter().map(f).collect();
@@ -176,4 +222,42 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
         println!("wrote {}", path.display());
     }
     Ok(())
+}
+
+/// The mapping-quality table of `--perception mapped`: detection recall
+/// of the visible objects, objects replaced by their model and the pose
+/// errors of those (ADD(-S): ADD-S for the symmetric classes, ADD for the
+/// others; then ADD and ADD-S of all), identities split, seconds per pile.
+fn mapping_table(q: &BTreeMap<u64, MappingQuality>) -> String {
+    let sum = |f: fn(&MappingQuality) -> usize| q.values().map(f).sum::<usize>();
+    let (visible, detected, mapped, replaced, split) = (
+        sum(|m| m.visible),
+        sum(|m| m.detected),
+        sum(|m| m.mapped),
+        sum(|m| m.replaced),
+        sum(|m| m.split),
+    );
+    let add: Vec<f64> = q.values().flat_map(|m| m.add.iter().copied()).collect();
+    let add_s: Vec<f64> = q.values().flat_map(|m| m.add_s.iter().copied()).collect();
+    let either: Vec<f64> = q.values().flat_map(|m| m.add_or_add_s()).collect();
+    let mean = |v: &[f64]| {
+        if v.is_empty() {
+            f64::NAN
+        } else {
+            v.iter().sum::<f64>() / v.len() as f64
+        }
+    };
+    let share = |a: usize, b: usize| 100.0 * a as f64 / b.max(1) as f64;
+    let seconds = q.values().map(|m| m.seconds).sum::<f64>() / q.len().max(1) as f64;
+    format!(
+        "| piles | visible objects | detected (recall) | mapped objects | replaced by model | ADD(-S) of replaced (m) | ADD | ADD-S | objects split | mapping s/pile |\n\
+         |---|---|---|---|---|---|---|---|---|---|\n\
+         | {} | {visible} | {detected} ({:.1} %) | {mapped} | {replaced} ({:.1} %) | {:.4} | {:.4} | {:.4} | {split} | {seconds:.2} |\n",
+        q.len(),
+        share(detected, visible),
+        share(replaced, mapped),
+        mean(&either),
+        mean(&add),
+        mean(&add_s),
+    )
 }

@@ -3,6 +3,7 @@
 pub(crate) mod bench;
 pub(crate) mod common;
 pub(crate) mod eval;
+pub(crate) mod map;
 pub(crate) mod piles;
 pub(crate) mod policy_serve;
 pub(crate) mod processes;
