@@ -20,6 +20,11 @@ methods=naive,heuristic,rrt-connect,learned
     --piles-dir .cache/eval-piles --json evaluation/budget3k-table1.json --png evaluation/budget3k-table1.png
 "$BIN" eval --method heuristic,rrt-connect,learned --checkpoint "$SAME_BUDGET,policies/fusion-noise,policies/pose-noise" --valid 600 --noise \
     --piles-dir .cache/eval-piles --json evaluation/budget3k-table2.json --png evaluation/budget3k-table2.png
+# Perception in the loop: every method on the wrist-camera map's observations and on the truth,
+# the same 100 piles (issue 17).
+"$BIN" eval --method "$methods" --checkpoint policies/fusion-lite,policies/fusion,policies/conv \
+    --perception mapped,truth --valid 100 --piles-dir .cache/eval-piles \
+    --json evaluation/perception.json --png evaluation/perception.png
 # Table I on the paper's seven YCB meshes (policies trained on ycb7).
 if [ -d ../shared/ycb ]; then
     "$BIN" eval --method "$methods" --checkpoint policies/fusion-lite --objects ../shared/ycb --valid 600 \

@@ -243,22 +243,27 @@ fn eval_with_mapped_perception_reports_the_mapping_quality() {
     let dir = tempfile::tempdir().unwrap();
     let (ok, stdout, stderr) = run_in(
         dir.path(),
-        "eval --method heuristic,learned --perception mapped --valid 2 --piles 9000..9100 --piles-dir @piles --json @eval.json --threads 2",
+        "eval --method heuristic,learned --perception mapped,truth --valid 2 --piles 9000..9100 --piles-dir @piles --json @eval.json --threads 2",
     );
     assert!(ok, "{stderr}");
     testkit::assert_contains(
         &stdout,
         &[
-            "perception mapped",
+            "perception mapped, truth",
             "heightmap change (cm^2)",
+            "| heuristic [mapped] |",
+            "| heuristic [truth] |",
             "Mapping on the same",
             "| piles | visible objects | detected (recall) |",
         ],
     );
+    // Every method under both perceptions, on the same piles.
     let rows = read_json(&dir.path().join("eval.json"));
     let rows = rows.as_array().unwrap();
-    assert_eq!(rows.len(), 2);
-    assert_eq!(result_seeds(&rows[0]), result_seeds(&rows[1]));
+    assert_eq!(rows.len(), 4);
+    for r in &rows[1..] {
+        assert_eq!(result_seeds(r), result_seeds(&rows[0]));
+    }
     let q = read_json(&dir.path().join("eval.mapping.json"));
     let q = q.as_object().unwrap();
     assert_eq!(q.len(), result_seeds(&rows[0]).len());

@@ -9,7 +9,7 @@
 use nalgebra::{Isometry3, Point3, Vector3};
 use types::Intrinsics;
 
-use crate::octree::{Key, KeyMap, Limits, OccupancyOctree, SensorModel};
+use crate::octree::{Key, KeyGrid, Limits, OccupancyOctree, SensorModel};
 use crate::pose::{estimate_pose, Agreement, Model, PoseConfig, PoseEstimate};
 use crate::tracking::{Assignment, Detection, Mask, Tracker, TrackingConfig};
 
@@ -26,6 +26,11 @@ pub struct MapConfig {
     /// with OctoMap's bounding-box limit: rays count only where they pass
     /// through it. The default holds the bin and what stands in it.
     pub bounds: Option<[[f64; 3]; 2]>,
+    /// The map is rendered into a view (for tracking) at every this many
+    /// pixels along each axis, each ray's owner filling its block (2, the
+    /// default: a quarter of the rays; on piles 9003-9012 the same
+    /// detections and splits as 1, 84 objects mapped against 86).
+    pub render_stride: usize,
 }
 
 impl MapConfig {
@@ -46,6 +51,7 @@ impl Default for MapConfig {
             tracking: TrackingConfig::default(),
             max_range: 2.0,
             bounds: Some([[0.15, -0.35, -0.05], [0.85, 0.35, 0.45]]),
+            render_stride: 2,
         }
     }
 }
@@ -132,23 +138,32 @@ impl ObjectMap {
         observed: Option<&[f64]>,
     ) -> Vec<(u32, Mask)> {
         let (w, h) = (intrinsics.width, intrinsics.height);
-        let mut owner_of: KeyMap<(usize, f32)> = KeyMap::default();
-        for (o, obj) in self.objects.iter().enumerate() {
-            for (k, l) in obj.cells.occupied_leaves() {
-                let e = owner_of.entry(k).or_insert((o, l));
-                if l > e.1 {
-                    *e = (o, l);
+        // Each occupied cell's object (the most certain one where two
+        // claim it), in a dense grid over the mapped cells.
+        let leaves: Vec<Vec<(Key, f32)>> = self
+            .objects
+            .iter()
+            .map(|o| o.cells.occupied_leaves())
+            .collect();
+        let keys = leaves.iter().flatten().map(|(k, _)| *k);
+        let Some(mut owner_of) = KeyGrid::around(keys, None::<(usize, f32)>, 1 << 24) else {
+            return Vec::new();
+        };
+        for (o, cells) in leaves.iter().enumerate() {
+            for (k, l) in cells {
+                let e = owner_of.get_mut(*k).expect("in the grid");
+                if e.is_none_or(|(_, best)| *l > best) {
+                    *e = Some((o, *l));
                 }
             }
         }
         let mut masks: Vec<Option<Mask>> = vec![None; self.objects.len()];
-        if owner_of.is_empty() {
-            return Vec::new();
-        }
         let origin = Point3::from(pose.translation.vector);
         let slack = 2.0 * self.cfg.resolution;
-        for v in 0..h {
-            for u in 0..w {
+        // Every `stride`-th pixel's ray, its owner filling its block.
+        let stride = self.cfg.render_stride.max(1);
+        for v in (0..h).step_by(stride) {
+            for u in (0..w).step_by(stride) {
                 let i = v * w + u;
                 let ray = intrinsics.ray(u, v);
                 let seen = observed.map(|z| z[i] / ray[2]).filter(|r| r.is_finite());
@@ -163,7 +178,7 @@ impl ObjectMap {
                 let mut owner = None;
                 let mut test = |k: Key| {
                     if owner.is_none() && (self.background.center(k) - origin).norm() >= near {
-                        owner = owner_of.get(&k).map(|(o, _)| *o);
+                        owner = owner_of.get(k).copied().flatten().map(|(o, _)| o);
                     }
                 };
                 self.background.walk_ray(&start, &end, &mut test);
@@ -171,7 +186,12 @@ impl ObjectMap {
                     test(k);
                 }
                 if let Some(o) = owner {
-                    masks[o].get_or_insert_with(|| Mask::new(w, h)).pixels[i] = true;
+                    let m = masks[o].get_or_insert_with(|| Mask::new(w, h));
+                    for y in v..(v + stride).min(h) {
+                        for x in u..(u + stride).min(w) {
+                            m.pixels[y * w + x] = true;
+                        }
+                    }
                 }
             }
         }

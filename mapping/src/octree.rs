@@ -320,9 +320,7 @@ impl OccupancyOctree {
             .collect();
         let corners: Vec<Point3<f64>> = segments.iter().flat_map(|(a, b)| [*a, *b]).collect();
         let mut marks = CellMarks::around(self, &corners);
-        for (a, b) in &segments {
-            self.walk_ray(a, b, |k| marks.mark(k, FREE));
-        }
+        marks.free_along(self, &segments);
         for k in hits.iter().flatten() {
             marks.mark(*k, HIT);
         }
@@ -435,16 +433,72 @@ pub struct ViewCells {
 const FREE: u8 = 1;
 const HIT: u8 = 2;
 
-/// A view's marks per cell (the larger mark wins): a dense grid over the
+/// A dense grid of values over the box of keys that holds some given
+/// keys: a byte store or load per cell where a hash map would hash.
+#[derive(Clone, Debug)]
+pub struct KeyGrid<T> {
+    min: [u16; 3],
+    dims: [usize; 3],
+    cells: Vec<T>,
+}
+
+impl<T: Clone> KeyGrid<T> {
+    /// The grid over the box of `keys` filled with `fill`; `None` for no
+    /// keys or a box of more than `max_cells` cells.
+    pub fn around(keys: impl IntoIterator<Item = Key>, fill: T, max_cells: usize) -> Option<Self> {
+        let (mut lo, mut hi) = ([u16::MAX; 3], [0u16; 3]);
+        for k in keys {
+            for i in 0..3 {
+                lo[i] = lo[i].min(k[i]);
+                hi[i] = hi[i].max(k[i]);
+            }
+        }
+        if lo[0] > hi[0] {
+            return None;
+        }
+        let dims = [0, 1, 2].map(|i| (hi[i] - lo[i]) as usize + 1);
+        let n = dims.iter().product::<usize>();
+        (n <= max_cells).then(|| Self {
+            min: lo,
+            dims,
+            cells: vec![fill; n],
+        })
+    }
+
+    fn index(&self, k: Key) -> Option<usize> {
+        let x = k[0].wrapping_sub(self.min[0]) as usize;
+        let y = k[1].wrapping_sub(self.min[1]) as usize;
+        let z = k[2].wrapping_sub(self.min[2]) as usize;
+        (x < self.dims[0] && y < self.dims[1] && z < self.dims[2])
+            .then(|| (z * self.dims[1] + y) * self.dims[0] + x)
+    }
+
+    /// The value at `k`, `None` outside the grid.
+    pub fn get(&self, k: Key) -> Option<&T> {
+        self.index(k).map(|i| &self.cells[i])
+    }
+
+    /// The value at `k` to change, `None` outside the grid.
+    pub fn get_mut(&mut self, k: Key) -> Option<&mut T> {
+        self.index(k).map(|i| &mut self.cells[i])
+    }
+
+    /// Every cell's key and value, x fastest.
+    pub fn iter(&self) -> impl Iterator<Item = (Key, &T)> {
+        let [nx, ny, _] = self.dims;
+        let min = self.min;
+        self.cells.iter().enumerate().map(move |(j, c)| {
+            let (x, y, z) = (j % nx, (j / nx) % ny, j / (nx * ny));
+            ([min[0] + x as u16, min[1] + y as u16, min[2] + z as u16], c)
+        })
+    }
+}
+
+/// A view's marks per cell (the larger mark wins): a [`KeyGrid`] over the
 /// box that holds every ray of the view when that box is small (the usual
-/// case: a camera over a bin), a hash map otherwise. Marking a dense cell
-/// is a byte store, against a hash insert per cell per ray.
+/// case: a camera over a bin), a hash map otherwise.
 enum CellMarks {
-    Dense {
-        min: [u16; 3],
-        dims: [usize; 3],
-        cells: Vec<u8>,
-    },
+    Dense(KeyGrid<u8>),
     Sparse(KeyMap<u8>),
 }
 
@@ -454,60 +508,53 @@ impl CellMarks {
 
     fn around(tree: &OccupancyOctree, points: &[Point3<f64>]) -> Self {
         let keys = points.iter().filter_map(|p| tree.key(p));
-        let (mut lo, mut hi) = ([u16::MAX; 3], [0u16; 3]);
-        for k in keys {
-            for i in 0..3 {
-                lo[i] = lo[i].min(k[i]);
-                hi[i] = hi[i].max(k[i]);
+        match KeyGrid::around(keys, 0u8, Self::DENSE_MAX) {
+            Some(g) => CellMarks::Dense(g),
+            None => CellMarks::Sparse(KeyMap::default()),
+        }
+    }
+
+    /// Marks `FREE` along each segment ([`OccupancyOctree::walk_ray`]).
+    fn free_along(&mut self, tree: &OccupancyOctree, segments: &[(Point3<f64>, Point3<f64>)]) {
+        // One loop per kind, so that the walk's step is a plain store.
+        match self {
+            CellMarks::Dense(g) => {
+                for (a, b) in segments {
+                    tree.walk_ray(a, b, |k| {
+                        if let Some(c) = g.get_mut(k) {
+                            *c = (*c).max(FREE);
+                        }
+                    });
+                }
             }
-        }
-        if lo[0] > hi[0] {
-            return CellMarks::Sparse(KeyMap::default());
-        }
-        let dims = [0, 1, 2].map(|i| (hi[i] - lo[i]) as usize + 1);
-        let n = dims.iter().product::<usize>();
-        if n > Self::DENSE_MAX {
-            return CellMarks::Sparse(KeyMap::default());
-        }
-        CellMarks::Dense {
-            min: lo,
-            dims,
-            cells: vec![0; n],
+            CellMarks::Sparse(m) => {
+                for (a, b) in segments {
+                    tree.walk_ray(a, b, |k| {
+                        let c = m.entry(k).or_insert(0);
+                        *c = (*c).max(FREE);
+                    });
+                }
+            }
         }
     }
 
     fn mark(&mut self, k: Key, mark: u8) {
-        match self {
-            CellMarks::Dense { min, dims, cells } => {
-                let x = k[0].wrapping_sub(min[0]) as usize;
-                let y = k[1].wrapping_sub(min[1]) as usize;
-                let z = k[2].wrapping_sub(min[2]) as usize;
-                if x < dims[0] && y < dims[1] && z < dims[2] {
-                    let c = &mut cells[(z * dims[1] + y) * dims[0] + x];
-                    *c = (*c).max(mark);
-                }
-            }
-            CellMarks::Sparse(m) => {
-                let c = m.entry(k).or_insert(0);
-                *c = (*c).max(mark);
-            }
+        let c = match self {
+            CellMarks::Dense(g) => g.get_mut(k),
+            CellMarks::Sparse(m) => Some(m.entry(k).or_insert(0)),
+        };
+        if let Some(c) = c {
+            *c = (*c).max(mark);
         }
     }
 
     fn with(&self, mark: u8) -> Vec<Key> {
         match self {
-            CellMarks::Dense { min, dims, cells } => {
-                let mut out = Vec::new();
-                for (j, c) in cells.iter().enumerate() {
-                    if *c == mark {
-                        let x = j % dims[0];
-                        let y = (j / dims[0]) % dims[1];
-                        let z = j / (dims[0] * dims[1]);
-                        out.push([min[0] + x as u16, min[1] + y as u16, min[2] + z as u16]);
-                    }
-                }
-                out
-            }
+            CellMarks::Dense(g) => g
+                .iter()
+                .filter(|(_, c)| **c == mark)
+                .map(|(k, _)| k)
+                .collect(),
             CellMarks::Sparse(m) => m
                 .iter()
                 .filter(|(_, c)| **c == mark)

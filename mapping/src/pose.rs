@@ -206,14 +206,18 @@ pub struct PoseConfig {
 }
 
 impl Default for PoseConfig {
+    /// 48 starts of 20 iterations on 150 points: on piles 9003-9012 as
+    /// good as 72 starts on 250 points (mean ADD-S of the replaced objects
+    /// 7.9 mm both) at about half the time; 12 or 15 iterations were worse
+    /// (9.7-10.3 mm).
     fn default() -> Self {
         Self {
-            yaw_starts: 3,
+            yaw_starts: 2,
             iterations: 20,
             max_correspondence: 0.04,
             inlier_distance: 0.01,
             free_weight: 1.0,
-            max_points: 250,
+            max_points: 150,
             scored_starts: 8,
         }
     }

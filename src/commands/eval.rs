@@ -50,8 +50,10 @@ pub(crate) struct EvalArgs {
     /// heightmap, with `--noise` if given) or `mapped` (each pile scanned
     /// by the simulated wrist camera and mapped: the map's heightmap, pose
     /// estimates and grasp point; the mapping quality is reported too).
-    #[arg(long, default_value = "truth", value_parser = ["truth", "mapped"])]
-    perception: String,
+    /// Both, comma-separated (`mapped,truth`): every method under each,
+    /// on the piles common to all of them (rows "METHOD [PERCEPTION]").
+    #[arg(long, value_delimiter = ',', default_value = "truth", value_parser = ["truth", "mapped"])]
+    perception: Vec<String>,
     /// Write the summaries (with every episode) as JSON here (with
     /// `--perception mapped`, the mapping quality per pile beside it, as
     /// NAME.mapping.json).
@@ -120,7 +122,9 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
     let dir = a.piles_dir.clone().unwrap_or_else(|| default_cache(&set));
     let cache = PileCache::new(&dir, set, PileConfig::default())?;
     let source = PileSource::Cache(cache);
-    let mapped = (a.perception == "mapped").then(|| {
+    let mut perceptions = a.perception.clone();
+    perceptions.dedup();
+    let mapped = perceptions.iter().any(|p| p == "mapped").then(|| {
         Arc::new(MappedPerceiver::new(
             source.object_set(),
             ScanConfig::default(),
@@ -129,14 +133,18 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
     if mapped.is_some() && a.noise {
         bail!("--noise applies to the ground-truth poses; --perception mapped has its own noise");
     }
-    let cfg = EnvConfig {
+    let cfg_for = |p: &str| EnvConfig {
         action_set: a.actions,
         noise: a.noise.then_some(NoiseConfig::EVALUATION),
-        perception: Perception(
-            mapped
-                .clone()
-                .map(|p| p as Arc<dyn sim::perception::Perceiver>),
-        ),
+        perception: if p == "mapped" {
+            Perception(
+                mapped
+                    .clone()
+                    .map(|m| m as Arc<dyn sim::perception::Perceiver>),
+            )
+        } else {
+            Perception::default()
+        },
         ..EnvConfig::default()
     };
     if a.valid == Some(0) {
@@ -149,7 +157,31 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
         None => Piles::Seeds(range.clone()),
     };
     let bars = Bars(std::sync::Mutex::new(None));
-    let Comparison { summaries, seeds } = compare(&methods, &source, &cfg, &piles, &pool, &bars)?;
+    // The first perception picks the piles; the others run on those, and
+    // every row is then restricted to the piles common to all.
+    let mut summaries: Vec<EvalSummary> = Vec::new();
+    let mut seeds: Vec<u64> = Vec::new();
+    for (k, p) in perceptions.iter().enumerate() {
+        let piles = if k == 0 {
+            piles.clone()
+        } else {
+            Piles::Seeds(seeds.clone())
+        };
+        let Comparison {
+            summaries: mut rows,
+            seeds: s,
+        } = compare(&methods, &source, &cfg_for(p), &piles, &pool, &bars)?;
+        if perceptions.len() > 1 {
+            for r in rows.iter_mut() {
+                r.method = format!("{} [{p}]", r.method);
+            }
+        }
+        summaries.extend(rows);
+        seeds = s;
+    }
+    if perceptions.len() > 1 {
+        seeds = sim::eval::restrict_to_common(&mut summaries, None);
+    }
     eprintln!(
         "evaluation set: {} piles common to every method ({}..={})",
         seeds.len(),
@@ -166,7 +198,7 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
         seeds.len(),
         a.actions,
         if a.noise { "on" } else { "off" },
-        a.perception
+        perceptions.join(", ")
     );
     print!("{}", markdown_table(&summaries));
     let quality = mapped.map(|m| {
