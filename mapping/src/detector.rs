@@ -1,10 +1,12 @@
 //! A simulated instance detector (standing in for the Mask R-CNN of the
 //! paper's system): masks from the simulator's instance image, made
 //! imperfect as a real detector is. Each visible object is missed with
-//! probability `miss`; a kept mask is eroded by `erode` pixels (detectors
-//! cut masks short at object borders) and gets a confidence drawn
-//! uniformly from `confidence`; masks smaller than `min_area` pixels after
-//! that are not reported.
+//! probability `miss`; with probability `merge` its mask is merged with a
+//! touching neighbour's into one detection (of the larger one's class; the
+//! neighbour is then not detected on its own); a kept mask is eroded by
+//! `erode` pixels (detectors cut masks short at object borders) and gets a
+//! confidence drawn uniformly from `confidence`; masks smaller than
+//! `min_area` pixels after that are not reported.
 
 use rand::Rng;
 
@@ -14,17 +16,20 @@ use crate::tracking::{Detection, Mask};
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct DetectorNoise {
     pub miss: f64,
+    pub merge: f64,
     pub erode: usize,
     pub confidence: [f32; 2],
     pub min_area: usize,
 }
 
 impl Default for DetectorNoise {
-    /// A good detector: 5 % missed, masks a pixel short, confidences from
-    /// 0.6 to 1 (so that some fall below the map's 0.75).
+    /// A good detector: 5 % missed, 3 % merged with a neighbour, masks a
+    /// pixel short, confidences from 0.6 to 1 (so that some fall below the
+    /// map's 0.75).
     fn default() -> Self {
         Self {
             miss: 0.05,
+            merge: 0.03,
             erode: 1,
             confidence: [0.6, 1.0],
             min_area: 20,
@@ -37,6 +42,7 @@ impl DetectorNoise {
     pub fn perfect() -> Self {
         Self {
             miss: 0.0,
+            merge: 0.0,
             erode: 0,
             confidence: [1.0, 1.0],
             min_area: 20,
@@ -54,16 +60,40 @@ impl DetectorNoise {
         rng: &mut R,
     ) -> Vec<(usize, Detection)> {
         let height = instance.len() / width;
-        let mut out = Vec::new();
-        for (k, class) in classes.iter().enumerate() {
-            let mut mask = Mask::new(width, height);
-            for (m, i) in mask.pixels.iter_mut().zip(instance) {
-                *m = *i == Some(k);
-            }
-            if mask.area() == 0 || rng.gen::<f64>() < self.miss {
+        let mut masks: Vec<Mask> = (0..classes.len())
+            .map(|k| {
+                let mut mask = Mask::new(width, height);
+                for (m, i) in mask.pixels.iter_mut().zip(instance) {
+                    *m = *i == Some(k);
+                }
+                mask
+            })
+            .collect();
+        // Merges: object k takes in a touching neighbour's mask.
+        let mut gone = vec![false; classes.len()];
+        let mut class_of: Vec<usize> = classes.to_vec();
+        for k in 0..classes.len() {
+            if gone[k] || masks[k].area() == 0 || rng.gen::<f64>() >= self.merge {
                 continue;
             }
-            let mask = eroded(&mask, self.erode);
+            let Some(j) = touching(instance, width, k).into_iter().find(|j| !gone[*j]) else {
+                continue;
+            };
+            if masks[j].area() > masks[k].area() {
+                class_of[k] = class_of[j];
+            }
+            let other = std::mem::replace(&mut masks[j], Mask::new(width, height));
+            for (a, b) in masks[k].pixels.iter_mut().zip(other.pixels) {
+                *a |= b;
+            }
+            gone[j] = true;
+        }
+        let mut out = Vec::new();
+        for (k, mask) in masks.iter().enumerate() {
+            if gone[k] || mask.area() == 0 || rng.gen::<f64>() < self.miss {
+                continue;
+            }
+            let mask = eroded(mask, self.erode);
             if mask.area() < self.min_area {
                 continue;
             }
@@ -73,13 +103,43 @@ impl DetectorNoise {
                 k,
                 Detection {
                     mask,
-                    class: *class,
+                    class: class_of[k],
                     confidence,
                 },
             ));
         }
         out
     }
+}
+
+/// The objects whose pixels touch object `k`'s (4-neighbours), ascending.
+fn touching(instance: &[Option<usize>], width: usize, k: usize) -> Vec<usize> {
+    let mut out = std::collections::BTreeSet::new();
+    for (i, v) in instance.iter().enumerate() {
+        if *v != Some(k) {
+            continue;
+        }
+        let (x, y) = (i % width, i / width);
+        let mut near = vec![];
+        if x > 0 {
+            near.push(i - 1);
+        }
+        if x + 1 < width {
+            near.push(i + 1);
+        }
+        if y > 0 {
+            near.push(i - width);
+        }
+        if i + width < instance.len() {
+            near.push(i + width);
+        }
+        out.extend(
+            near.into_iter()
+                .filter_map(|n| instance[n])
+                .filter(|o| *o != k),
+        );
+    }
+    out.into_iter().collect()
 }
 
 /// `mask` without the pixels within `r` pixels (a square neighbourhood) of
@@ -138,5 +198,14 @@ mod tests {
         assert!(got.iter().all(|(_, d)| d.mask.area() == 64));
         assert!(got.iter().all(|(_, d)| (0.6..=1.0).contains(&d.confidence)));
         assert!(got.iter().any(|(_, d)| d.confidence < 0.75));
+        // Every object merged with its right neighbour: 25 masks of 200
+        // pixels (one of two adjacent squares), none missed.
+        let merging = DetectorNoise {
+            merge: 1.0,
+            ..DetectorNoise::perfect()
+        };
+        let got = merging.detect(&instance, w, &classes, &mut rng);
+        assert_eq!(got.len(), 25);
+        assert!(got.iter().all(|(k, d)| d.mask.area() == 200 && k % 2 == 0));
     }
 }

@@ -27,9 +27,9 @@ pub struct MapConfig {
     /// through it. The default holds the bin and what stands in it.
     pub bounds: Option<[[f64; 3]; 2]>,
     /// The map is rendered into a view (for tracking) at every this many
-    /// pixels along each axis, each ray's owner filling its block (2, the
-    /// default: a quarter of the rays; on piles 9003-9012 the same
-    /// detections and splits as 1, 84 objects mapped against 86).
+    /// pixels along each axis, and tracking compares it with the
+    /// detections sampled at the same pixels (2, the default: a quarter
+    /// of the rays).
     pub render_stride: usize,
 }
 
@@ -130,7 +130,9 @@ impl ObjectMap {
     /// return), only the cells within two cells of the observed surface
     /// count: objects hidden by something unmapped do not show, and the
     /// corner of a neighbour's cell that a ray grazes on its way does not
-    /// take the pixel. One mask per object that shows.
+    /// take the pixel. One mask per object that shows, at `1 /
+    /// render_stride` of the view's resolution (every `render_stride`-th
+    /// pixel's ray, as [`Mask::subsampled`] samples a mask).
     pub fn render(
         &self,
         intrinsics: &Intrinsics,
@@ -160,8 +162,10 @@ impl ObjectMap {
         let mut masks: Vec<Option<Mask>> = vec![None; self.objects.len()];
         let origin = Point3::from(pose.translation.vector);
         let slack = 2.0 * self.cfg.resolution;
-        // Every `stride`-th pixel's ray, its owner filling its block.
+        // Every `stride`-th pixel along each axis: the masks are at
+        // 1 / stride of the image's resolution.
         let stride = self.cfg.render_stride.max(1);
+        let (mw, mh) = (w.div_ceil(stride), h.div_ceil(stride));
         for v in (0..h).step_by(stride) {
             for u in (0..w).step_by(stride) {
                 let i = v * w + u;
@@ -186,12 +190,8 @@ impl ObjectMap {
                     test(k);
                 }
                 if let Some(o) = owner {
-                    let m = masks[o].get_or_insert_with(|| Mask::new(w, h));
-                    for y in v..(v + stride).min(h) {
-                        for x in u..(u + stride).min(w) {
-                            m.pixels[y * w + x] = true;
-                        }
-                    }
+                    masks[o].get_or_insert_with(|| Mask::new(mw, mh)).pixels
+                        [(v / stride) * mw + u / stride] = true;
                 }
             }
         }
@@ -217,13 +217,23 @@ impl ObjectMap {
             .map(|p| p.map_or(f64::NAN, |p| (inv * p).z))
             .collect();
         let rendered = self.render(&frame.intrinsics, &frame.pose, Some(&observed));
-        let assigned = self.tracker.assign(&rendered, frame.detections);
+        // Tracking compares masks at the rendering's resolution.
+        let stride = self.cfg.render_stride.max(1);
+        let sampled: Vec<Detection> = frame
+            .detections
+            .iter()
+            .map(|d| Detection {
+                mask: d.mask.subsampled(stride),
+                ..d.clone()
+            })
+            .collect();
+        let assigned = self.tracker.assign(&rendered, &sampled);
         // Each pixel's object (an index into `self.objects`).
         let mut label: Vec<Option<usize>> = vec![None; w * h];
         for (det, a) in frame.detections.iter().zip(&assigned) {
             let id = match *a {
                 Assignment::Existing(id) | Assignment::New(id) => id,
-                Assignment::LowConfidence | Assignment::AtEdge => continue,
+                Assignment::LowConfidence | Assignment::AtEdge | Assignment::Merged => continue,
             };
             let o = match self.objects.iter().position(|m| m.id == id) {
                 Some(o) => o,

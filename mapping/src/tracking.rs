@@ -38,6 +38,20 @@ impl Mask {
         }
     }
 
+    /// Every `stride`-th pixel of every `stride`-th row (the mask at
+    /// `1 / stride` of the resolution, by sampling, not by pooling).
+    pub fn subsampled(&self, stride: usize) -> Mask {
+        let s = stride.max(1);
+        let (w, h) = (self.width.div_ceil(s), self.height.div_ceil(s));
+        let mut out = Mask::new(w, h);
+        for y in 0..h {
+            for x in 0..w {
+                out.pixels[y * w + x] = self.pixels[y * s * self.width + x * s];
+            }
+        }
+        out
+    }
+
     /// Pixels set.
     pub fn area(&self) -> usize {
         self.pixels.iter().filter(|p| **p).count()
@@ -106,6 +120,9 @@ pub struct TrackingConfig {
     pub min_confidence: f32,
     /// Width of the image's outer band, as a share of each side.
     pub edge_band: f64,
+    /// A detection covering at least this share of each of two mapped
+    /// objects' masks is a merge ([`Assignment::Merged`]).
+    pub merged_coverage: f64,
 }
 
 impl Default for TrackingConfig {
@@ -116,6 +133,7 @@ impl Default for TrackingConfig {
             min_coverage: 0.9,
             min_confidence: 0.75,
             edge_band: 0.1,
+            merged_coverage: 0.5,
         }
     }
 }
@@ -131,6 +149,10 @@ pub enum Assignment {
     LowConfidence,
     /// Unmatched and mostly in the image's outer band: starts nothing.
     AtEdge,
+    /// It covers most of two mapped objects' masks: two objects detected
+    /// as one (a merged mask). Dropped, so that neither map takes the
+    /// other's pixels.
+    Merged,
 }
 
 /// Hands out object identities across views; see the module documentation.
@@ -160,6 +182,18 @@ impl Tracker {
             if det.confidence < c.min_confidence {
                 continue;
             }
+            let covered = rendered
+                .iter()
+                .filter(|(_, mask)| {
+                    let area = mask.area();
+                    area > 0
+                        && det.mask.intersection(mask) as f64 >= c.merged_coverage * area as f64
+                })
+                .count();
+            if covered >= 2 {
+                out[d] = Assignment::Merged;
+                continue;
+            }
             for (o, (_, mask)) in rendered.iter().enumerate() {
                 let iou = det.mask.iou(mask);
                 let area = mask.area();
@@ -184,7 +218,7 @@ impl Tracker {
             }
         }
         for (d, det) in detections.iter().enumerate() {
-            if matched[d] || det.confidence < c.min_confidence {
+            if matched[d] || det.confidence < c.min_confidence || out[d] == Assignment::Merged {
                 continue;
             }
             out[d] = if det.mask.mostly_at_edge(c.edge_band) {
@@ -283,6 +317,15 @@ mod tests {
         assert_eq!(
             t.assign(&rendered, &[worse, good]),
             [Assignment::New(0), Assignment::Existing(3)]
+        );
+        // One detection over most of two mapped objects: a merge, dropped;
+        // one over all of one and a sliver of the other joins the first.
+        let rendered = [(4, rect(20, 20, 40, 40)), (5, rect(40, 20, 60, 40))];
+        let merged = det(rect(22, 20, 60, 40), 0.9);
+        let mostly_one = det(rect(20, 20, 44, 40), 0.9);
+        assert_eq!(
+            t.assign(&rendered, &[merged, mostly_one]),
+            [Assignment::Merged, Assignment::Existing(4)]
         );
     }
 }
