@@ -25,6 +25,19 @@ struct Scanned {
     within: f32,
 }
 
+impl Scanned {
+    /// The heightmap's mean error is below `mean` (m) and more than
+    /// `within` of the object pixels are within 1.5 cm.
+    fn assert_heightmap(&self, mean: f32, within: f32) {
+        assert!(
+            self.mean_error < mean && self.within > within,
+            "mean error {} m, {} within 1.5 cm",
+            self.mean_error,
+            self.within
+        );
+    }
+}
+
 fn scan(seed: u64, depth_noise: Option<DepthNoise>, detector: DetectorNoise) -> Scanned {
     let set = ObjectSetSpec::Ycb7.load().unwrap();
     let pile = generate_pile(&set, seed, &PileConfig::default()).unwrap();
@@ -40,7 +53,9 @@ fn scan(seed: u64, depth_noise: Option<DepthNoise>, detector: DetectorNoise) -> 
     let s = scan_pile(&world, &colliders, &classes, &[], &cfg, &mut rng);
     let truth =
         sim::observation::render_heightmap(&world, &colliders, None, [0.5, 0.0], 128, 0.004);
-    let (mapped, _) = s.map.heightmap([0.5, 0.0], 128, 0.004);
+    let surfaces: Vec<_> = s.map.objects().iter().map(|o| o.surface()).collect();
+    let refs: Vec<&[_]> = surfaces.iter().map(Vec::as_slice).collect();
+    let (mapped, _) = mapping::map::heightmap_of(&refs, cfg.map.resolution, [0.5, 0.0], 128, 0.004);
     let object_pixels: Vec<usize> = (0..128 * 128).filter(|i| truth[*i] > 0.01).collect();
     let errors: Vec<f32> = object_pixels
         .iter()
@@ -84,12 +99,7 @@ fn a_scanned_pile_is_mapped_with_stable_identities_and_its_heightmap() {
     assert!(owner.len() + 1 >= s.identities.len(), "{:?}", s.identities);
     // 4 mm pixels, 1 cm cells: a cell's centre is within 5 mm of the
     // surface in it; pixels never seen count as errors.
-    assert!(
-        s.mean_error < 0.01 && s.within > 0.85,
-        "{} {}",
-        s.mean_error,
-        s.within
-    );
+    s.assert_heightmap(0.01, 0.85);
 }
 
 #[test]
@@ -97,12 +107,7 @@ fn depth_noise_and_an_imperfect_detector_still_map_the_pile() {
     let s = scan(9001, Some(DepthNoise::default()), DetectorNoise::default());
     let split = s.identities.iter().filter(|ids| ids.len() > 1).count();
     assert!(split <= 1, "{:?}", s.identities);
-    assert!(
-        s.mean_error < 0.015 && s.within > 0.75,
-        "{} {}",
-        s.mean_error,
-        s.within
-    );
+    s.assert_heightmap(0.015, 0.75);
 }
 
 /// Each class alone at a known pose above the ground, scanned with a

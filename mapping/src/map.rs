@@ -312,21 +312,6 @@ impl ObjectMap {
             obj.estimate = Some(e);
         }
     }
-
-    /// The `size x size` heightmap of the mapped objects centred at `center`
-    /// ([`heightmap_of`] over their occupied cells), and which object each
-    /// pixel's height belongs to (an index into [`ObjectMap::objects`]).
-    pub fn heightmap(
-        &self,
-        center: [f64; 2],
-        size: usize,
-        resolution: f64,
-    ) -> (Vec<f32>, Vec<Option<usize>>) {
-        let surfaces: Vec<Vec<Point3<f64>>> =
-            self.objects.iter().map(MappedObject::surface).collect();
-        let refs: Vec<&[Point3<f64>]> = surfaces.iter().map(Vec::as_slice).collect();
-        heightmap_of(&refs, self.cfg.resolution, center, size, resolution)
-    }
 }
 
 /// The `size x size` heightmap centred at `center` with `resolution`-metre

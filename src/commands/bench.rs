@@ -43,15 +43,9 @@ pub(crate) enum BenchCommand {
 
 #[derive(Args)]
 pub(crate) struct BenchMapArgs {
-    /// The pile (generated with the default procedure on the built-in set).
-    #[arg(long, default_value_t = 9000)]
-    seed: u64,
-    /// Views of the scan trajectory.
-    #[arg(long, default_value_t = 25)]
-    views: usize,
-    /// Image width in pixels (height: three quarters of it).
-    #[arg(long, default_value_t = 160)]
-    width: usize,
+    /// The pile is generated on the built-in set.
+    #[command(flatten)]
+    scan: ScanArgs,
     #[arg(long)]
     json: Option<PathBuf>,
 }
@@ -539,29 +533,22 @@ pub(crate) fn bench_serve(a: BenchServeArgs) -> Result<()> {
 
 pub(crate) fn bench_map(a: BenchMapArgs) -> Result<()> {
     use rand::SeedableRng;
-    if a.views == 0 || a.width < 8 {
-        bail!("--views must be at least 1 and --width at least 8");
-    }
+    let cfg = a.scan.scan_config()?;
     let set = ObjectSetSpec::Ycb7.load()?;
-    let pile = sim::pile::generate_pile(&set, a.seed, &sim::pile::PileConfig::default())?;
+    let pile = sim::pile::generate_pile(&set, a.scan.seed, &sim::pile::PileConfig::default())?;
     let (world, handles) = sim::pile::spawn_pile(&set, &pile.objects, sim::pile::Spawn::Asleep);
     let colliders: Vec<_> = handles.iter().map(|h| h.1).collect();
     let classes: Vec<usize> = pile.objects.iter().map(|o| o.class as usize).collect();
-    let cfg = fleet::perception::ScanConfig {
-        views: a.views,
-        intrinsics: sim::camera::Intrinsics::d435(a.width, a.width * 3 / 4),
-        ..fleet::perception::ScanConfig::default()
-    };
     eprintln!(
         "mapping pile {} ({} objects) from {} views of {} x {} pixels on one thread",
-        a.seed,
+        a.scan.seed,
         colliders.len(),
         cfg.views,
         cfg.intrinsics.width,
         cfg.intrinsics.height
     );
     let models = fleet::perception::class_models(&set, cfg.intrinsics);
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(a.seed);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(a.scan.seed);
     let s = fleet::perception::scan_pile(&world, &colliders, &classes, &models, &cfg, &mut rng);
     let tracked = s.identities.iter().filter(|ids| ids.len() == 1).count();
     let replaced = s.map.objects().iter().filter(|o| o.replaced).count();

@@ -246,3 +246,33 @@ pub(crate) async fn bind_listeners(
     };
     Ok((g, m))
 }
+
+/// The scan options of `map` and `bench map`: which pile, how many views,
+/// how many pixels.
+#[derive(Args)]
+pub(crate) struct ScanArgs {
+    /// The pile (generated with the default procedure).
+    #[arg(long, default_value_t = 9000)]
+    pub(crate) seed: u64,
+    /// Views of the scan trajectory.
+    #[arg(long, default_value_t = 25)]
+    pub(crate) views: usize,
+    /// Image width in pixels (height: three quarters of it).
+    #[arg(long, default_value_t = 160)]
+    pub(crate) width: usize,
+}
+
+impl ScanArgs {
+    /// The default scan with these views and image size; fails on no
+    /// views or an image narrower than 8 pixels.
+    pub(crate) fn scan_config(&self) -> Result<fleet::perception::ScanConfig> {
+        if self.views == 0 || self.width < 8 {
+            anyhow::bail!("--views must be at least 1 and --width at least 8");
+        }
+        Ok(fleet::perception::ScanConfig {
+            views: self.views,
+            intrinsics: sim::camera::Intrinsics::d435(self.width, self.width * 3 / 4),
+            ..fleet::perception::ScanConfig::default()
+        })
+    }
+}

@@ -4,11 +4,11 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use clap::Args;
-use fleet::perception::{MappedPerceiver, ScanConfig, VISIBLE_PIXELS};
+use fleet::perception::{MappedPerceiver, VISIBLE_PIXELS};
 use mapping::DetectorNoise;
-use sim::camera::{DepthNoise, Intrinsics};
+use sim::camera::DepthNoise;
 use sim::perception::{Perceiver, Perception, Scene};
 use sim::{EnvConfig, Environment, PickingEnv, PileSource};
 
@@ -16,15 +16,8 @@ use crate::commands::common::*;
 
 #[derive(Args)]
 pub(crate) struct MapArgs {
-    /// The pile (generated with the default procedure).
-    #[arg(long, default_value_t = 9000)]
-    seed: u64,
-    /// Views of the scan trajectory.
-    #[arg(long, default_value_t = 25)]
-    views: usize,
-    /// Image width in pixels (height: three quarters of it).
-    #[arg(long, default_value_t = 160)]
-    width: usize,
+    #[command(flatten)]
+    scan: ScanArgs,
     /// A perfect camera and detector (no depth noise, no missed objects).
     #[arg(long)]
     perfect: bool,
@@ -39,15 +32,9 @@ pub(crate) struct MapArgs {
 }
 
 pub(crate) fn map(a: MapArgs) -> Result<()> {
-    if a.views == 0 || a.width < 8 {
-        bail!("--views must be at least 1 and --width at least 8");
-    }
+    let mut cfg = a.scan.scan_config()?;
     let set = a.objects.load()?;
-    let mut cfg = ScanConfig {
-        views: a.views,
-        intrinsics: Intrinsics::d435(a.width, a.width * 3 / 4),
-        ..ScanConfig::default()
-    };
+    let seed = a.scan.seed;
     if a.perfect {
         cfg.depth_noise = None;
         cfg.detector = DetectorNoise::perfect();
@@ -59,7 +46,7 @@ pub(crate) fn map(a: MapArgs) -> Result<()> {
     });
     eprintln!(
         "mapping pile {} from {} views of {} x {} pixels (depth noise {:.1} mm + {:.4} z^2, {:.0} % drop-outs; detector misses {:.0} %)",
-        a.seed,
+        seed,
         cfg.views,
         cfg.intrinsics.width,
         cfg.intrinsics.height,
@@ -69,7 +56,7 @@ pub(crate) fn map(a: MapArgs) -> Result<()> {
         100.0 * cfg.detector.miss
     );
     let pcfg = sim::pile::PileConfig::default();
-    let pile = sim::pile::generate_pile(&set, a.seed, &pcfg)?;
+    let pile = sim::pile::generate_pile(&set, seed, &pcfg)?;
     let perceiver = Arc::new(MappedPerceiver::new(&set, cfg));
     // The episode's target, as an evaluation would pick it; the map is
     // made by the environment's reset (or directly when no episode starts).
@@ -78,35 +65,32 @@ pub(crate) fn map(a: MapArgs) -> Result<()> {
         ..EnvConfig::default()
     };
     let mut env = PickingEnv::new(PileSource::Generate(set.clone(), pcfg), env_cfg)?;
-    let target = match env.reset(a.seed) {
+    let target = match env.reset(seed) {
         Ok(_) => Some(env.episode_info().context("episode started")?.target),
         Err(e) => {
-            eprintln!(
-                "pile {}: no episode ({e}); the map without a target",
-                a.seed
-            );
+            eprintln!("pile {}: no episode ({e}); the map without a target", seed);
             None
         }
     };
     let (world, handles) = sim::pile::spawn_pile(&set, &pile.objects, sim::pile::Spawn::Asleep);
     let colliders: Vec<_> = handles.iter().map(|h| h.1).collect();
     let classes: Vec<usize> = pile.objects.iter().map(|o| o.class as usize).collect();
-    if perceiver.pile(a.seed).is_none() {
+    if perceiver.pile(seed).is_none() {
         perceiver.perceive(&Scene {
             world: &world,
             colliders: &colliders,
             classes: &classes,
             target: target.unwrap_or(0),
-            seed: a.seed,
+            seed,
         })?;
     }
-    let mapped = perceiver.pile(a.seed).context("the pile was mapped")?;
+    let mapped = perceiver.pile(seed).context("the pile was mapped")?;
     let models = perceiver.models();
     let q = &mapped.quality;
 
     println!(
         "pile {}: {} objects, {} visible (>= {VISIBLE_PIXELS} pixels in a view), {} detected, {} mapped, {} replaced by their model, {} split; {:.2} s",
-        a.seed,
+        seed,
         pile.objects.len(),
         q.visible,
         q.detected,
@@ -207,9 +191,9 @@ pub(crate) fn map(a: MapArgs) -> Result<()> {
     }
     if let Some(path) = &a.json {
         let v = serde_json::json!({
-            "seed": a.seed,
+            "seed": seed,
             "object_set": set.name(),
-            "views": a.views,
+            "views": a.scan.views,
             "quality": q,
             "target": target,
             "target_mapped": target_mapped,
