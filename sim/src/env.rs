@@ -118,13 +118,24 @@ pub struct EpisodeInfo {
     pub heightmap_change_volume: f32,
 }
 
-/// The bin scans of [`EpisodeInfo::heightmap_change_area`]: `size x size`
-/// pixels of `resolution` m centred at the bin.
-const CHANGE_SCAN: (usize, f32, [f32; 2]) = (128, 0.004, [0.5, 0.0]);
-/// The target mask's growth (pixels of the change scan: 2 cm) and the
-/// height change that counts (m).
-const CHANGE_DILATE: usize = 5;
-const CHANGE_THRESHOLD: f64 = 0.01;
+/// How [`EpisodeInfo::heightmap_change_area`] is measured: scans of
+/// `size x size` pixels of `resolution` m centred at the bin, the target's
+/// mask grown by `dilate` pixels (2 cm), changes above `threshold` m.
+struct ChangeScan {
+    size: usize,
+    resolution: f32,
+    centre: [f32; 2],
+    dilate: usize,
+    threshold: f64,
+}
+
+const CHANGE_SCAN: ChangeScan = ChangeScan {
+    size: 128,
+    resolution: 0.004,
+    centre: [0.5, 0.0],
+    dilate: 5,
+    threshold: 0.01,
+};
 
 /// How the episode's end motion is made. Every motion of it counts in the
 /// metrics and the return.
@@ -572,8 +583,15 @@ impl PickingEnv {
             None => None,
         };
         let grasp = grasp.or_else(|| perceived.as_ref().and_then(|p| p.grasp_point()));
-        let (size, res, centre) = CHANGE_SCAN;
-        let scan_before = render_heightmap(&world, &colliders, Some(target), centre, size, res);
+        let c = &CHANGE_SCAN;
+        let scan_before = render_heightmap(
+            &world,
+            &colliders,
+            Some(target),
+            c.centre,
+            c.size,
+            c.resolution,
+        );
         let arm = ArmBodies::spawn(&mut world, &self.panda, &HOME);
 
         // Grasp candidates on the target's visible surface: the point nearest
@@ -1002,22 +1020,22 @@ impl Episode {
     /// Marks the episode done and measures the heightmap change.
     fn end(&mut self) {
         self.done = true;
-        let (size, res, centre) = CHANGE_SCAN;
+        let c = &CHANGE_SCAN;
         let others: Vec<ColliderHandle> = (0..self.colliders.len())
             .filter(|i| *i != self.target)
             .map(|i| self.colliders[i])
             .collect();
-        let after = render_heightmap(&self.world, &others, None, centre, size, res);
-        let n = size * size;
+        let after = render_heightmap(&self.world, &others, None, c.centre, c.size, c.resolution);
+        let n = c.size * c.size;
         let target: Vec<bool> = self.scan_before[n..].iter().map(|m| *m > 0.5).collect();
         self.change = mapping::metric::heightmap_difference(
             &self.scan_before[..n],
             &after[..n],
             &target,
-            size,
-            res as f64,
-            CHANGE_DILATE,
-            CHANGE_THRESHOLD,
+            c.size,
+            c.resolution as f64,
+            c.dilate,
+            c.threshold,
         );
     }
 
