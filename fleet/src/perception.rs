@@ -20,7 +20,7 @@ use sim::camera::{
     arm_views, default_hand_eye, look_at, render, scan_trajectory, DepthNoise, Intrinsics,
 };
 use sim::objects::ObjectSet;
-use sim::observation::{MAX_OBJECTS, POSE_DIM};
+use sim::observation::{pose_observation, ObjectState, MAX_OBJECTS};
 use sim::perception::{PerceivedPile, Perceiver, Scene};
 use sim::pile::{spawn_pile, PileObject, Spawn};
 use sim::world::PhysicsWorld;
@@ -36,9 +36,9 @@ pub struct ScanConfig {
     /// Each view looks at the bin's middle moved this share of the way
     /// towards the camera's own position over the bin (0: every view at
     /// the middle; 1, the default: straight down, which on piles 9000-9006
-    /// detected 47 of 48 visible objects against 42 at 0.5, and halved the
-    /// heightmap error on pile 9001, whose border objects views at the
-    /// middle never saw away from the image's edge).
+    /// detected 47 of 48 visible objects against 42 at 0.5, and took the
+    /// perfect camera's heightmap error on pile 9001 from 27 to 7 mm: views
+    /// at the middle saw its border objects only at the image's edge).
     pub look_out: f64,
     /// The camera (a D435 at a reduced resolution, for speed).
     pub intrinsics: Intrinsics,
@@ -214,8 +214,9 @@ pub fn scan_pile(
 /// around it at 0.5 m, its surface points kept one per 5 mm cell, in the
 /// object's frame. A class counts as symmetric when a half or quarter
 /// turn about one of its axes through its centre maps the surface onto
-/// itself (ADD-S under 4 mm, about the spacing of the points): a depth-only estimator cannot tell those
-/// poses apart (the boxes and the wood block).
+/// itself (ADD-S under 4 mm, about the spacing of the points): a
+/// depth-only estimator cannot tell those poses apart (in the built-in
+/// set: both boxes, the bleach bottle and the wood block).
 pub fn class_models(set: &ObjectSet, intrinsics: Intrinsics) -> Vec<Model> {
     (0..set.len())
         .map(|class| {
@@ -468,7 +469,6 @@ impl MappedPile {
         grasp_xy: [f32; 2],
         num_classes: usize,
     ) -> (Vec<f32>, Vec<bool>) {
-        let row = 1 + num_classes + POSE_DIM;
         let mut keep: Vec<usize> = (0..self.objects.len())
             .filter(|i| self.objects[*i].pose.is_some())
             .collect();
@@ -480,23 +480,22 @@ impl MappedPile {
         });
         keep.truncate(MAX_OBJECTS);
         keep.sort();
-        let mut rows = vec![0.0f32; MAX_OBJECTS * row];
-        let mut mask = vec![false; MAX_OBJECTS];
-        for (k, i) in keep.into_iter().enumerate() {
-            let o = &self.objects[i];
-            let pose = o.pose.expect("kept for its pose").cast::<f32>();
-            let p = pose.translation.vector;
-            let q = pose.rotation.quaternion();
-            let r = &mut rows[k * row..(k + 1) * row];
-            r[0] = if Some(i) == target { 1.0 } else { 0.0 };
-            r[1 + o.class.min(num_classes - 1)] = 1.0;
-            r[1 + num_classes] = p.x - grasp_xy[0];
-            r[2 + num_classes] = p.y - grasp_xy[1];
-            r[3 + num_classes] = p.z;
-            r[4 + num_classes..8 + num_classes].copy_from_slice(&[q.i, q.j, q.k, q.w]);
-            mask[k] = true;
-        }
-        (rows, mask)
+        let states: Vec<ObjectState> = keep
+            .iter()
+            .map(|i| ObjectState {
+                class: self.objects[*i].class,
+                pose: self.objects[*i]
+                    .pose
+                    .expect("kept for its pose")
+                    .cast::<f32>(),
+                visibility: 1.0,
+            })
+            .collect();
+        // No row is the target's when the map did not find it.
+        let flagged = target
+            .and_then(|t| keep.iter().position(|i| *i == t))
+            .unwrap_or(usize::MAX);
+        pose_observation::<rand_chacha::ChaCha8Rng>(&states, flagged, grasp_xy, num_classes, None)
     }
 }
 
