@@ -261,8 +261,10 @@ pub fn axis_rotations() -> Vec<Rotation3<f64>> {
 
 /// Estimates the pose of `model` that explains `observed` (the object's
 /// mapped surface points, world frame). `is_free(p)` says whether the map
-/// knows the world point `p` to be free. Returns the best-scoring estimate
-/// over all starts, `None` for fewer than 3 observed points.
+/// knows the world point `p` to be free. Uses at most `cfg.max_points` of
+/// the points; of the ICP results from all starts, the
+/// `cfg.scored_starts` with the most inliers are scored in full and the
+/// best-scoring one is returned. `None` for fewer than 3 observed points.
 pub fn estimate_pose(
     observed: &[Point3<f64>],
     model: &Model,
@@ -326,13 +328,7 @@ pub fn icp(
             })
             .collect();
         let Some(next) = kabsch(&pairs) else { break };
-        let moved = (next.translation.vector - pose.translation.vector).norm();
-        let turned = next.rotation.angle_to(&pose.rotation);
         pose = next;
-        // Converged at this correspondence distance and the last one.
-        if moved < 1e-5 && turned < 1e-4 && max_d <= cfg.inlier_distance + 1e-12 {
-            break;
-        }
     }
     pose
 }
