@@ -12,7 +12,7 @@ BIN := target/debug/safepicking
 DEMO_PILES := .cache/demo-piles
 DEMO_RANGE := 9000..9100
 
-.PHONY: all setup python-setup deploy-tools build images demo test fmt lint unit bench clean
+.PHONY: all setup python-setup deploy-tools franka-sim build images demo test fmt lint unit bench clean
 
 all: build
 
@@ -30,6 +30,11 @@ python-setup:
 # promtool (Debian's prometheus package) for the deploy/ tests (once).
 deploy-tools:
 	@bash deploy/scripts/tools.sh
+
+# franka-sim (MuJoCo, the FCI v10 protocol of an FR3 on 127.0.0.1:1337) and
+# franky-sim's FR3 model, into .venv-franka, for the robot crate's tests (once).
+franka-sim:
+	@bash scripts/setup-franka-sim.sh
 
 build: setup
 	$(CARGO) build --bin safepicking
@@ -57,10 +62,11 @@ lint: setup
 # suite 14x slower (measured: 257 s against 18 s). The runner is nextest (one
 # process per test: tests that read the process's metrics recorder rely on
 # it); it is installed from crates.io when missing (once, a few minutes).
-unit: setup python-setup deploy-tools
+# The robot crate's FCI tests must not skip here: franka-sim is installed.
+unit: setup python-setup deploy-tools franka-sim
 	OMP_NUM_THREADS=1 $(CARGO) test --workspace --doc
 	@$(CARGO) nextest --version >/dev/null 2>&1 || $(CARGO) install --locked cargo-nextest
-	OMP_NUM_THREADS=1 $(CARGO) nextest run --workspace --no-fail-fast
+	OMP_NUM_THREADS=1 SAFEPICKING_REQUIRE_FRANKA_SIM=1 $(CARGO) nextest run --workspace --no-fail-fast
 
 test: fmt lint unit
 
@@ -78,4 +84,4 @@ bench: build
 
 clean:
 	$(CARGO) clean
-	rm -rf .cache .venv
+	rm -rf .cache .venv .venv-franka

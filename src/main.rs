@@ -15,6 +15,7 @@ use commands::piles::*;
 use commands::policy_serve::*;
 use commands::processes::*;
 use commands::replay_serve::*;
+use commands::robot::*;
 use commands::train::*;
 
 #[derive(Parser)]
@@ -38,6 +39,10 @@ enum Command {
     /// Scan one pile with the simulated wrist camera, map it (objects,
     /// poses, heightmap) and show what was found against the truth.
     Map(MapArgs),
+    /// One extraction attempt on a Franka arm: plan on the estimated scene
+    /// with the policy, check, and with --execute run it (a dry run by
+    /// default); writes the attempt's record.
+    Robot(RobotArgs),
     /// Benchmarks.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -106,6 +111,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Piles(PilesCommand::Scene(a)) => piles_scene(a),
         Command::Eval(a) => eval(a),
         Command::Map(a) => map(a),
+        Command::Robot(a) => robot(a),
         Command::Bench(BenchCommand::Sim(a)) => bench_sim(a),
         Command::Bench(BenchCommand::Learner(a)) => bench_learner(a),
         Command::Replay(ReplayCommand::Serve(a)) => replay_serve(a),

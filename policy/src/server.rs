@@ -409,6 +409,7 @@ impl PolicyService {
                 action: a as u32,
                 motion: Some(m),
                 tool: env.tool_pose().map(|p| pose(&p)),
+                q_value: q[a],
             });
             obs = s.observation;
             if s.done {

@@ -78,6 +78,31 @@ pub struct StepOutcome {
     pub observation: Observation,
 }
 
+/// Which part of an episode a joint waypoint belongs to (see
+/// [`PickingEnv::joint_log`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Phase {
+    /// Above the grasp point, the tool on its normal at the approach distance.
+    PreGrasp,
+    /// The tool touching the target: where the suction is switched on.
+    Grasp,
+    /// After one extraction action.
+    Extraction,
+    /// One raise of the end motion.
+    Lift,
+    /// The reset configuration at the end.
+    Home,
+}
+
+/// One joint waypoint the episode's arm passed through, in order.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Waypoint {
+    pub phase: Phase,
+    /// Joint configuration (rad).
+    pub q: Joints,
+}
+
 /// Per-episode safety metrics and bookkeeping.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct EpisodeInfo {
@@ -340,6 +365,9 @@ struct Episode {
     /// The pose rows and mask, estimated once after the grasp (open loop,
     /// as the reference's `object_poses_init`).
     pose_rows: (Vec<f32>, Vec<bool>),
+    /// The phase the next joint motion belongs to, and every waypoint so far.
+    phase: Phase,
+    log: Vec<Waypoint>,
     /// The bin scanned before the grasp (heights, then the target mask).
     scan_before: Vec<f32>,
     /// The change between it and the scan at the end, once done.
@@ -429,6 +457,25 @@ impl PickingEnv {
         &self.panda
     }
 
+    /// The environment with another kinematic model (an FR3's joint
+    /// limits, another tool): IK, collision shapes and motions use it.
+    /// Ends any running episode.
+    pub fn with_arm(mut self, panda: Panda) -> Self {
+        let home = panda.tool_pose(&HOME).rotation;
+        self.down = minimal_rotation(&(home * Vector3::z()), &-Vector3::z()) * home;
+        self.panda = panda;
+        self.episode = None;
+        self
+    }
+
+    /// The joint waypoints of the current (or just finished) episode in
+    /// order: pre-grasp, grasp, one per extraction step, the lift and home.
+    /// The arm moves between them by joint interpolation, except from the
+    /// pre-grasp to the grasp, a straight approach along the tool axis.
+    pub fn joint_log(&self) -> Option<&[Waypoint]> {
+        self.episode.as_ref().map(|e| e.log.as_slice())
+    }
+
     /// The object set.
     pub fn object_set(&self) -> &ObjectSet {
         self.source.object_set()
@@ -468,6 +515,7 @@ impl PickingEnv {
     /// Errors: no episode, or a segment longer than the motion timeout.
     pub fn finish_path(&mut self, path: &[Joints]) -> Result<EpisodeInfo> {
         self.end_episode(|ep, panda, cfg| {
+            ep.phase = Phase::Lift;
             for q in path {
                 if !ep.move_joints(panda, q, cfg)? {
                     return ep.end_dropped();
@@ -660,6 +708,8 @@ impl PickingEnv {
             episode_return: 0.0,
             start_steps: 0,
             pose_rows: (Vec::new(), Vec::new()),
+            phase: Phase::Extraction,
+            log: Vec::new(),
             scan_before,
             change: Default::default(),
             obs: Observation {
@@ -756,6 +806,14 @@ impl PickingEnv {
                 tried: order.len(),
             });
         }
+        ep.log.push(Waypoint {
+            phase: Phase::PreGrasp,
+            q: q_pre,
+        });
+        ep.log.push(Waypoint {
+            phase: Phase::Grasp,
+            q: ep.q,
+        });
 
         // Suction: a fixed joint between link 7 (which carries the tool) and the target.
         let link7 = ep.arm.links[6];
@@ -948,6 +1006,10 @@ impl Episode {
                 limit: cfg.motion_timeout_steps,
             });
         }
+        self.log.push(Waypoint {
+            phase: self.phase,
+            q: *q,
+        });
         let start = self.q;
         for k in 1..=n {
             let f = k as f64 / n as f64;
@@ -992,6 +1054,7 @@ impl Episode {
                 lift_waypoints(panda, ik, &self.q, cfg, HEURISTIC_RAISES, false)
             }
         };
+        self.phase = Phase::Lift;
         for q in &raises {
             if !self.move_joints(panda, q, cfg)? {
                 return self.end_dropped();
@@ -1002,6 +1065,7 @@ impl Episode {
 
     /// The last motion of every episode: home, then whether the target is out.
     fn end_at_home(&mut self, panda: &Panda, cfg: &EnvConfig) -> Result<()> {
+        self.phase = Phase::Home;
         if !self.move_joints(panda, &HOME, cfg)? {
             return self.end_dropped();
         }

@@ -66,11 +66,17 @@ pub const TOOL_RADIUS: f32 = 0.015;
 /// Link capsule radii (m), links 0..7; link 7 includes the flange.
 const LINK_RADII: [f32; 8] = [0.06, 0.06, 0.06, 0.055, 0.055, 0.05, 0.045, 0.04];
 
-/// Kinematic model with the (shrunk) joint limits used for IK and motion.
+/// Kinematic model with the (shrunk) joint limits used for IK and motion,
+/// and the flange-to-tool-tip transform. The link geometry is Franka's
+/// published one, shared by the Panda (FER) and the FR3; their joint limits
+/// differ (`robot::ArmModel` carries both).
 #[derive(Clone, Debug)]
 pub struct Panda {
     /// Joint limits after shrinking.
     pub limits: [(f64, f64); DOF],
+    /// Flange to tool tip (TCP); the tip's z axis is the suction axis.
+    /// Default: [`TOOL_LENGTH`] along the flange's z.
+    pub tool: Isometry3<f64>,
 }
 
 impl Default for Panda {
@@ -117,13 +123,29 @@ fn dh_transform(a: f64, d: f64, alpha: f64, theta: f64) -> Isometry3<f64> {
 impl Panda {
     /// Model with joint ranges shrunk about their centres to `fraction` (0.96 in the spec).
     pub fn new(fraction: f64) -> Self {
-        let mut limits = JOINT_LIMITS;
+        Self::with_limits(
+            &JOINT_LIMITS,
+            fraction,
+            Isometry3::translation(0.0, 0.0, TOOL_LENGTH),
+        )
+    }
+
+    /// A model with the joint ranges `limits` (rad) shrunk about their
+    /// centres to `fraction`, and the flange-to-tip transform `tool`.
+    pub fn with_limits(limits: &[(f64, f64); DOF], fraction: f64, tool: Isometry3<f64>) -> Self {
+        let mut limits = *limits;
         for l in &mut limits {
             let mid = 0.5 * (l.0 + l.1);
             let half = 0.5 * (l.1 - l.0) * fraction;
             *l = (mid - half, mid + half);
         }
-        Self { limits }
+        Self { limits, tool }
+    }
+
+    /// The tool's tip in link 7's frame (the flange is 0.107 m along its z).
+    fn tool_tip_in_link7(&self) -> Point<f32> {
+        let t = self.tool.translation.vector.cast::<f32>();
+        Point::new(t.x, t.y, 0.107 + t.z)
     }
 
     /// Whether `q` is within the limits.
@@ -148,15 +170,13 @@ impl Panda {
     /// Pose of the suction tool's tip (TCP); its z axis is the suction axis,
     /// pointing out of the cup.
     pub fn tool_pose(&self, q: &Joints) -> Isometry3<f64> {
-        self.frames(q)[7] * Isometry3::translation(0.0, 0.0, TOOL_LENGTH)
+        self.frames(q)[7] * self.tool
     }
 
     /// Geometric Jacobian of the TCP (rows: linear x y z, angular x y z).
     pub fn jacobian(&self, q: &Joints) -> rapier3d::na::Matrix6xX<f64> {
         let frames = self.frames(q);
-        let pe = (frames[7] * Isometry3::translation(0.0, 0.0, TOOL_LENGTH))
-            .translation
-            .vector;
+        let pe = (frames[7] * self.tool).translation.vector;
         let mut j = rapier3d::na::Matrix6xX::<f64>::zeros(DOF);
         for (i, f) in frames.iter().take(DOF).enumerate() {
             let z = f.rotation * Vector3::z();
@@ -312,18 +332,23 @@ pub fn arm_shapes(panda: &Panda, q: &Joints) -> Vec<ArmShape> {
             });
         }
     }
-    let r = TOOL_RADIUS;
+    let (a, b) = tool_segment(panda);
     out.push(ArmShape {
         body: DOF,
         pose: to_f32(&frames[DOF - 1]),
-        shape: SharedShape::capsule(
-            Point::new(0.0, 0.0, 0.107 + r),
-            Point::new(0.0, 0.0, 0.107 + TOOL_LENGTH as f32 - r),
-            r,
-        ),
+        shape: SharedShape::capsule(a, b, TOOL_RADIUS),
         is_tool: true,
     });
     out
+}
+
+/// The tool capsule's axis in link 7's frame: from the flange towards the
+/// tip, inset by the radius so that the capsule ends exactly at the tip.
+fn tool_segment(panda: &Panda) -> (Point<f32>, Point<f32>) {
+    let flange = Point::new(0.0, 0.0, 0.107);
+    let tip = panda.tool_tip_in_link7();
+    let axis = (tip - flange).try_normalize(1e-9).unwrap_or_else(Vector::z);
+    (flange + axis * TOOL_RADIUS, tip - axis * TOOL_RADIUS)
 }
 
 /// One collision shape of the arm (see [`arm_shapes`]).
@@ -367,15 +392,11 @@ impl ArmBodies {
             links[i] = body;
         }
         // The suction tool: a capsule from the flange to the tip, the tip's
-        // sphere ending exactly at TOOL_LENGTH.
-        let r = TOOL_RADIUS;
-        let tool = ColliderBuilder::capsule_from_endpoints(
-            Point::new(0.0, 0.0, 0.107 + r),
-            Point::new(0.0, 0.0, 0.107 + TOOL_LENGTH as f32 - r),
-            r,
-        )
-        .density(0.0)
-        .friction(1.0);
+        // sphere ending exactly at the tool tip.
+        let (a, b) = tool_segment(panda);
+        let tool = ColliderBuilder::capsule_from_endpoints(a, b, TOOL_RADIUS)
+            .density(0.0)
+            .friction(1.0);
         let tool = world
             .colliders
             .insert_with_parent(tool, links[DOF - 1], &mut world.bodies);

@@ -8,4 +8,5 @@ pub(crate) mod piles;
 pub(crate) mod policy_serve;
 pub(crate) mod processes;
 pub(crate) mod replay_serve;
+pub(crate) mod robot;
 pub(crate) mod train;
