@@ -469,3 +469,92 @@ fn serve_stops_after_its_grace_period_while_a_client_holds_an_idle_connection() 
     let (ok, _, err) = run(&["serve", "--shutdown-grace-s", "nan"]);
     assert!(!ok && err.contains("--shutdown-grace-s"), "{err}");
 }
+
+#[test]
+fn robot_dry_runs_executes_on_the_kinematic_arm_and_refuses_bad_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let (ok, _, stderr) = run_in(dir.path(), "piles scene --seed 9000 --out @scene.json");
+    assert!(ok, "{stderr}");
+
+    // A dry run: the plan, the checks, the stages; nothing executed.
+    let (ok, stdout, stderr) = run_in(dir.path(), "robot --scene @scene.json --record @dry.json");
+    assert!(ok, "{stderr}");
+    testkit::assert_contains(
+        &stdout,
+        &[
+            "plan from policies/fusion-lite",
+            "checks passed",
+            "| extraction |",
+            "outcome: Planned",
+        ],
+    );
+    let v = read_json(&dir.path().join("dry.json"));
+    assert_eq!(v["outcome"], "planned");
+    assert!(v["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .all(|s| s["executed"].is_null()));
+    assert!(v["plan"]["steps"].as_array().unwrap().len() >= 1);
+    assert!(v["heightmap_difference"]["predicted_area"]
+        .as_f64()
+        .is_some());
+    assert!(v["heightmap_difference"]["measured_area"].is_null());
+
+    // Executed on the simulator's kinematic arm.
+    let (ok, stdout, stderr) = run_in(
+        dir.path(),
+        "robot --scene @scene.json --arm fr3 --address kinematic --execute --record @run.json",
+    );
+    assert!(ok, "{stderr}");
+    testkit::assert_contains(&stdout, &["outcome: Completed"]);
+    testkit::assert_contains(&stderr, &["the suction is simulated"]);
+    let v = read_json(&dir.path().join("run.json"));
+    assert_eq!(v["outcome"], "completed");
+    assert_eq!(v["config"]["arm"]["kind"], "fr3");
+    assert_eq!(v["suction"], "off");
+
+    // The scene from the mapping pipeline.
+    let (ok, stdout, stderr) = run_in(dir.path(), "robot --map-seed 9003 --record @mapped.json");
+    assert!(ok, "{stderr}");
+    testkit::assert_contains(&stderr, &["mapped:"]);
+    testkit::assert_contains(&stdout, &["outcome: Planned"]);
+    let v = read_json(&dir.path().join("mapped.json"));
+    assert!(v["scene"]["source"]
+        .as_str()
+        .unwrap()
+        .contains("mapping of pile 9003"));
+
+    // Bad input: clear errors, no panic, nothing moved.
+    std::fs::write(
+        dir.path().join("bad.json"),
+        r#"{"objects": [{"class": "Nope", "pose": [0.5, 0, 0.1, 0, 0, 0, 1]}], "target": 0}"#,
+    )
+    .unwrap();
+    std::fs::write(
+        dir.path().join("far.json"),
+        r#"{"objects": [{"class": 0, "pose": [0.5, 0, 0.1, 0, 0, 0, 1]}], "target": 3}"#,
+    )
+    .unwrap();
+    for (args, want) in [
+        ("robot --scene @scene.json --execute", "--execute needs --address"),
+        ("robot --scene @bad.json", "unknown class \"Nope\""),
+        ("robot --scene @far.json", "target 3 but only 1 objects"),
+        ("robot --scene @scene.json --speed 2", "--speed 2 must be in (0, 1]"),
+        ("robot", "--scene FILE or --map-seed SEED"),
+        ("robot --scene @scene.json --workspace 1,2,3", "expected xmin,ymin,zmin"),
+        (
+            "robot --scene @scene.json --workspace 0.1,-0.5,0,0.9,0.5,0.3 --address kinematic --execute --record @refused.json",
+            "leaves the workspace box",
+        ),
+    ] {
+        let (ok, _, stderr) = run_in(dir.path(), args);
+        assert!(!ok, "{args} should fail");
+        assert!(stderr.contains(want), "{args}: {stderr}");
+        assert!(!stderr.contains("panicked"), "{args}: {stderr}");
+    }
+    assert_eq!(
+        read_json(&dir.path().join("refused.json"))["outcome"],
+        "refused"
+    );
+}

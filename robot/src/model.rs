@@ -288,3 +288,28 @@ mod tests {
         assert!(m.validate().is_err());
     }
 }
+
+#[cfg(test)]
+mod config_file {
+    use super::*;
+
+    #[test]
+    fn the_shipped_arm_config_is_the_built_in_fr3() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../config/arm-fr3.toml");
+        let text = std::fs::read_to_string(path).unwrap();
+        let m: ArmModel = toml::from_str(&text).unwrap();
+        m.validate().unwrap();
+        let fr3 = ArmModel::fr3();
+        assert_eq!(m.kind, fr3.kind);
+        for i in 0..DOF {
+            assert!((m.lower[i] - fr3.lower[i]).abs() < 1e-9);
+            assert!((m.upper[i] - fr3.upper[i]).abs() < 1e-9);
+            assert!((m.max_velocity[i] - fr3.max_velocity[i]).abs() < 1e-9);
+            assert!((m.max_acceleration[i] - fr3.max_acceleration[i]).abs() < 1e-9);
+            assert!((m.max_jerk[i] - fr3.max_jerk[i]).abs() < 1e-9);
+        }
+        assert_eq!(m.flange_to_tool, fr3.flange_to_tool);
+        // A misspelt field is an error, not a silent default.
+        assert!(toml::from_str::<ArmModel>(&text.replace("max_jerk", "max_jerks")).is_err());
+    }
+}

@@ -62,6 +62,8 @@ fn arm() -> Counting {
 
 #[test]
 fn a_dry_run_plans_and_checks_but_sends_nothing() {
+    let telemetry = svc::telemetry::install().unwrap();
+    robot::telemetry::describe();
     let set = common::set();
     let scene = common::first_scene(&set);
     let mut planner = common::planner();
@@ -90,6 +92,15 @@ fn a_dry_run_plans_and_checks_but_sends_nothing() {
     // The record is JSON.
     let v = serde_json::to_value(&rec).unwrap();
     assert_eq!(v["outcome"], "planned");
+    let text = telemetry.render(svc::telemetry::Scope::Process);
+    assert!(
+        text.contains("safepicking_robot_attempts_total{outcome=\"planned\"} 1"),
+        "{text}"
+    );
+    assert!(
+        text.contains("safepicking_robot_parameter_version"),
+        "{text}"
+    );
 }
 
 #[test]

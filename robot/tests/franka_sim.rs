@@ -184,20 +184,32 @@ fn an_attempt_on_the_simulated_fr3_follows_the_plan_within_the_motion_limits() {
 }
 
 #[test]
-fn a_refused_plan_sends_no_command_to_the_simulated_fr3() {
+fn a_dry_run_and_a_refused_plan_send_no_motion_to_the_simulated_fr3() {
     let Some(server) = start() else { return };
     let mut arm = connect();
     let before = arm.state().unwrap().q;
     let scene = plannable_scene(before);
     let set = common::set();
     let mut planner = common::planner();
+    let mut suction = FakeSuction::default();
+    let rec = robot::run_attempt(
+        &config(false),
+        &scene,
+        &set,
+        &mut planner,
+        &mut arm,
+        &mut suction,
+        &AtomicBool::new(false),
+    );
+    assert_eq!(rec.outcome, Outcome::Planned, "{:?}", rec.errors);
+    assert!(suction.commands.is_empty());
+
     let mut cfg = config(true);
     // A workspace box below the home pose's tool.
     cfg.workspace = Workspace {
         min: [0.1, -0.5, 0.0],
         max: [0.9, 0.5, 0.2],
     };
-    let mut suction = FakeSuction::default();
     let rec = robot::run_attempt(
         &cfg,
         &scene,

@@ -74,7 +74,7 @@ pub(crate) struct RobotArgs {
     #[arg(long)]
     rate_limiter: bool,
     /// Workspace box the tool must stay in: xmin,ymin,zmin,xmax,ymax,zmax (m).
-    #[arg(long, value_delimiter = ',', num_args = 6)]
+    #[arg(long, value_delimiter = ',')]
     workspace: Option<Vec<f64>>,
     /// Contact torque threshold (Nm, every joint) set on connect; forces likewise (N).
     #[arg(long, default_value_t = 20.0)]
@@ -104,6 +104,9 @@ pub(crate) fn robot(a: RobotArgs) -> Result<()> {
     };
     model.validate()?;
     let workspace = match &a.workspace {
+        Some(w) if w.len() != 6 || (0..3).any(|i| w[i] >= w[i + 3]) => bail!(
+            "--workspace {w:?}: expected xmin,ymin,zmin,xmax,ymax,zmax with each min below its max"
+        ),
         Some(w) => Workspace {
             min: [w[0], w[1], w[2]],
             max: [w[3], w[4], w[5]],
