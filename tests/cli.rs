@@ -495,7 +495,7 @@ fn robot_dry_runs_executes_on_the_kinematic_arm_and_refuses_bad_input() {
         .unwrap()
         .iter()
         .all(|s| s["executed"].is_null()));
-    assert!(v["plan"]["steps"].as_array().unwrap().len() >= 1);
+    assert!(!v["plan"]["steps"].as_array().unwrap().is_empty());
     assert!(v["heightmap_difference"]["predicted_area"]
         .as_f64()
         .is_some());
