@@ -1,8 +1,9 @@
 //! [`Arm`] on a real Franka arm (or a simulator that speaks FCI) through
-//! `franka-rs`: the Panda over FCI v5, the FR3 over v10. Motions are
-//! joint-position targets streamed to the robot's own joint impedance
-//! controller through the crate's jerk-limited generator, with the crate's
-//! rate limiter as the backstop.
+//! `franka-rs`: the Panda over FCI v5, the FR3 over v10. A motion is one
+//! joint-position stream into the robot's own joint impedance controller,
+//! each command from `franka-rs`'s jerk-limited generator (`MultiOtg`, all
+//! joints synchronised, at rest at every waypoint), its speed also kept
+//! under 80 % of the arm's position-dependent velocity envelope.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;

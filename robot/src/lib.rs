@@ -13,8 +13,8 @@
 //! - [`attempt`]: the attempt itself (dry run unless asked to execute) and
 //!   its record; [`telemetry`]: `safepicking_robot_*` metrics.
 //!
-//! All of it is blocking and single-threaded; the FCI control loop runs on
-//! `franka-rs`'s own thread.
+//! All of it is blocking and single-threaded: a motion's 1 kHz FCI loop
+//! runs on the calling thread inside [`arm::Arm::follow`].
 
 pub mod arm;
 pub mod attempt;
