@@ -67,7 +67,10 @@ pub struct AttemptConfig {
     pub speeds: Speeds,
     /// Move the arm; otherwise plan, check and report only (a dry run).
     pub execute: bool,
-    /// After a robot error, run the robot's error recovery (it moves nothing).
+    /// Run the robot's error recovery (it moves nothing) before each stage,
+    /// as the reference does before each move, and after a robot error
+    /// that ended the attempt. Off: an arm in an error state refuses the
+    /// first motion, with the reason in the record.
     pub recover: bool,
     /// Switch the suction off at home (release the target there).
     pub release_at_home: bool,
@@ -302,6 +305,9 @@ fn attempt(
             continue;
         }
         let limits = MotionLimits::scaled(&cfg.arm, *speed);
+        if cfg.recover {
+            arm.recover()?;
+        }
         tracing::info!(stage = name, waypoints = qs.len(), speed, "moving");
         let done = rec.stages[k].executed.insert(Executed::default());
         arm.follow(qs, &limits, stop, done)?;

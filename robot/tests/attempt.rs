@@ -302,3 +302,50 @@ fn the_operator_stop_ends_the_attempt() {
     let reset = rec.stages[0].executed.as_ref().expect("the reset started");
     assert!(reset.reached.is_empty());
 }
+
+#[test]
+fn error_recovery_runs_only_when_asked() {
+    let set = common::set();
+    let scene = common::first_scene(&set);
+    let mut planner = common::planner();
+    // An arm left in an error state by an earlier motion.
+    let faulted = || {
+        let mut inner = KinematicArm::new(ArmModel::panda(), HOME);
+        inner.inject_fault(0, "cartesian_reflex (earlier)");
+        let mut w = HOME;
+        w[0] += 0.2;
+        let limits = MotionLimits::scaled(&ArmModel::panda(), 0.2);
+        let stop = AtomicBool::new(false);
+        assert!(inner
+            .follow(&[w], &limits, &stop, &mut Executed::default())
+            .is_err());
+        Counting { inner, follows: 0 }
+    };
+    let mut arm = faulted();
+    let rec = robot::run_attempt(
+        &config(true),
+        &scene,
+        &set,
+        &mut planner,
+        &mut arm,
+        &mut FakeSuction::default(),
+        &AtomicBool::new(false),
+    );
+    assert_eq!(rec.outcome, Outcome::RobotError);
+    assert!(rec.errors[0].contains("recover first"), "{:?}", rec.errors);
+    assert_eq!(rec.recovered, None);
+
+    let mut cfg = config(true);
+    cfg.recover = true;
+    let mut arm = faulted();
+    let rec = robot::run_attempt(
+        &cfg,
+        &scene,
+        &set,
+        &mut planner,
+        &mut arm,
+        &mut FakeSuction::default(),
+        &AtomicBool::new(false),
+    );
+    assert_eq!(rec.outcome, Outcome::Completed, "{:?}", rec.errors);
+}

@@ -59,7 +59,9 @@ pub(crate) struct RobotArgs {
     /// limits to the pre-grasp, 1/15 approach, 1/20 extraction, 1/10 reset); at most 1.
     #[arg(long, default_value_t = 1.0)]
     speed: f64,
-    /// After a robot error, run its automatic error recovery (moves nothing).
+    /// Run the robot's automatic error recovery (it moves nothing) before
+    /// each stage and after a robot error; without it an arm in an error
+    /// state refuses the first motion.
     #[arg(long)]
     recover: bool,
     /// The suction's serial device (e.g. /dev/ttyACM0); without it the
