@@ -52,9 +52,10 @@ pub struct Executed {
 /// A robot arm under joint-position control.
 ///
 /// Every call blocks until done. Implementations stop the arm (braking
-/// within the limits) and return an error on any robot error, and return
-/// [`crate::RobotError::Stopped`] once `stop` is set; after either the arm is
-/// at rest and takes no command until [`Arm::recover`].
+/// within the limits) and return an error on any robot error, after which
+/// the arm is at rest and may refuse motions until [`Arm::recover`]; and
+/// they brake to rest and return [`crate::RobotError::Stopped`] once `stop`
+/// is set.
 pub trait Arm {
     /// The measured state.
     fn state(&mut self) -> Result<ArmState>;
