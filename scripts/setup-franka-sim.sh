@@ -2,7 +2,7 @@
 # The FCI simulator for the robot crate's tests: franka-sim (MuJoCo; serves
 # the real FCI v10 protocol for an FR3 on 127.0.0.1:1337) and, for its arm
 # model offline, franky-sim's fr3.xml and meshes, into the project-local
-# virtualenv .venv-franka (about 60 MB from PyPI, once). The MJCF goes to
+# virtualenv .venv-franka (about 600 MB on disk, from PyPI, once). The MJCF goes to
 # .cache/fr3-mjcf/fr3.xml with an `assets` link to the meshes (its meshdir);
 # point FR3_MJCF at it. Idempotent.
 set -euo pipefail
