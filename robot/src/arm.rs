@@ -8,6 +8,11 @@ use sim::panda::{Joints, DOF};
 use crate::error::Result;
 use crate::model::ArmModel;
 
+/// The share of the position-dependent velocity envelope a motion may use
+/// (the robot's own limiter clamps at the envelope, and the controller
+/// refuses what is even slightly past it).
+pub const ENVELOPE_SHARE: f64 = 0.8;
+
 /// Per-joint velocity, acceleration and jerk limits of one motion
 /// (rad/s, rad/s^2, rad/s^3).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
@@ -28,6 +33,26 @@ impl MotionLimits {
             acceleration: model.max_acceleration.map(|v| v * f * f),
             jerk: model.max_jerk.map(|v| v * f * f * f),
         }
+    }
+}
+
+impl MotionLimits {
+    /// The per-joint limits of the jerk-limited generator for the motion
+    /// from `from` through `waypoints` on `model`: these limits, each
+    /// velocity also under [`ENVELOPE_SHARE`] of the model's velocity
+    /// envelope along the path (and at least 1 mrad/s).
+    pub fn generator(
+        &self,
+        model: &ArmModel,
+        from: &Joints,
+        waypoints: &[Joints],
+    ) -> [franka::OtgLimits; DOF] {
+        let cap = model.velocity_cap(from, waypoints);
+        std::array::from_fn(|i| franka::OtgLimits {
+            max_velocity: self.velocity[i].min(ENVELOPE_SHARE * cap[i]).max(1e-3),
+            max_acceleration: self.acceleration[i],
+            max_jerk: self.jerk[i],
+        })
     }
 }
 

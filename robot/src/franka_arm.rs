@@ -8,7 +8,7 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use franka::{ControllerMode, JointPositions, MultiOtg, OtgLimits, RealtimeConfig, Robot};
+use franka::{ControllerMode, JointPositions, MultiOtg, RealtimeConfig, Robot};
 use serde::{Deserialize, Serialize};
 use sim::panda::{Joints, DOF};
 
@@ -41,10 +41,6 @@ impl Default for CollisionThresholds {
 /// generator landed on it (then the measured position is recorded as is).
 const REACHED_TOLERANCE: f64 = 2e-3;
 const SETTLE_TIMEOUT: Duration = Duration::from_secs(3);
-/// The share of the position-dependent velocity envelope a motion may use
-/// (the robot's own rate limiter clamps at the envelope, and the controller
-/// refuses what is even slightly past it).
-pub const ENVELOPE_SHARE: f64 = 0.8;
 /// Measured samples are recorded at most this often.
 const SAMPLE: Duration = Duration::from_millis(10);
 /// How long one waypoint may take at all.
@@ -154,12 +150,7 @@ impl Arm for FrankaArm {
             }
         }
         let start = self.robot.read_once()?.q_d;
-        let cap = self.model.velocity_cap(&start, waypoints);
-        let otg_limits: [OtgLimits; DOF] = std::array::from_fn(|i| OtgLimits {
-            max_velocity: limits.velocity[i].min(ENVELOPE_SHARE * cap[i]).max(1e-3),
-            max_acceleration: limits.acceleration[i],
-            max_jerk: limits.jerk[i],
-        });
+        let otg_limits = limits.generator(&self.model, &start, waypoints);
         let mut otg = MultiOtg::with_limits(start, otg_limits, true)?;
         otg.set_target(waypoints[0])?;
         let mut k = 0;

@@ -6,7 +6,7 @@
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use franka::{MultiOtg, OtgLimits};
+use franka::MultiOtg;
 use sim::panda::{Joints, DOF};
 
 use crate::arm::{max_joint_distance, Arm, ArmState, Executed, MotionLimits};
@@ -98,13 +98,7 @@ impl Arm for KinematicArm {
                 "the arm is in an error state ({e}); recover first"
             )));
         }
-        let cap = self.model.velocity_cap(&self.q, waypoints);
-        let share = crate::franka_arm::ENVELOPE_SHARE;
-        let otg_limits: [OtgLimits; DOF] = std::array::from_fn(|i| OtgLimits {
-            max_velocity: limits.velocity[i].min(share * cap[i]).max(1e-3),
-            max_acceleration: limits.acceleration[i],
-            max_jerk: limits.jerk[i],
-        });
+        let otg_limits = limits.generator(&self.model, &self.q, waypoints);
         let mut otg = MultiOtg::with_limits(self.q, otg_limits, true)?;
         let mut t = 0.0;
         let mut cycle = 0usize;

@@ -69,15 +69,7 @@ fn a_dry_run_plans_and_checks_but_sends_nothing() {
     let mut planner = common::planner();
     let mut arm = arm();
     let mut suction = FakeSuction::default();
-    let rec = robot::run_attempt(
-        &config(false),
-        &scene,
-        &set,
-        &mut planner,
-        &mut arm,
-        &mut suction,
-        &AtomicBool::new(false),
-    );
+    let rec = common::attempt(&config(false), &scene, &mut planner, &mut arm, &mut suction);
     assert_eq!(rec.outcome, Outcome::Planned, "{:?}", rec.errors);
     assert_eq!(arm.follows, 0, "a dry run commands no motion");
     assert!(suction.commands.is_empty(), "nor the suction");
@@ -110,15 +102,7 @@ fn an_executed_attempt_follows_its_plan_and_switches_the_suction() {
     let mut planner = common::planner();
     let mut arm = arm();
     let mut suction = FakeSuction::default();
-    let rec = robot::run_attempt(
-        &config(true),
-        &scene,
-        &set,
-        &mut planner,
-        &mut arm,
-        &mut suction,
-        &AtomicBool::new(false),
-    );
+    let rec = common::attempt(&config(true), &scene, &mut planner, &mut arm, &mut suction);
     assert_eq!(rec.outcome, Outcome::Completed, "{:?}", rec.errors);
     assert_eq!(
         suction.commands,
@@ -155,15 +139,7 @@ fn a_plan_outside_the_workspace_box_or_a_joint_limit_is_refused_before_any_motio
     };
     let mut arm = arm();
     let mut suction = FakeSuction::default();
-    let rec = robot::run_attempt(
-        &cfg,
-        &scene,
-        &set,
-        &mut planner,
-        &mut arm,
-        &mut suction,
-        &AtomicBool::new(false),
-    );
+    let rec = common::attempt(&cfg, &scene, &mut planner, &mut arm, &mut suction);
     assert_eq!(rec.outcome, Outcome::Refused);
     assert!(rec.errors[0].contains("workspace box"), "{:?}", rec.errors);
     assert_eq!(arm.follows, 0);
@@ -241,15 +217,7 @@ fn a_robot_error_mid_motion_stops_the_attempt_and_is_recorded() {
     let mut failing = FailExtraction(arm);
     let mut cfg = config(true);
     cfg.recover = true;
-    let rec = robot::run_attempt(
-        &cfg,
-        &scene,
-        &set,
-        &mut planner,
-        &mut failing,
-        &mut suction,
-        &AtomicBool::new(false),
-    );
+    let rec = common::attempt(&cfg, &scene, &mut planner, &mut failing, &mut suction);
     assert_eq!(rec.outcome, Outcome::RobotError);
     assert!(
         rec.errors.iter().any(|e| e.contains("drill")),
@@ -322,14 +290,12 @@ fn error_recovery_runs_only_when_asked() {
         Counting { inner, follows: 0 }
     };
     let mut arm = faulted();
-    let rec = robot::run_attempt(
+    let rec = common::attempt(
         &config(true),
         &scene,
-        &set,
         &mut planner,
         &mut arm,
         &mut FakeSuction::default(),
-        &AtomicBool::new(false),
     );
     assert_eq!(rec.outcome, Outcome::RobotError);
     assert!(rec.errors[0].contains("recover first"), "{:?}", rec.errors);
@@ -338,14 +304,12 @@ fn error_recovery_runs_only_when_asked() {
     let mut cfg = config(true);
     cfg.recover = true;
     let mut arm = faulted();
-    let rec = robot::run_attempt(
+    let rec = common::attempt(
         &cfg,
         &scene,
-        &set,
         &mut planner,
         &mut arm,
         &mut FakeSuction::default(),
-        &AtomicBool::new(false),
     );
     assert_eq!(rec.outcome, Outcome::Completed, "{:?}", rec.errors);
 }

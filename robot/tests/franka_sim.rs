@@ -9,7 +9,6 @@ mod common;
 
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
-use std::sync::atomic::AtomicBool;
 
 use robot::arm::{max_joint_distance, Arm};
 use robot::check::Workspace;
@@ -112,14 +111,12 @@ fn plannable_scene(start: [f64; 7]) -> robot::scene::Scene {
             continue;
         };
         let mut arm = KinematicArm::new(ArmModel::fr3(), start);
-        let rec = robot::run_attempt(
+        let rec = common::attempt(
             &config(false),
             &scene,
-            &set,
             &mut planner,
             &mut arm,
             &mut FakeSuction::default(),
-            &AtomicBool::new(false),
         );
         if rec.outcome == Outcome::Planned {
             return scene;
@@ -135,18 +132,9 @@ fn an_attempt_on_the_simulated_fr3_follows_the_plan_within_the_motion_limits() {
     let mut arm = connect();
     let start_q = arm.state().unwrap().q;
     let scene = plannable_scene(start_q);
-    let set = common::set();
     let mut planner = common::planner();
     let mut suction = FakeSuction::default();
-    let rec = robot::run_attempt(
-        &config(true),
-        &scene,
-        &set,
-        &mut planner,
-        &mut arm,
-        &mut suction,
-        &AtomicBool::new(false),
-    );
+    let rec = common::attempt(&config(true), &scene, &mut planner, &mut arm, &mut suction);
     let log = server.log();
     assert_eq!(
         rec.outcome,
@@ -189,18 +177,9 @@ fn a_dry_run_and_a_refused_plan_send_no_motion_to_the_simulated_fr3() {
     let mut arm = connect();
     let before = arm.state().unwrap().q;
     let scene = plannable_scene(before);
-    let set = common::set();
     let mut planner = common::planner();
     let mut suction = FakeSuction::default();
-    let rec = robot::run_attempt(
-        &config(false),
-        &scene,
-        &set,
-        &mut planner,
-        &mut arm,
-        &mut suction,
-        &AtomicBool::new(false),
-    );
+    let rec = common::attempt(&config(false), &scene, &mut planner, &mut arm, &mut suction);
     assert_eq!(rec.outcome, Outcome::Planned, "{:?}", rec.errors);
     assert!(suction.commands.is_empty());
 
@@ -210,15 +189,7 @@ fn a_dry_run_and_a_refused_plan_send_no_motion_to_the_simulated_fr3() {
         min: [0.1, -0.5, 0.0],
         max: [0.9, 0.5, 0.2],
     };
-    let rec = robot::run_attempt(
-        &cfg,
-        &scene,
-        &set,
-        &mut planner,
-        &mut arm,
-        &mut suction,
-        &AtomicBool::new(false),
-    );
+    let rec = common::attempt(&cfg, &scene, &mut planner, &mut arm, &mut suction);
     assert_eq!(rec.outcome, Outcome::Refused, "{:?}", rec.errors);
     assert!(rec.errors[0].contains("workspace box"), "{:?}", rec.errors);
     assert!(suction.commands.is_empty());

@@ -68,3 +68,15 @@ pub fn first_scene(set: &ObjectSet) -> Scene {
         .find_map(|s| pile_scene(set, s))
         .expect("a pile from 9000 to 9019 has an episode")
 }
+
+/// One attempt on `scene` (ycb7) with nobody pressing stop.
+pub fn attempt(
+    cfg: &robot::AttemptConfig,
+    scene: &Scene,
+    planner: &mut dyn robot::plan::Planner,
+    arm: &mut dyn robot::Arm,
+    suction: &mut dyn robot::suction::Suction,
+) -> robot::AttemptRecord {
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    robot::run_attempt(cfg, scene, &set(), planner, arm, suction, &stop)
+}
