@@ -77,23 +77,17 @@ pub fn check_motion(
     start: &Joints,
     segments: &[Segment<'_>],
 ) -> Result<CheckReport> {
-    let panda: Panda = model.kinematics();
+    // The arm's own limits: the IK's shrunk ones are the planner's business.
+    let panda: Panda = model.kinematics_within(1.0);
+    let objects = scene.pile_objects();
     let shapes = |with_target: bool| EstimatedScene {
-        obstacles: scene
-            .objects
+        obstacles: objects
             .iter()
             .enumerate()
             .filter(|(i, _)| with_target || *i != scene.target)
             .filter_map(|(_, o)| {
-                let p = &o.pose;
                 let cls = set.classes().get(o.class as usize)?;
-                let pose = rapier3d::na::Isometry3::from_parts(
-                    rapier3d::na::Translation3::new(p[0], p[1], p[2]),
-                    rapier3d::na::UnitQuaternion::from_quaternion(rapier3d::na::Quaternion::new(
-                        p[6], p[3], p[4], p[5],
-                    )),
-                );
-                Some((pose, cls.shape.clone()))
+                Some((o.isometry(), cls.shape.clone()))
             })
             .collect(),
         attached: None,
@@ -104,10 +98,6 @@ pub fn check_motion(
         obstacles: Vec::new(),
         attached: None,
     };
-    // The kinematics' limits are the IK's shrunk ones; the check is against
-    // the arm's own (less the margin), the scene checks use `free`.
-    let mut unshrunk = panda.clone();
-    unshrunk.limits = std::array::from_fn(|i| (model.lower[i], model.upper[i]));
     let mut report = CheckReport {
         min_tool_z: f64::INFINITY,
         min_limit_margin: f64::INFINITY,
@@ -164,7 +154,7 @@ pub fn check_motion(
                 Clearance::Scene { with_target: false } => &others,
                 Clearance::Table => &table,
             };
-            if !scene_check.is_free(&unshrunk, &q, 0.0) {
+            if !scene_check.is_free(&panda, &q, 0.0) {
                 let what = match seg.clearance {
                     Clearance::Table => "the arm goes below the table",
                     _ => "the arm hits an object of the estimated scene or the table",

@@ -145,18 +145,20 @@ impl ArmModel {
 
     /// The flange-to-tip transform.
     pub fn tool(&self) -> Isometry3<f64> {
-        let t = &self.flange_to_tool;
-        Isometry3::from_parts(
-            Translation3::new(t[0], t[1], t[2]),
-            UnitQuaternion::from_quaternion(Quaternion::new(t[6], t[3], t[4], t[5])),
-        )
+        isometry7(&self.flange_to_tool)
     }
 
     /// The planner's kinematic model of this arm: the shared link geometry
     /// with these limits (shrunk by [`ArmModel::ik_range_fraction`]) and tool.
     pub fn kinematics(&self) -> Panda {
+        self.kinematics_within(self.ik_range_fraction)
+    }
+
+    /// The same model with the joint ranges shrunk to `fraction` (1: the
+    /// arm's own limits, as the checks use them).
+    pub fn kinematics_within(&self, fraction: f64) -> Panda {
         let limits = std::array::from_fn(|i| (self.lower[i], self.upper[i]));
-        Panda::with_limits(&limits, self.ik_range_fraction, self.tool())
+        Panda::with_limits(&limits, fraction, self.tool())
     }
 
     /// The FCI version this arm speaks.
@@ -215,6 +217,21 @@ impl ArmModel {
     pub fn within(&self, q: &[f64; DOF], margin: f64) -> bool {
         (0..DOF).all(|i| q[i] >= self.lower[i] + margin && q[i] <= self.upper[i] - margin)
     }
+}
+
+/// The pose `[x, y, z, qx, qy, qz, qw]` (m; the quaternion normalised).
+pub fn isometry7(p: &[f64; 7]) -> Isometry3<f64> {
+    Isometry3::from_parts(
+        Translation3::new(p[0], p[1], p[2]),
+        UnitQuaternion::from_quaternion(Quaternion::new(p[6], p[3], p[4], p[5])),
+    )
+}
+
+/// [`isometry7`]'s inverse.
+pub fn pose7(p: &Isometry3<f64>) -> [f64; 7] {
+    let t = p.translation.vector;
+    let q = p.rotation.coords;
+    [t.x, t.y, t.z, q.x, q.y, q.z, q.w]
 }
 
 #[cfg(test)]

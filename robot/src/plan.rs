@@ -6,7 +6,6 @@
 
 use std::path::Path;
 
-use nalgebra::Isometry3;
 use serde::Serialize;
 use sim::env::{Phase, Waypoint};
 use sim::objects::ObjectSet;
@@ -15,6 +14,7 @@ use sim::pile::PileConfig;
 use sim::{EnvConfig, Environment, EpisodeInfo, Finish, PickingEnv, PileSource};
 
 use crate::error::{Result, RobotError};
+use crate::model::{isometry7, pose7};
 use crate::scene::Scene;
 
 /// One step of the policy's plan.
@@ -50,12 +50,6 @@ pub trait Planner {
     fn env_config(&self) -> EnvConfig;
     /// The policy's steps from `scene`.
     fn plan(&mut self, scene: &Scene, set: &ObjectSet, arm: &Panda) -> Result<PolicyPlan>;
-}
-
-fn pose7(p: &Isometry3<f64>) -> [f64; 7] {
-    let t = p.translation.vector;
-    let q = p.rotation.coords;
-    [t.x, t.y, t.z, q.x, q.y, q.z, q.w]
 }
 
 /// A fresh environment on `scene` with the arm `arm`; returns it and the
@@ -299,12 +293,7 @@ pub fn joint_path(
             )));
         }
         let tool = env.tool_pose().expect("episode started");
-        let want = Isometry3::from_parts(
-            nalgebra::Translation3::new(s.tool[0], s.tool[1], s.tool[2]),
-            nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-                s.tool[6], s.tool[3], s.tool[4], s.tool[5],
-            )),
-        );
+        let want = isometry7(&s.tool);
         let dp = (tool.translation.vector - want.translation.vector).norm();
         let dr = tool.rotation.angle_to(&want.rotation);
         if dp > TOOL_TOLERANCE.0 || dr > TOOL_TOLERANCE.1 {

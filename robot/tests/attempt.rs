@@ -25,10 +25,12 @@ fn config(execute: bool) -> AttemptConfig {
     }
 }
 
-/// The kinematic arm, counting the motions it was asked for.
+/// The kinematic arm, counting the motions it was asked for; with
+/// `fault_at`, motion number `.0` (0-based) fails at its waypoint `.1`.
 struct Counting {
     inner: KinematicArm,
     follows: usize,
+    fault_at: Option<(usize, usize)>,
 }
 
 impl Arm for Counting {
@@ -42,6 +44,12 @@ impl Arm for Counting {
         stop: &AtomicBool,
         out: &mut Executed,
     ) -> robot::Result<()> {
+        if let Some((motion, waypoint)) = self.fault_at {
+            if motion == self.follows {
+                self.inner
+                    .inject_fault(waypoint, "joint_position_limits_violation (drill)");
+            }
+        }
         self.follows += 1;
         self.inner.follow(w, l, stop, out)
     }
@@ -57,6 +65,7 @@ fn arm() -> Counting {
     Counting {
         inner: KinematicArm::new(ArmModel::panda(), HOME),
         follows: 0,
+        fault_at: None,
     }
 }
 
@@ -184,37 +193,13 @@ fn a_robot_error_mid_motion_stops_the_attempt_and_is_recorded() {
     let set = common::set();
     let scene = common::first_scene(&set);
     let mut planner = common::planner();
-    let arm = arm();
     let mut suction = FakeSuction::default();
     // Stages: reset, pre-grasp, grasp, extraction, home. Fail during the
     // extraction's second waypoint, with the target held.
-    struct FailExtraction(Counting);
-    impl Arm for FailExtraction {
-        fn state(&mut self) -> robot::Result<ArmState> {
-            self.0.state()
-        }
-        fn follow(
-            &mut self,
-            w: &[Joints],
-            l: &MotionLimits,
-            stop: &AtomicBool,
-            out: &mut Executed,
-        ) -> robot::Result<()> {
-            if self.0.follows == 3 {
-                self.0
-                    .inner
-                    .inject_fault(1, "joint_position_limits_violation (drill)");
-            }
-            self.0.follow(w, l, stop, out)
-        }
-        fn stop(&mut self) -> robot::Result<()> {
-            self.0.stop()
-        }
-        fn recover(&mut self) -> robot::Result<()> {
-            self.0.recover()
-        }
-    }
-    let mut failing = FailExtraction(arm);
+    let mut failing = Counting {
+        fault_at: Some((3, 1)),
+        ..arm()
+    };
     let mut cfg = config(true);
     cfg.recover = true;
     let rec = common::attempt(&cfg, &scene, &mut planner, &mut failing, &mut suction);
@@ -224,7 +209,7 @@ fn a_robot_error_mid_motion_stops_the_attempt_and_is_recorded() {
         "{:?}",
         rec.errors
     );
-    assert_eq!(failing.0.follows, 4, "nothing moved after the error");
+    assert_eq!(failing.follows, 4, "nothing moved after the error");
     let extraction = rec.stages[3]
         .executed
         .as_ref()
@@ -287,7 +272,11 @@ fn error_recovery_runs_only_when_asked() {
         assert!(inner
             .follow(&[w], &limits, &stop, &mut Executed::default())
             .is_err());
-        Counting { inner, follows: 0 }
+        Counting {
+            inner,
+            follows: 0,
+            fault_at: None,
+        }
     };
     let mut arm = faulted();
     let rec = common::attempt(

@@ -375,6 +375,13 @@ struct Episode {
     obs: Observation,
 }
 
+/// The tool's orientation at home, turned to point straight down: where
+/// every grasp orientation starts.
+fn tool_down(panda: &Panda) -> UnitQuaternion<f64> {
+    let home = panda.tool_pose(&HOME).rotation;
+    minimal_rotation(&(home * Vector3::z()), &-Vector3::z()) * home
+}
+
 /// The SafePicking environment (see the crate docs and [`Environment`]).
 /// Not `Sync`; use one per thread.
 pub struct PickingEnv {
@@ -429,8 +436,7 @@ impl PickingEnv {
     pub fn new(source: PileSource, cfg: EnvConfig) -> Result<Self> {
         cfg.validate()?;
         let panda = Panda::default();
-        let home = panda.tool_pose(&HOME).rotation;
-        let down = minimal_rotation(&(home * Vector3::z()), &-Vector3::z()) * home;
+        let down = tool_down(&panda);
         Ok(Self {
             source,
             actions: ActionSet::new(cfg.action_set),
@@ -461,8 +467,7 @@ impl PickingEnv {
     /// limits, another tool): IK, collision shapes and motions use it.
     /// Ends any running episode.
     pub fn with_arm(mut self, panda: Panda) -> Self {
-        let home = panda.tool_pose(&HOME).rotation;
-        self.down = minimal_rotation(&(home * Vector3::z()), &-Vector3::z()) * home;
+        self.down = tool_down(&panda);
         self.panda = panda;
         self.episode = None;
         self
