@@ -62,6 +62,7 @@ data:
     sample_timeout_s = 10.0
     device = "cpu"                  # cpu, cuda, cuda:N, auto
     seed = 0                        # network initialisation (a fresh run)
+    target_precision = "fp32"       # target max: "fp32" or "bf16" (AMX CPUs only; agreement with fp32 logged every publish_every)
 
     [learner.dqn]
     gamma = 0.9

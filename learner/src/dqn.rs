@@ -1,6 +1,6 @@
 //! The DQN learner: online and target networks, Adam, one update per batch.
 
-use qnet::{NetConfig, ObsBatch, QNet};
+use qnet::{NetConfig, ObsBatch, QNet, Scoring};
 use sim::Observation;
 use tch::{Device, Kind, Tensor};
 
@@ -16,6 +16,28 @@ pub enum TargetUpdate {
     Soft { tau: f64 },
     /// A full copy every `every` updates.
     Hard { every: u64 },
+}
+
+/// Arithmetic of the target network's max over all actions in a DQN update.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TargetPrecision {
+    /// fp32, the same as the online network (the default).
+    #[default]
+    Fp32,
+    /// The fused kernels with bf16 matrix products on AMX tiles
+    /// ([`qnet::fused::Isa::AmxBf16`]): CPU only, on CPUs with AMX-BF16.
+    Bf16,
+}
+
+/// How far the bf16 target max is from fp32 on one batch.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TargetAgreement {
+    /// Share of next states whose greedy action (over every action) is the
+    /// same in both.
+    pub greedy: f64,
+    /// Largest difference of the max over all actions.
+    pub max_abs_error: f64,
 }
 
 /// Learner hyper-parameters; the defaults are DESIGN.md's.
@@ -187,6 +209,62 @@ impl Dqn {
             target,
             cfg,
             iteration: 0,
+        })
+    }
+
+    /// Sets the arithmetic of the target network's max. `Bf16` is a
+    /// [`LearnerError::Config`] off the CPU or on a CPU without AMX-BF16
+    /// (or where the kernel refuses the tile state).
+    pub fn set_target_precision(&mut self, p: TargetPrecision) -> Result<()> {
+        let scoring = match p {
+            TargetPrecision::Fp32 => self.online.scoring(),
+            TargetPrecision::Bf16 => {
+                let isa =
+                    qnet::fused::Isa::amx_bf16().filter(|_| self.target.device() == Device::Cpu);
+                let Some(isa) = isa else {
+                    return Err(LearnerError::Config(
+                        "learner.target_precision = \"bf16\" needs the CPU (device = \"cpu\") \
+                         and a CPU with AMX-BF16 granted by the kernel; use \"fp32\""
+                            .into(),
+                    ));
+                };
+                Scoring::Fused(isa)
+            }
+        };
+        self.target.set_scoring(scoring);
+        Ok(())
+    }
+
+    /// The arithmetic of the target network's max.
+    pub fn target_precision(&self) -> TargetPrecision {
+        match self.target.scoring() {
+            Scoring::Fused(isa) if !isa.exact() => TargetPrecision::Bf16,
+            _ => TargetPrecision::Fp32,
+        }
+    }
+
+    /// With a bf16 target max: how it agrees with fp32 (the online
+    /// network's scoring) on the next states of `batch`; `None` in fp32 or
+    /// when every transition is terminal. Costs one more fp32 pass over
+    /// every action of those states.
+    pub fn target_agreement(&mut self, batch: &Batch) -> Option<TargetAgreement> {
+        let next = batch.next_obs.as_ref()?;
+        let low = self.target.scoring();
+        if self.target_precision() == TargetPrecision::Fp32 {
+            return None;
+        }
+        let q_low = self.target.q_values(next);
+        self.target.set_scoring(self.online.scoring());
+        let q = self.target.q_values(next);
+        self.target.set_scoring(low);
+        let same = q_low.argmax(1, false).eq_tensor(&q.argmax(1, false));
+        let err = (q_low.amax([1], false) - q.amax([1], false)).abs().max();
+        Some(TargetAgreement {
+            greedy: same
+                .to_kind(Kind::Float)
+                .mean(Kind::Float)
+                .double_value(&[]),
+            max_abs_error: err.double_value(&[]),
         })
     }
 

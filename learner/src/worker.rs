@@ -14,7 +14,7 @@ use replay::grpc::client::{BlockingClient, ClientConfig};
 use sim::actions::ActionSetKind;
 use tch::Device;
 
-use crate::dqn::{Batch, Dqn, DqnConfig, TransitionRef};
+use crate::dqn::{Batch, Dqn, DqnConfig, TargetPrecision, TransitionRef};
 use crate::error::{LearnerError, Result};
 use types::check;
 
@@ -40,6 +40,10 @@ pub struct LearnerConfig {
     pub device: String,
     /// Seeds libtorch before a fresh network is initialised (not on resume).
     pub seed: u64,
+    /// Arithmetic of the target network's max: `fp32` (default) or `bf16`
+    /// (AMX CPUs only; its agreement with fp32 is measured every
+    /// `publish_every` iterations and reported).
+    pub target_precision: TargetPrecision,
     pub dqn: DqnConfig,
 }
 
@@ -58,6 +62,7 @@ impl Default for LearnerConfig {
             sample_timeout_s: 10.0,
             device: "cpu".into(),
             seed: 0,
+            target_precision: TargetPrecision::Fp32,
             dqn: DqnConfig::default(),
         }
     }
@@ -105,12 +110,17 @@ pub struct LearnerStatus {
     pub started_at: u64,
     /// Path of the last checkpoint written.
     pub checkpoint: Option<PathBuf>,
+    /// With a bf16 target max: share of the last measured batch's next
+    /// states whose greedy action agrees with fp32, and the largest error
+    /// of their max (measured every `publish_every` iterations).
+    pub bf16_greedy_agreement: Option<f64>,
+    pub bf16_max_abs_error: Option<f64>,
 }
 
 impl Snapshot for LearnerStatus {
     /// The `safepicking_learner_*` series of this snapshot (the one list of their names).
     fn series(&self) -> Vec<Series> {
-        vec![
+        let mut v = vec![
             Series::counter(
                 "safepicking_learner_iterations_total",
                 "Updates done.",
@@ -146,7 +156,20 @@ impl Snapshot for LearnerStatus {
                 "Iteration this process started (resumed) from.",
                 self.started_at as f64,
             ),
-        ]
+        ];
+        if let (Some(a), Some(e)) = (self.bf16_greedy_agreement, self.bf16_max_abs_error) {
+            v.push(Series::gauge(
+                "safepicking_learner_bf16_greedy_agreement",
+                "With target_precision bf16: share of next states of the last measured batch whose greedy action agrees with fp32.",
+                a,
+            ));
+            v.push(Series::gauge(
+                "safepicking_learner_bf16_max_abs_error",
+                "With target_precision bf16: largest error of the target max against fp32, last measured batch.",
+                e,
+            ));
+        }
+        v
     }
 }
 
@@ -205,6 +228,7 @@ pub fn run(
         }
         None => fresh(cfg, device)?,
     };
+    dqn.set_target_precision(cfg.target_precision)?;
     let mut st = LearnerStatus {
         iteration: dqn.iteration,
         version: dqn.iteration,
@@ -278,6 +302,16 @@ pub fn run(
             / stats.priorities.len().max(1) as f64;
         st.updates_per_s = done_here as f64 / started.elapsed().as_secs_f64().max(1e-9);
         if dqn.iteration.is_multiple_of(cfg.publish_every) {
+            if let Some(a) = dqn.target_agreement(&b) {
+                tracing::info!(
+                    iteration = dqn.iteration,
+                    greedy_agreement = a.greedy,
+                    max_abs_error = a.max_abs_error,
+                    "bf16 target max against fp32"
+                );
+                st.bf16_greedy_agreement = Some(a.greedy);
+                st.bf16_max_abs_error = Some(a.max_abs_error);
+            }
             sink.publish(
                 dqn.iteration,
                 qnet::blob::encode(&dqn.online, dqn.iteration),

@@ -14,6 +14,11 @@ use tch::Device;
 /// Observations along short episodes of the first evaluation piles
 /// (fixed actions, with pose noise so that some rows are missed).
 fn real_observations() -> Vec<Observation> {
+    observations_of_piles(9000..9010, 12)
+}
+
+/// Up to `most` observations along short episodes of `piles`.
+fn observations_of_piles(piles: std::ops::Range<u64>, most: usize) -> Vec<Observation> {
     let set = sim::objects::ObjectSetSpec::Ycb7.load().unwrap();
     let cfg = sim::EnvConfig {
         noise: Some(sim::observation::NoiseConfig::EVALUATION),
@@ -25,7 +30,7 @@ fn real_observations() -> Vec<Observation> {
     )
     .unwrap();
     let mut out = Vec::new();
-    for seed in 9000..9010 {
+    for seed in piles {
         let Ok(o) = env.reset(seed) else { continue };
         out.push(o);
         for a in [364usize, 40, 700, 13] {
@@ -39,7 +44,7 @@ fn real_observations() -> Vec<Observation> {
                 Err(_) => break,
             }
         }
-        if out.len() >= 12 {
+        if out.len() >= most {
             break;
         }
     }
@@ -52,10 +57,10 @@ fn shipped_policies_score_real_observations_as_libtorch_does() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../policies");
     let obs = real_observations();
     let refs: Vec<&Observation> = obs.iter().collect();
-    let mut isas = vec![Isa::Portable];
-    if Isa::detect() == Isa::Avx2Fma {
-        isas.push(Isa::Avx2Fma);
-    }
+    let isas: Vec<Isa> = [Isa::Portable, Isa::Avx2Fma, Isa::Avx512]
+        .into_iter()
+        .filter(|i| i.supported())
+        .collect();
     for name in ["fusion", "pose", "conv", "fusion-lite"] {
         let dir = checkpoint::latest(&root.join(name)).unwrap().unwrap();
         let mut dqn = checkpoint::load(&dir, Device::Cpu).unwrap();
@@ -101,5 +106,55 @@ fn shipped_policies_score_real_observations_as_libtorch_does() {
                 "{name} {isa:?}: greedy action differs"
             );
         }
+    }
+}
+
+/// The bf16 option on the shipped policies and real observations: the TD
+/// targets' error stays within the bound measured for it (with margin),
+/// and the greedy action agrees with fp32 on at least 95 % of the states
+/// (the training run's agreement on real replay batches is in
+/// BENCHMARKS.md, "bf16 target max").
+#[test]
+fn the_bf16_target_max_agrees_with_fp32_on_real_observations() {
+    let Some(bf16) = Isa::amx_bf16() else {
+        eprintln!("skipped: this CPU has no AMX-BF16 (or the kernel refused the tile state)");
+        return;
+    };
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../policies");
+    let obs = observations_of_piles(9000..9040, 120);
+    let refs: Vec<&Observation> = obs.iter().collect();
+    for name in ["fusion", "pose", "conv", "fusion-lite"] {
+        let dir = checkpoint::latest(&root.join(name)).unwrap().unwrap();
+        let mut dqn = checkpoint::load(&dir, Device::Cpu).unwrap();
+        let ts: Vec<TransitionRef> = (0..obs.len() - 1)
+            .map(|i| TransitionRef {
+                obs: &obs[i],
+                action: i % dqn.online.num_actions(),
+                reward: -0.1,
+                next_obs: Some(&obs[i + 1]),
+                weight: 1.0,
+            })
+            .collect();
+        let batch = Batch::new(&ts, 7, dqn.online.num_actions(), Device::Cpu).unwrap();
+        let want_y = dqn.targets(&batch);
+        dqn.target.set_scoring(Scoring::Fused(bf16));
+        let dy = (dqn.targets(&batch) - &want_y)
+            .abs()
+            .max()
+            .double_value(&[]);
+        let a = dqn.target_agreement(&batch).expect("bf16 is on");
+        let b = ObsBatch::from_observations(&refs, 7, Device::Cpu).unwrap();
+        let scale = dqn.online.q_values(&b).abs().max().double_value(&[]);
+        eprintln!(
+            "{name}: {} states, greedy agreement {:.3}, max error {:.2e} (TD targets {dy:.2e}, |Q| up to {scale:.3})",
+            obs.len() - 1,
+            a.greedy,
+            a.max_abs_error
+        );
+        assert!(
+            dy <= 1e-2 * scale.max(1e-3),
+            "{name}: TD targets differ by {dy}"
+        );
+        assert!(a.greedy >= 0.95, "{name}: greedy agreement {}", a.greedy);
     }
 }

@@ -2,9 +2,10 @@
 //!
 //! * `cargo run -p qnet --example fused_kernels -- [threads] [objects] [fast]`:
 //!   one `fusion` target max at batch 128 over 729 motions, the kernels
-//!   alone (no encoder), seconds and GFLOP/s, fastest kernels then portable
-//!   (`fast`: the fastest only);
-//! * `... -- gemm`: the matrix-product kernel alone on 96-row blocks;
+//!   alone (no encoder), seconds and GFLOP/s, every instruction set the CPU
+//!   has, the bf16 option included (`fast`: the fastest exact one only;
+//!   `avx512`, `amxbf16`, ...: that one);
+//! * `... -- gemm`: the matrix-product kernels alone on 96-row blocks;
 //! * `... -- act`: one action choice of every network, libtorch and fused,
 //!   on one and two threads.
 
@@ -17,11 +18,13 @@ use tch::Device;
 
 fn main() {
     if std::env::args().nth(1).as_deref() == Some("gemm") {
-        for (k, n) in [(32, 96), (32, 32), (32, 64), (64, 32)] {
-            let reps = 20000;
-            let s = qnet::fused::time_gemm(Isa::detect(), 96, k, n, reps);
-            let flop = 2.0 * (96 * k * n * reps) as f64;
-            println!("gemm 96x{k}x{n}: {:.1} GFLOP/s", flop / s / 1e9);
+        for isa in all_isas() {
+            for (k, n) in [(32, 96), (32, 32), (32, 64), (64, 32)] {
+                let reps = 20000;
+                let s = qnet::fused::time_gemm(isa, 96, k, n, reps);
+                let flop = 2.0 * (96 * k * n * reps) as f64;
+                println!("{isa:?} gemm 96x{k}x{n}: {:.1} GFLOP/s", flop / s / 1e9);
+            }
         }
         return;
     }
@@ -78,10 +81,13 @@ fn main() {
     let flop = 2.0
         * (b * m * objects) as f64
         * (32.0 * 32.0 + 4.0 * (8192.0 + 2.0 * 32.0 * objects as f64));
-    let isas = if args.next().as_deref() == Some("fast") {
-        vec![Isa::detect()]
-    } else {
-        vec![Isa::detect(), Isa::Portable]
+    let isas = match args.next().as_deref() {
+        Some("fast") => vec![Isa::detect()],
+        Some(name) => all_isas()
+            .into_iter()
+            .filter(|i| format!("{i:?}").eq_ignore_ascii_case(name))
+            .collect(),
+        None => all_isas(),
     };
     for isa in isas {
         let _ = tn.score(&inp, Reduce::Max, isa, threads);
@@ -96,4 +102,13 @@ fn main() {
             flop / s / 1e9
         );
     }
+}
+
+/// Every instruction set this CPU has, fastest exact first, the bf16
+/// option last.
+fn all_isas() -> Vec<Isa> {
+    [Isa::Avx512, Isa::Avx2Fma, Isa::Portable, Isa::AmxBf16]
+        .into_iter()
+        .filter(|i| i.supported())
+        .collect()
 }

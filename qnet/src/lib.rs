@@ -132,20 +132,29 @@ pub enum Scoring {
 
 impl Scoring {
     /// The environment variable that overrides [`Scoring::default_for`] in
-    /// every process: `libtorch`, `fused` (the fastest kernels the CPU has)
-    /// or `portable` (the fused kernels without intrinsics).
+    /// every process: `libtorch`, `fused` (the fastest exact kernels the
+    /// CPU has), `avx2` (the AVX2/FMA kernels even where AVX-512 is there)
+    /// or `portable` (the fused kernels without intrinsics). The bf16
+    /// option is not among them: it is the learner's `target_precision`.
     pub const ENV: &'static str = "SAFEPICKING_SCORING";
 
-    /// The override in `SAFEPICKING_SCORING`, if set; an unknown value is
-    /// a [`QnetError::Config`] naming the accepted ones.
+    /// The override in `SAFEPICKING_SCORING`, if set; an unknown value, or
+    /// `avx2` on a CPU without AVX2/FMA, is a [`QnetError::Config`].
     pub fn from_env() -> Result<Option<Scoring>> {
         match std::env::var(Self::ENV).ok().as_deref() {
             None | Some("") => Ok(None),
             Some("fused") => Ok(Some(Scoring::Fused(fused::Isa::detect()))),
+            Some("avx2") if fused::Isa::Avx2Fma.supported() => {
+                Ok(Some(Scoring::Fused(fused::Isa::Avx2Fma)))
+            }
+            Some("avx2") => Err(QnetError::Config(format!(
+                "{}=avx2: this CPU lacks AVX2/FMA",
+                Self::ENV
+            ))),
             Some("portable") => Ok(Some(Scoring::Fused(fused::Isa::Portable))),
             Some("libtorch") => Ok(Some(Scoring::Libtorch)),
             Some(other) => Err(QnetError::Config(format!(
-                "{}={other:?}: expected libtorch, fused or portable",
+                "{}={other:?}: expected libtorch, fused, avx2 or portable",
                 Self::ENV
             ))),
         }
@@ -232,15 +241,11 @@ impl QNet {
     }
 
     /// Chooses how every motion is scored; the fused kernels are ignored
-    /// off the CPU. Panics if `Fused(Avx2Fma)` is asked of a CPU without
-    /// AVX2 and FMA.
+    /// off the CPU. Panics if `Fused(isa)` is asked of a CPU without the
+    /// instructions of `isa` ([`fused::Isa::supported`]).
     pub fn set_scoring(&mut self, scoring: Scoring) {
-        if scoring == Scoring::Fused(fused::Isa::Avx2Fma) {
-            assert_eq!(
-                fused::Isa::detect(),
-                fused::Isa::Avx2Fma,
-                "this CPU lacks AVX2/FMA"
-            );
+        if let Scoring::Fused(isa) = scoring {
+            assert!(isa.supported(), "this CPU lacks {isa:?}");
         }
         self.scoring = scoring;
     }

@@ -44,12 +44,14 @@ fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
     (a - b).abs().max().double_value(&[])
 }
 
+/// The exact instruction sets this CPU has (the portable kernels always).
 fn isas() -> Vec<Isa> {
-    let mut v = vec![Isa::Portable];
-    if Isa::detect() == Isa::Avx2Fma {
-        v.push(Isa::Avx2Fma);
-    } else {
-        eprintln!("this CPU has no AVX2/FMA: only the portable kernels are checked");
+    let v: Vec<Isa> = [Isa::Portable, Isa::Avx2Fma, Isa::Avx512]
+        .into_iter()
+        .filter(|i| i.supported())
+        .collect();
+    if v.len() < 3 {
+        eprintln!("this CPU lacks AVX2/FMA or AVX-512: checking only {v:?}");
     }
     v
 }
@@ -124,3 +126,57 @@ fn fused_kernels_match_libtorch_with_large_weights() {
         }
     }
 }
+
+#[test]
+fn the_bf16_option_is_never_chosen_unless_asked() {
+    assert!(Isa::detect().exact(), "{:?}", Isa::detect());
+    assert!(!Isa::AmxBf16.exact());
+    for kind in ModelKind::ALL {
+        let net = QNet::new(NetConfig::new(kind, ActionSetKind::Paper), Device::Cpu);
+        assert!(matches!(net.scoring(), Scoring::Fused(i) if i.exact()));
+    }
+}
+
+/// The bf16 option against the libtorch path on random networks: the
+/// error of every Q-value, relative to the largest, stays within what was
+/// measured (with margin), and the greedy action is the same wherever the
+/// best two Q-values differ by more than that error.
+#[test]
+fn the_bf16_option_stays_within_its_measured_error() {
+    let Some(bf16) = Isa::amx_bf16() else {
+        eprintln!("skipped: this CPU has no AMX-BF16 (or the kernel refused the tile state)");
+        return;
+    };
+    let obs = observations(3, 16);
+    let b = batch(&obs);
+    for (i, kind) in ModelKind::ALL.into_iter().enumerate() {
+        for set in [ActionSetKind::Paper, ActionSetKind::Reference] {
+            tch::manual_seed(20 + i as i64);
+            let mut net = QNet::new(NetConfig::new(kind, set), Device::Cpu);
+            net.set_scoring(Scoring::Libtorch);
+            let want = net.q_values(&b);
+            let want_max = net.q_max(&b, 9);
+            let scale = want.abs().max().double_value(&[]).max(1e-3);
+            net.set_scoring(Scoring::Fused(bf16));
+            let got = net.q_values(&b);
+            let rel = max_abs_diff(&got, &want) / scale;
+            let rel_max = max_abs_diff(&net.q_max(&b, 9), &want_max) / scale;
+            eprintln!("{kind} {set}: bf16 error {rel:.2e} of the largest Q, max {rel_max:.2e}");
+            assert!(rel <= BF16_REL_ERROR, "{kind} {set}: {rel:.2e}");
+            assert!(rel_max <= BF16_REL_ERROR, "{kind} {set} max: {rel_max:.2e}");
+            let (top, _) = want.topk(2, 1, true, true);
+            let gap = (top.select(1, 0) - top.select(1, 1)).ge(2.0 * BF16_REL_ERROR * scale);
+            let same = got.argmax(1, false).eq_tensor(&want.argmax(1, false));
+            let bad = gap.logical_and(&same.logical_not()).sum(tch::Kind::Int64);
+            assert_eq!(
+                bad.int64_value(&[]),
+                0,
+                "{kind} {set}: greedy action differs"
+            );
+        }
+    }
+}
+
+/// The bound of the bf16 option's error relative to the largest |Q|
+/// (see `the_bf16_option_stays_within_its_measured_error`).
+const BF16_REL_ERROR: f64 = 2e-2;

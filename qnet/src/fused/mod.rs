@@ -10,16 +10,18 @@
 //!   intermediates through memory, and no per-operator dispatch is paid.
 //! * Rows of absent objects are never computed. They are masked out of every
 //!   attention and of the pooling, so they cannot change a Q-value.
-//! * Matrix products run in an AVX2/FMA register-blocked kernel (5 rows x 16
-//!   columns per pass) when the CPU has AVX2 and FMA, in portable loops
-//!   otherwise; attention over the (at most 8) objects keeps one head's keys
-//!   in one vector register and uses a vectorised exponential.
+//! * Matrix products run in register-blocked kernels: AVX-512 (12 rows x 32
+//!   columns per pass) where the CPU has it, AVX2/FMA (5 x 16) otherwise,
+//!   portable loops without either; attention over the (at most 8) objects
+//!   keeps the queries across the eight lanes of a vector and uses a
+//!   vectorised exponential.
 //!
-//! Results agree with the libtorch path to float rounding (tested to 1e-5).
+//! Results agree with the libtorch path to float rounding (tested to 1e-5),
+//! except with [`Isa::AmxBf16`], the reduced-precision option: its matrix
+//! products round inputs and weights to bf16 (AMX tiles, fp32 sums).
 //! Work is split over at most `threads` scoped threads (fewer for small
 //! calls) by observation and motion range; the call blocks until all are
-//! done. Nothing here allocates per
-//! token; each thread has its own scratch.
+//! done. Nothing here allocates per token; each thread has its own scratch.
 
 use sim::observation::MAX_OBJECTS;
 
@@ -45,36 +47,83 @@ const MACS_PER_THREAD: usize = 25_000_000;
 /// The instruction set the kernels use.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Isa {
-    /// AVX2 and FMA (x86-64, detected at run time).
+    /// AVX-512F with AVX2 and FMA (x86-64, detected at run time): fp32.
+    Avx512,
+    /// AVX2 and FMA (x86-64, detected at run time): fp32.
     Avx2Fma,
-    /// Plain Rust loops (any CPU).
+    /// Plain Rust loops (any CPU): fp32.
     Portable,
+    /// The AVX-512 kernels with the matrix products in bf16 on AMX tiles
+    /// (fp32 accumulation): the reduced-precision option, never detected,
+    /// only chosen by configuration ([`Isa::amx_bf16`]). Its error is
+    /// bounded as tested in `qnet/tests/fused.rs`, not 1e-5.
+    AmxBf16,
 }
 
 impl Isa {
-    /// The fastest instruction set this CPU supports.
+    /// The fastest exact (fp32) instruction set this CPU supports.
     pub fn detect() -> Isa {
         #[cfg(target_arch = "x86_64")]
         {
-            if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            let avx2 = is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma");
+            if avx2 && is_x86_feature_detected!("avx512f") {
+                return Isa::Avx512;
+            }
+            if avx2 {
                 return Isa::Avx2Fma;
             }
         }
         Isa::Portable
     }
+
+    /// [`Isa::AmxBf16`] where the CPU has AMX-BF16 and AVX-512-BF16 and the
+    /// kernel grants this process the tile state (asked once per process).
+    pub fn amx_bf16() -> Option<Isa> {
+        #[cfg(target_arch = "x86_64")]
+        if amx::available() {
+            return Some(Isa::AmxBf16);
+        }
+        None
+    }
+
+    /// Whether this CPU can run the kernels of `self`.
+    pub fn supported(self) -> bool {
+        match self {
+            Isa::Portable => true,
+            Isa::Avx2Fma => Isa::detect() != Isa::Portable,
+            Isa::Avx512 => Isa::detect() == Isa::Avx512,
+            Isa::AmxBf16 => Isa::amx_bf16().is_some(),
+        }
+    }
+
+    /// Whether results equal the libtorch path to float rounding (fp32).
+    pub fn exact(self) -> bool {
+        self != Isa::AmxBf16
+    }
 }
 
 /// A dense layer stored for the kernels: `wt` is `k x n` (the transpose of
-/// PyTorch's `n x k` weight), `b` has `n` entries.
+/// PyTorch's `n x k` weight), `b` has `n` entries, `bf16` the weights
+/// rounded to bf16 in AMX's tile order ([`pack_bf16`]; empty where the
+/// shape does not suit, and such layers run in fp32).
 #[derive(Clone, Debug)]
 pub struct Dense {
     pub k: usize,
     pub n: usize,
     pub wt: Vec<f32>,
     pub b: Vec<f32>,
+    pub bf16: Vec<u16>,
 }
 
 impl Dense {
+    /// A layer from `wt` (`k x n`) and `b` (`n`).
+    pub fn new(k: usize, n: usize, wt: Vec<f32>, b: Vec<f32>) -> Dense {
+        assert_eq!(wt.len(), k * n, "weight shape");
+        assert_eq!(b.len(), n, "bias shape");
+        let bf16 = pack_bf16(&wt, k, n);
+        Dense { k, n, wt, b, bf16 }
+    }
+
     /// From a PyTorch weight (`n x k_total`, row-major), using columns
     /// `start..start + k`, and an optional bias (zeros without).
     pub fn from_torch(
@@ -94,14 +143,47 @@ impl Dense {
             }
         }
         let b = match b {
-            Some(b) => {
-                assert_eq!(b.len(), n, "bias shape");
-                b.to_vec()
-            }
+            Some(b) => b.to_vec(),
             None => vec![0.0; n],
         };
-        Dense { k, n, wt, b }
+        Dense::new(k, n, wt, b)
     }
+}
+
+/// `x` rounded to bf16 (to nearest, ties to even, as `VCVTNE2PS2BF16`
+/// does; a NaN stays a NaN), as its 16 bits.
+pub fn bf16(x: f32) -> u16 {
+    let b = x.to_bits();
+    if x.is_nan() {
+        return ((b >> 16) | 0x40) as u16;
+    }
+    ((b + 0x7fff + ((b >> 16) & 1)) >> 16) as u16
+}
+
+/// `wt` (`k x n`) in bf16 in the order `TDPBF16PS` reads a weight tile: for
+/// each 32-row chunk and each 16-column block, 16 rows of 16 (even row,
+/// odd row) pairs, 64 bytes a row. Empty unless `k` is a multiple of 32 and
+/// `n` one of 16.
+pub fn pack_bf16(wt: &[f32], k: usize, n: usize) -> Vec<u16> {
+    if !k.is_multiple_of(32) || !n.is_multiple_of(16) || k == 0 || n == 0 {
+        return Vec::new();
+    }
+    let nb = n / 16;
+    let mut data = vec![0u16; k * n];
+    for kc in 0..k / 32 {
+        for c in 0..nb {
+            let base = (kc * nb + c) * 512;
+            for r in 0..16 {
+                for j in 0..16 {
+                    for p in 0..2 {
+                        let v = wt[(kc * 32 + 2 * r + p) * n + c * 16 + j];
+                        data[base + r * 32 + j * 2 + p] = bf16(v);
+                    }
+                }
+            }
+        }
+    }
+    data
 }
 
 /// One post-norm transformer encoder layer (PyTorch's layout, ReLU).
@@ -406,33 +488,44 @@ fn score_item<X, N: Tiled<X>>(
             out: o,
         };
         match isa {
+            // SAFETY (all three): an `Isa` other than `Portable` is only
+            // chosen (by `detect`, `amx_bf16`, or a caller that checked
+            // `supported`) on CPUs that have its instructions.
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: `Isa::Avx2Fma` is only chosen (by `detect`, or by a
-            // caller that checked) on CPUs with AVX2 and FMA.
             Isa::Avx2Fma => unsafe { avx2::tile(net, x, tile, s) },
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => unsafe { avx512::tile(net, x, tile, s) },
+            #[cfg(target_arch = "x86_64")]
+            Isa::AmxBf16 => unsafe { amx::tile(net, x, tile, s) },
             _ => net.tile::<Portable>(x, tile, s),
         }
     }
 }
 
 /// Times `reps` products of a `rows x k` block with a `k x n` layer (the
-/// kernels' inner loop alone, for profiling); returns seconds.
+/// kernels' inner loop alone, for profiling); returns seconds. Panics if
+/// the CPU lacks `isa`.
 #[doc(hidden)]
 pub fn time_gemm(isa: Isa, rows: usize, k: usize, n: usize, reps: usize) -> f64 {
+    assert!(isa.supported(), "this CPU lacks {isa:?}");
     let x: Vec<f32> = (0..rows * k).map(|i| (i % 7) as f32 * 0.1).collect();
-    let w = Dense {
+    let w = Dense::new(
         k,
         n,
-        wt: (0..k * n).map(|i| (i % 5) as f32 * 0.01).collect(),
-        b: vec![0.0; n],
-    };
-    let mut out = vec![0.0f32; rows * n];
+        (0..k * n).map(|i| (i % 5) as f32 * 0.01).collect(),
+        vec![0.0; n],
+    );
+    let mut out = vec![0.0f32; rows.div_ceil(16) * 16 * n];
     let t = std::time::Instant::now();
     for _ in 0..reps {
         match isa {
+            // SAFETY: checked above.
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: the caller passes `Avx2Fma` only where detected.
             Isa::Avx2Fma => unsafe { avx2::gemm_entry(&x, rows, &w, &w.b, &mut out, false) },
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => unsafe { avx512::gemm_entry(&x, rows, &w, &w.b, &mut out, false) },
+            #[cfg(target_arch = "x86_64")]
+            Isa::AmxBf16 => unsafe { amx::gemm_entry(&x, rows, &w, &w.b, &mut out, false) },
             _ => gemm_portable(&x, rows, &w, &w.b, &mut out, false),
         }
         std::hint::black_box(&mut out);
@@ -644,344 +737,11 @@ fn flat_tile<K: Kernels>(net: &FlatNet, x: &FlatInputs, tile: Tile, s: &mut Scra
 }
 
 #[cfg(target_arch = "x86_64")]
-// Index loops on purpose: iterator adapters (`skip`, `take`) were not
-// inlined into these `target_feature` functions (measured: a call per
-// element, a quarter of the attention's time).
-#[allow(clippy::needless_range_loop)]
-mod avx2 {
-    //! The AVX2/FMA kernels. Every function here requires a CPU with AVX2
-    //! and FMA (callers check with [`super::Isa::detect`]).
-
-    use std::arch::x86_64::*;
-
-    use super::*;
-
-    struct Avx2;
-
-    impl Kernels for Avx2 {
-        #[inline(always)]
-        fn gemm(x: &[f32], rows: usize, w: &Dense, bias: &[f32], out: &mut [f32], relu: bool) {
-            // SAFETY: only reached from the `target_feature` entry points below.
-            unsafe { gemm(x, rows, w, bias, out, relu) }
-        }
-        #[inline(always)]
-        fn attention(qkv: &[f32], n: usize, att: &mut [f32]) {
-            // SAFETY: as above.
-            unsafe { attention(qkv, n, att) }
-        }
-        #[inline(always)]
-        fn add_norm(x: &mut [f32], y: &[f32], rows: usize, g: &[f32], b: &[f32]) {
-            // SAFETY: as above.
-            unsafe { add_norm(x, y, rows, g, b) }
-        }
-    }
-
-    /// [`Tiled::tile`] with the AVX2 kernels.
-    #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn tile<X, N: Tiled<X>>(net: &N, x: &X, tile: Tile, s: &mut Scratch) {
-        net.tile::<Avx2>(x, tile, s)
-    }
-
-    /// `out = act(bias + x W)` in register blocks of [`ROWS`] rows x 16
-    /// columns, column block outer so the `k x 16` weight block stays in
-    /// L1 while every row block passes over it. The shapes the networks
-    /// use are compiled with constant `k` and `n` (fully unrolled).
-    #[target_feature(enable = "avx2,fma")]
-    #[inline]
-    unsafe fn gemm(x: &[f32], rows: usize, w: &Dense, bias: &[f32], out: &mut [f32], relu: bool) {
-        let (k, n) = (w.k, w.n);
-        assert!(n % 16 == 0 && bias.len() >= n);
-        assert!(x.len() >= rows * k && out.len() >= rows * n && w.wt.len() == k * n);
-        let (xp, wp, bp, op) = (x.as_ptr(), w.wt.as_ptr(), bias.as_ptr(), out.as_mut_ptr());
-        match (k, n) {
-            (32, 96) => gemm_kn::<32, 96>(xp, rows, wp, bp, op, relu),
-            (32, 64) => gemm_kn::<32, 64>(xp, rows, wp, bp, op, relu),
-            (32, 32) => gemm_kn::<32, 32>(xp, rows, wp, bp, op, relu),
-            (64, 32) => gemm_kn::<64, 32>(xp, rows, wp, bp, op, relu),
-            (64, 64) => gemm_kn::<64, 64>(xp, rows, wp, bp, op, relu),
-            _ => {
-                // Any other shape: the portable loops (not used by the networks).
-                super::gemm_portable(x, rows, w, bias, out, relu)
-            }
-        }
-    }
-
-    #[target_feature(enable = "avx2,fma")]
-    #[inline]
-    unsafe fn gemm_kn<const K: usize, const N: usize>(
-        x: *const f32,
-        rows: usize,
-        w: *const f32,
-        b: *const f32,
-        o: *mut f32,
-        relu: bool,
-    ) {
-        if relu {
-            gemm_knr::<K, N, true>(x, rows, w, b, o)
-        } else {
-            gemm_knr::<K, N, false>(x, rows, w, b, o)
-        }
-    }
-
-    #[target_feature(enable = "avx2,fma")]
-    #[inline]
-    unsafe fn gemm_knr<const K: usize, const N: usize, const RELU: bool>(
-        x: *const f32,
-        rows: usize,
-        w: *const f32,
-        b: *const f32,
-        o: *mut f32,
-    ) {
-        let mut cb = 0;
-        while cb < N {
-            let mut r = 0;
-            while r + ROWS <= rows {
-                block::<ROWS, K, N, RELU>(x.add(r * K), w.add(cb), b.add(cb), o.add(r * N + cb));
-                r += ROWS;
-            }
-            let (xr, orr) = (x.add(r * K), o.add(r * N + cb));
-            match rows - r {
-                0 => {}
-                1 => block::<1, K, N, RELU>(xr, w.add(cb), b.add(cb), orr),
-                2 => block::<2, K, N, RELU>(xr, w.add(cb), b.add(cb), orr),
-                3 => block::<3, K, N, RELU>(xr, w.add(cb), b.add(cb), orr),
-                _ => block::<4, K, N, RELU>(xr, w.add(cb), b.add(cb), orr),
-            }
-            cb += 16;
-        }
-    }
-
-    /// Rows per register block: 5 x 16 columns is 10 accumulators, 2 weight
-    /// vectors and the broadcasts (with 6 rows the compiler spilled one
-    /// accumulator every step; 5 measured the same speed, with room).
-    const ROWS: usize = 5;
-
-    /// `R` rows (stride `K`) times the `K x 16` weight block at `w` (row
-    /// stride `N`), plus the bias at `b`, into `o` (row stride `N`).
-    #[target_feature(enable = "avx2,fma")]
-    #[inline]
-    unsafe fn block<const R: usize, const K: usize, const N: usize, const RELU: bool>(
-        x: *const f32,
-        w: *const f32,
-        b: *const f32,
-        o: *mut f32,
-    ) {
-        let b0 = _mm256_loadu_ps(b);
-        let b1 = _mm256_loadu_ps(b.add(8));
-        let mut acc = [[b0, b1]; R];
-        for i in 0..K {
-            let w0 = _mm256_loadu_ps(w.add(i * N));
-            let w1 = _mm256_loadu_ps(w.add(i * N + 8));
-            for (r, a) in acc.iter_mut().enumerate() {
-                let v = _mm256_broadcast_ss(&*x.add(r * K + i));
-                a[0] = _mm256_fmadd_ps(v, w0, a[0]);
-                a[1] = _mm256_fmadd_ps(v, w1, a[1]);
-            }
-        }
-        for (r, a) in acc.iter().enumerate() {
-            let (mut v0, mut v1) = (a[0], a[1]);
-            if RELU {
-                let zero = _mm256_setzero_ps();
-                v0 = _mm256_max_ps(v0, zero);
-                v1 = _mm256_max_ps(v1, zero);
-            }
-            _mm256_storeu_ps(o.add(r * N), v0);
-            _mm256_storeu_ps(o.add(r * N + 8), v1);
-        }
-    }
-
-    /// `x = LayerNorm(x + y)` over rows of `D = 32` (four vectors a row).
-    #[target_feature(enable = "avx2,fma")]
-    #[inline]
-    unsafe fn add_norm(x: &mut [f32], y: &[f32], rows: usize, g: &[f32], b: &[f32]) {
-        assert!(x.len() >= rows * D && y.len() >= rows * D && g.len() == D && b.len() == D);
-        let (gp, bp) = (g.as_ptr(), b.as_ptr());
-        let gv = [
-            _mm256_loadu_ps(gp),
-            _mm256_loadu_ps(gp.add(8)),
-            _mm256_loadu_ps(gp.add(16)),
-            _mm256_loadu_ps(gp.add(24)),
-        ];
-        let bv = [
-            _mm256_loadu_ps(bp),
-            _mm256_loadu_ps(bp.add(8)),
-            _mm256_loadu_ps(bp.add(16)),
-            _mm256_loadu_ps(bp.add(24)),
-        ];
-        let inv_d = 1.0 / D as f32;
-        for r in 0..rows {
-            let xp = x.as_mut_ptr().add(r * D);
-            let yp = y.as_ptr().add(r * D);
-            let mut v = [_mm256_setzero_ps(); 4];
-            for c in 0..4 {
-                v[c] = _mm256_add_ps(
-                    _mm256_loadu_ps(xp.add(8 * c)),
-                    _mm256_loadu_ps(yp.add(8 * c)),
-                );
-            }
-            let s = _mm256_add_ps(_mm256_add_ps(v[0], v[1]), _mm256_add_ps(v[2], v[3]));
-            let mean = _mm256_set1_ps(hsum(s) * inv_d);
-            let mut d = [_mm256_setzero_ps(); 4];
-            for c in 0..4 {
-                d[c] = _mm256_sub_ps(v[c], mean);
-            }
-            let q = _mm256_fmadd_ps(
-                d[0],
-                d[0],
-                _mm256_fmadd_ps(
-                    d[1],
-                    d[1],
-                    _mm256_fmadd_ps(d[2], d[2], _mm256_mul_ps(d[3], d[3])),
-                ),
-            );
-            let inv = _mm256_set1_ps(1.0 / (hsum(q) * inv_d + 1e-5).sqrt());
-            for c in 0..4 {
-                let t = _mm256_mul_ps(d[c], inv);
-                _mm256_storeu_ps(xp.add(8 * c), _mm256_fmadd_ps(t, gv[c], bv[c]));
-            }
-        }
-    }
-
-    #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn gemm_entry(
-        x: &[f32],
-        rows: usize,
-        w: &Dense,
-        bias: &[f32],
-        out: &mut [f32],
-        relu: bool,
-    ) {
-        gemm(x, rows, w, bias, out, relu)
-    }
-
-    /// `exp(x)` lane by lane for `x <= 0` (Cephes' single-precision
-    /// polynomial, about 1 ulp; inputs below -87 give 0).
-    #[target_feature(enable = "avx2,fma")]
-    #[inline]
-    pub(super) unsafe fn exp_nonpositive(x: __m256) -> __m256 {
-        let lo = _mm256_set1_ps(-87.0);
-        let under = _mm256_cmp_ps(x, lo, _CMP_LT_OQ);
-        let x = _mm256_max_ps(x, lo);
-        let log2e = _mm256_set1_ps(std::f32::consts::LOG2_E);
-        let fx = _mm256_round_ps(
-            _mm256_mul_ps(x, log2e),
-            _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC,
-        );
-        let x = _mm256_fnmadd_ps(fx, _mm256_set1_ps(0.693_359_4), x);
-        let x = _mm256_fnmadd_ps(fx, _mm256_set1_ps(-2.121_944_4e-4), x);
-        let mut y = _mm256_set1_ps(1.987_569_1e-4);
-        y = _mm256_fmadd_ps(y, x, _mm256_set1_ps(1.398_199_9e-3));
-        y = _mm256_fmadd_ps(y, x, _mm256_set1_ps(8.333_452e-3));
-        y = _mm256_fmadd_ps(y, x, _mm256_set1_ps(4.166_579_6e-2));
-        y = _mm256_fmadd_ps(y, x, _mm256_set1_ps(1.666_666_5e-1));
-        y = _mm256_fmadd_ps(y, x, _mm256_set1_ps(0.5));
-        let x2 = _mm256_mul_ps(x, x);
-        y = _mm256_fmadd_ps(y, x2, _mm256_add_ps(x, _mm256_set1_ps(1.0)));
-        let e = _mm256_slli_epi32(
-            _mm256_add_epi32(_mm256_cvtps_epi32(fx), _mm256_set1_epi32(127)),
-            23,
-        );
-        let r = _mm256_mul_ps(y, _mm256_castsi256_ps(e));
-        _mm256_andnot_ps(under, r)
-    }
-
-    #[target_feature(enable = "avx2")]
-    #[inline]
-    unsafe fn hsum(v: __m256) -> f32 {
-        let m = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
-        let m = _mm_add_ps(m, _mm_movehl_ps(m, m));
-        let m = _mm_add_ss(m, _mm_shuffle_ps(m, m, 1));
-        _mm_cvtss_f32(m)
-    }
-
-    /// Transposes an 8 x 8 block held as 8 row vectors.
-    #[target_feature(enable = "avx2")]
-    #[inline]
-    unsafe fn transpose8(r: [__m256; 8]) -> [__m256; 8] {
-        let t0 = _mm256_unpacklo_ps(r[0], r[1]);
-        let t1 = _mm256_unpackhi_ps(r[0], r[1]);
-        let t2 = _mm256_unpacklo_ps(r[2], r[3]);
-        let t3 = _mm256_unpackhi_ps(r[2], r[3]);
-        let t4 = _mm256_unpacklo_ps(r[4], r[5]);
-        let t5 = _mm256_unpackhi_ps(r[4], r[5]);
-        let t6 = _mm256_unpacklo_ps(r[6], r[7]);
-        let t7 = _mm256_unpackhi_ps(r[6], r[7]);
-        let u0 = _mm256_shuffle_ps(t0, t2, 0x44);
-        let u1 = _mm256_shuffle_ps(t0, t2, 0xEE);
-        let u2 = _mm256_shuffle_ps(t1, t3, 0x44);
-        let u3 = _mm256_shuffle_ps(t1, t3, 0xEE);
-        let u4 = _mm256_shuffle_ps(t4, t6, 0x44);
-        let u5 = _mm256_shuffle_ps(t4, t6, 0xEE);
-        let u6 = _mm256_shuffle_ps(t5, t7, 0x44);
-        let u7 = _mm256_shuffle_ps(t5, t7, 0xEE);
-        [
-            _mm256_permute2f128_ps(u0, u4, 0x20),
-            _mm256_permute2f128_ps(u1, u5, 0x20),
-            _mm256_permute2f128_ps(u2, u6, 0x20),
-            _mm256_permute2f128_ps(u3, u7, 0x20),
-            _mm256_permute2f128_ps(u0, u4, 0x31),
-            _mm256_permute2f128_ps(u1, u5, 0x31),
-            _mm256_permute2f128_ps(u2, u6, 0x31),
-            _mm256_permute2f128_ps(u3, u7, 0x31),
-        ]
-    }
-
-    /// Attention of one set of `n <= 8` tokens with the queries across the
-    /// lanes: per head, the (transposed) queries give one score vector per
-    /// key (`n` x 8 broadcast FMAs), the softmax over keys is lane-wise
-    /// (vertical max and sum, one vectorised exponential per key), and the
-    /// weighted values are accumulated transposed and transposed back.
-    /// Lanes past `n` carry zeros and are never stored.
-    #[target_feature(enable = "avx2,fma")]
-    #[inline]
-    unsafe fn attention(qkv: &[f32], n: usize, att: &mut [f32]) {
-        assert!((1..=8).contains(&n) && qkv.len() >= n * QKV && att.len() >= n * D);
-        let scale = _mm256_set1_ps(1.0 / (DH as f32).sqrt());
-        let p = qkv.as_ptr();
-        let zero = _mm256_setzero_ps();
-        for h in 0..HEADS {
-            // qt[d]: lane i = query i's component d, scaled.
-            let mut rows = [zero; 8];
-            for i in 0..n {
-                rows[i] = _mm256_mul_ps(_mm256_loadu_ps(p.add(i * QKV + h * DH)), scale);
-            }
-            let qt = transpose8(rows);
-            // s[j]: lane i = score of query i against key j.
-            let mut s = [zero; 8];
-            for j in 0..n {
-                let k = p.add(j * QKV + D + h * DH);
-                let mut a = _mm256_mul_ps(qt[0], _mm256_broadcast_ss(&*k));
-                for d in 1..DH {
-                    a = _mm256_fmadd_ps(qt[d], _mm256_broadcast_ss(&*k.add(d)), a);
-                }
-                s[j] = a;
-            }
-            let mut mx = s[0];
-            for j in 1..n {
-                mx = _mm256_max_ps(mx, s[j]);
-            }
-            let mut sum = zero;
-            for j in 0..n {
-                s[j] = exp_nonpositive(_mm256_sub_ps(s[j], mx));
-                sum = _mm256_add_ps(sum, s[j]);
-            }
-            let inv = _mm256_div_ps(_mm256_set1_ps(1.0), sum);
-            // ot[d]: lane i = output component d of query i.
-            let mut ot = [zero; 8];
-            for j in 0..n {
-                let w = _mm256_mul_ps(s[j], inv);
-                let v = p.add(j * QKV + 2 * D + h * DH);
-                for d in 0..DH {
-                    ot[d] = _mm256_fmadd_ps(w, _mm256_broadcast_ss(&*v.add(d)), ot[d]);
-                }
-            }
-            let out = transpose8(ot);
-            for i in 0..n {
-                _mm256_storeu_ps(att.as_mut_ptr().add(i * D + h * DH), out[i]);
-            }
-        }
-    }
-}
+mod amx;
+#[cfg(target_arch = "x86_64")]
+mod avx2;
+#[cfg(target_arch = "x86_64")]
+mod avx512;
 
 #[cfg(test)]
 mod tests {
@@ -990,7 +750,7 @@ mod tests {
     #[test]
     fn vector_exp_matches_std() {
         #[cfg(target_arch = "x86_64")]
-        if Isa::detect() == Isa::Avx2Fma {
+        if Isa::detect() != Isa::Portable {
             use std::arch::x86_64::*;
             let xs: Vec<f32> = (0..2000).map(|i| -(i as f32) * 0.05).collect();
             for c in xs.chunks(8) {

@@ -1,0 +1,197 @@
+//! The AVX-512 kernels (fp32). Every function here requires a CPU with
+//! AVX-512F, AVX2 and FMA (callers check with [`super::Isa::detect`]).
+//! Attention stays on the AVX2 kernel: its eight lanes are the (at most
+//! eight) objects.
+
+use std::arch::x86_64::*;
+
+use super::*;
+
+pub(super) struct Avx512;
+
+impl Kernels for Avx512 {
+    #[inline(always)]
+    fn gemm(x: &[f32], rows: usize, w: &Dense, bias: &[f32], out: &mut [f32], relu: bool) {
+        // SAFETY: only reached from the `target_feature` entry points below.
+        unsafe { gemm(x, rows, w, bias, out, relu) }
+    }
+    #[inline(always)]
+    fn attention(qkv: &[f32], n: usize, att: &mut [f32]) {
+        // SAFETY: as above (AVX-512F CPUs have AVX2 and FMA; checked by `detect`).
+        unsafe { avx2::attention(qkv, n, att) }
+    }
+    #[inline(always)]
+    fn add_norm(x: &mut [f32], y: &[f32], rows: usize, g: &[f32], b: &[f32]) {
+        // SAFETY: as above.
+        unsafe { add_norm(x, y, rows, g, b) }
+    }
+}
+
+/// [`Tiled::tile`] with the AVX-512 kernels.
+#[target_feature(enable = "avx512f,avx2,fma")]
+pub(super) unsafe fn tile<X, N: Tiled<X>>(net: &N, x: &X, tile: Tile, s: &mut Scratch) {
+    net.tile::<Avx512>(x, tile, s)
+}
+
+#[target_feature(enable = "avx512f,avx2,fma")]
+pub(super) unsafe fn gemm_entry(
+    x: &[f32],
+    rows: usize,
+    w: &Dense,
+    bias: &[f32],
+    out: &mut [f32],
+    relu: bool,
+) {
+    gemm(x, rows, w, bias, out, relu)
+}
+
+/// `out = act(bias + x W)` in register blocks of [`ROWS`] rows x 32
+/// columns (two vectors), column block outer so the `k x 32` weight block
+/// stays in L1 while every row block passes over it; constant shapes as in
+/// the AVX2 kernel.
+#[target_feature(enable = "avx512f")]
+#[inline]
+pub(super) unsafe fn gemm(
+    x: &[f32],
+    rows: usize,
+    w: &Dense,
+    bias: &[f32],
+    out: &mut [f32],
+    relu: bool,
+) {
+    let (k, n) = (w.k, w.n);
+    assert!(bias.len() >= n);
+    assert!(x.len() >= rows * k && out.len() >= rows * n && w.wt.len() == k * n);
+    let (xp, wp, bp, op) = (x.as_ptr(), w.wt.as_ptr(), bias.as_ptr(), out.as_mut_ptr());
+    match (k, n) {
+        (32, 96) => gemm_kn::<32, 96>(xp, rows, wp, bp, op, relu),
+        (32, 64) => gemm_kn::<32, 64>(xp, rows, wp, bp, op, relu),
+        (32, 32) => gemm_kn::<32, 32>(xp, rows, wp, bp, op, relu),
+        (64, 32) => gemm_kn::<64, 32>(xp, rows, wp, bp, op, relu),
+        (64, 64) => gemm_kn::<64, 64>(xp, rows, wp, bp, op, relu),
+        // Any other shape: the portable loops (not used by the networks).
+        _ => super::gemm_portable(x, rows, w, bias, out, relu),
+    }
+}
+
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn gemm_kn<const K: usize, const N: usize>(
+    x: *const f32,
+    rows: usize,
+    w: *const f32,
+    b: *const f32,
+    o: *mut f32,
+    relu: bool,
+) {
+    if relu {
+        gemm_knr::<K, N, true>(x, rows, w, b, o)
+    } else {
+        gemm_knr::<K, N, false>(x, rows, w, b, o)
+    }
+}
+
+/// Rows per register block: 12 x 32 columns is 24 accumulators, 2 weight
+/// vectors and a broadcast, of the 32 vector registers.
+const ROWS: usize = 12;
+
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn gemm_knr<const K: usize, const N: usize, const RELU: bool>(
+    x: *const f32,
+    rows: usize,
+    w: *const f32,
+    b: *const f32,
+    o: *mut f32,
+) {
+    let mut cb = 0;
+    while cb < N {
+        let (wc, bc) = (w.add(cb), b.add(cb));
+        let mut r = 0;
+        while r + ROWS <= rows {
+            block::<ROWS, K, N, RELU>(x.add(r * K), wc, bc, o.add(r * N + cb));
+            r += ROWS;
+        }
+        // The rest in blocks of 8, 4, 2 and 1 rows.
+        let rest = rows - r;
+        if rest & 8 != 0 {
+            block::<8, K, N, RELU>(x.add(r * K), wc, bc, o.add(r * N + cb));
+            r += 8;
+        }
+        if rest & 4 != 0 {
+            block::<4, K, N, RELU>(x.add(r * K), wc, bc, o.add(r * N + cb));
+            r += 4;
+        }
+        if rest & 2 != 0 {
+            block::<2, K, N, RELU>(x.add(r * K), wc, bc, o.add(r * N + cb));
+            r += 2;
+        }
+        if rest & 1 != 0 {
+            block::<1, K, N, RELU>(x.add(r * K), wc, bc, o.add(r * N + cb));
+        }
+        cb += 32;
+    }
+}
+
+/// `R` rows (stride `K`) times the `K x 32` weight block at `w` (row
+/// stride `N`), plus the bias at `b`, into `o` (row stride `N`).
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn block<const R: usize, const K: usize, const N: usize, const RELU: bool>(
+    x: *const f32,
+    w: *const f32,
+    b: *const f32,
+    o: *mut f32,
+) {
+    let b0 = _mm512_loadu_ps(b);
+    let b1 = _mm512_loadu_ps(b.add(16));
+    let mut acc = [[b0, b1]; R];
+    for i in 0..K {
+        let w0 = _mm512_loadu_ps(w.add(i * N));
+        let w1 = _mm512_loadu_ps(w.add(i * N + 16));
+        for (r, a) in acc.iter_mut().enumerate() {
+            let v = _mm512_set1_ps(*x.add(r * K + i));
+            a[0] = _mm512_fmadd_ps(v, w0, a[0]);
+            a[1] = _mm512_fmadd_ps(v, w1, a[1]);
+        }
+    }
+    let zero = _mm512_setzero_ps();
+    for (r, a) in acc.iter().enumerate() {
+        let (mut v0, mut v1) = (a[0], a[1]);
+        if RELU {
+            v0 = _mm512_max_ps(v0, zero);
+            v1 = _mm512_max_ps(v1, zero);
+        }
+        _mm512_storeu_ps(o.add(r * N), v0);
+        _mm512_storeu_ps(o.add(r * N + 16), v1);
+    }
+}
+
+/// `x = LayerNorm(x + y)` over rows of `D = 32` (two vectors a row).
+#[target_feature(enable = "avx512f")]
+#[inline]
+pub(super) unsafe fn add_norm(x: &mut [f32], y: &[f32], rows: usize, g: &[f32], b: &[f32]) {
+    assert!(x.len() >= rows * D && y.len() >= rows * D && g.len() == D && b.len() == D);
+    let (g0, g1) = (
+        _mm512_loadu_ps(g.as_ptr()),
+        _mm512_loadu_ps(g.as_ptr().add(16)),
+    );
+    let (b0, b1) = (
+        _mm512_loadu_ps(b.as_ptr()),
+        _mm512_loadu_ps(b.as_ptr().add(16)),
+    );
+    let inv_d = 1.0 / D as f32;
+    for r in 0..rows {
+        let xp = x.as_mut_ptr().add(r * D);
+        let yp = y.as_ptr().add(r * D);
+        let v0 = _mm512_add_ps(_mm512_loadu_ps(xp), _mm512_loadu_ps(yp));
+        let v1 = _mm512_add_ps(_mm512_loadu_ps(xp.add(16)), _mm512_loadu_ps(yp.add(16)));
+        let mean = _mm512_set1_ps(_mm512_reduce_add_ps(_mm512_add_ps(v0, v1)) * inv_d);
+        let d0 = _mm512_sub_ps(v0, mean);
+        let d1 = _mm512_sub_ps(v1, mean);
+        let q = _mm512_fmadd_ps(d0, d0, _mm512_mul_ps(d1, d1));
+        let inv = _mm512_set1_ps(1.0 / (_mm512_reduce_add_ps(q) * inv_d + 1e-5).sqrt());
+        _mm512_storeu_ps(xp, _mm512_fmadd_ps(_mm512_mul_ps(d0, inv), g0, b0));
+        _mm512_storeu_ps(xp.add(16), _mm512_fmadd_ps(_mm512_mul_ps(d1, inv), g1, b1));
+    }
+}
