@@ -290,7 +290,13 @@ fn bench_learner_writes_the_documented_keys() {
     bench(
         "learner --model conv --batch 8 --updates 1 --device cpu",
         "| update (s) |",
-        &["update_s", "updates_per_s", "act_s"],
+        &[
+            "update_s",
+            "updates_per_s",
+            "act_s",
+            "target_bf16_s",
+            "bf16_greedy_agreement",
+        ],
     );
     let (ok, _, stderr) = run(&["bench", "learner", "--model", "transformer-xl"]);
     assert!(!ok && stderr.contains("unknown model"), "{stderr}");

@@ -293,3 +293,53 @@ fn the_learner_seed_fixes_the_initial_network() {
     assert_eq!(params(7), params(7));
     assert_ne!(params(7), params(8));
 }
+
+/// The target max is fp32 unless asked; asking for bf16 works only where
+/// the CPU has AMX-BF16 (and is refused, naming the field, elsewhere); with
+/// it the agreement with fp32 is measured, and fp32 comes back on request.
+#[test]
+fn the_target_precision_is_fp32_unless_bf16_is_asked_and_possible() {
+    use learner::dqn::TargetPrecision;
+    let mut rng = seeded(5);
+    let net = NetConfig::new(ModelKind::Fusion, ActionSetKind::Paper);
+    let mut dqn = cpu_dqn(net, DqnConfig::default());
+    assert_eq!(dqn.target_precision(), TargetPrecision::Fp32);
+    let (obs, next, ar) = transitions(&mut rng, 8, dqn.online.num_actions());
+    let b = batch(&obs, &next, &ar, &dqn);
+    assert!(
+        dqn.target_agreement(&b).is_none(),
+        "nothing to compare in fp32"
+    );
+    let fp32 = dqn.targets(&b);
+    match dqn.set_target_precision(TargetPrecision::Bf16) {
+        Ok(()) => {
+            assert!(qnet::fused::Isa::amx_bf16().is_some());
+            assert_eq!(dqn.target_precision(), TargetPrecision::Bf16);
+            let a = dqn.target_agreement(&b).expect("bf16 is on");
+            assert!(
+                (0.0..=1.0).contains(&a.greedy) && a.max_abs_error < 0.05,
+                "{a:?}"
+            );
+            let d = (dqn.targets(&b) - &fp32).abs().max().double_value(&[]);
+            assert!(d > 0.0 && d < 0.05, "bf16 targets differ by {d}");
+            // The agreement check leaves bf16 on.
+            assert_eq!(dqn.target_precision(), TargetPrecision::Bf16);
+            dqn.set_target_precision(TargetPrecision::Fp32).unwrap();
+            let d = (dqn.targets(&b) - &fp32).abs().max().double_value(&[]);
+            assert_eq!(d, 0.0, "fp32 again");
+        }
+        Err(e) => {
+            assert!(qnet::fused::Isa::amx_bf16().is_none());
+            assert!(e.to_string().contains("target_precision"), "{e}");
+            assert_eq!(dqn.target_precision(), TargetPrecision::Fp32);
+        }
+    }
+    // The config refuses unknown names.
+    let cfg = |v: &str| {
+        serde_json::from_str::<learner::worker::LearnerConfig>(&format!(
+            "{{\"target_precision\": \"{v}\"}}"
+        ))
+    };
+    assert_eq!(cfg("bf16").unwrap().target_precision, TargetPrecision::Bf16);
+    assert!(cfg("fp16").is_err());
+}

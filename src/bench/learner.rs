@@ -3,13 +3,14 @@
 use std::time::Instant;
 
 use qnet::batch::synthetic_observation;
+use qnet::fused::Isa;
 use qnet::{ModelKind, NetConfig, QNet, Scoring};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use sim::actions::ActionSetKind;
 use tch::{Device, Kind, Tensor};
 
-use learner::dqn::{Batch, Dqn, DqnConfig, TransitionRef};
+use learner::dqn::{Batch, Dqn, DqnConfig, TargetPrecision, TransitionRef};
 use learner::error::Result;
 
 /// Benchmark settings.
@@ -60,6 +61,18 @@ pub struct LearnerBench {
     /// product in libtorch, and a 1024 x 1024 bf16 one (far slower where the CPU has no bf16 arithmetic).
     pub sgemm_gflops: f64,
     pub bf16_gemm_gflops: f64,
+    /// Where the default kernels are AVX-512: the target max with the AVX2
+    /// ones (the kernels before), in the same run.
+    pub target_avx2_s: Option<f64>,
+    /// With AMX-BF16 (`learner.target_precision = "bf16"`): the update and
+    /// the target max with the bf16 target max, and on this batch's next
+    /// states the share whose greedy action agrees with fp32 and the
+    /// largest error of the max (synthetic observations; BENCHMARKS.md has
+    /// the agreement on real replay batches from a training run).
+    pub update_bf16_s: Option<f64>,
+    pub target_bf16_s: Option<f64>,
+    pub bf16_greedy_agreement: Option<f64>,
+    pub bf16_max_abs_error: Option<f64>,
 }
 
 /// FLOPs of scoring one observation's every motion, 8 objects (multiply-adds x 2).
@@ -136,6 +149,44 @@ pub fn run(p: LearnerBenchParams) -> Result<LearnerBench> {
     };
     let act_s = time_acts(&dqn.online)?;
     let scoring = format!("{:?}", dqn.target.scoring());
+    let time_targets = |dqn: &Dqn| {
+        let _ = dqn.targets(&batch);
+        let t = Instant::now();
+        for _ in 0..n {
+            let _ = dqn.targets(&batch);
+        }
+        t.elapsed().as_secs_f64() / n as f64
+    };
+    let exact = dqn.target.scoring();
+    let target_avx2_s = (exact == Scoring::Fused(Isa::Avx512)).then(|| {
+        dqn.target.set_scoring(Scoring::Fused(Isa::Avx2Fma));
+        let s = time_targets(&dqn);
+        dqn.target.set_scoring(exact);
+        s
+    });
+    let (mut update_bf16_s, mut target_bf16_s, mut agreement) = (None, None, None);
+    if p.device == Device::Cpu && Isa::amx_bf16().is_some() {
+        let before = dqn.online.var_store().variables();
+        let snapshot: Vec<(String, Tensor)> =
+            before.iter().map(|(k, v)| (k.clone(), v.copy())).collect();
+        dqn.set_target_precision(TargetPrecision::Bf16)?;
+        target_bf16_s = Some(time_targets(&dqn));
+        agreement = dqn.target_agreement(&batch);
+        let t = Instant::now();
+        for _ in 0..n {
+            dqn.update(&batch)?;
+        }
+        update_bf16_s = Some(t.elapsed().as_secs_f64() / n as f64);
+        dqn.set_target_precision(TargetPrecision::Fp32)?;
+        // The libtorch comparison below starts from the same parameters.
+        tch::no_grad(|| {
+            for (k, mut v) in dqn.online.var_store().variables() {
+                if let Some((_, s)) = snapshot.iter().find(|(n, _)| *n == k) {
+                    v.copy_(s);
+                }
+            }
+        });
+    }
     // The libtorch path, for comparison.
     dqn.target.set_scoring(Scoring::Libtorch);
     dqn.online.set_scoring(Scoring::Libtorch);
@@ -171,5 +222,10 @@ pub fn run(p: LearnerBenchParams) -> Result<LearnerBench> {
         target_libtorch_gflops: target_gflop / target_libtorch_s,
         sgemm_gflops: gemm_gflops(4096, Kind::Float),
         bf16_gemm_gflops: gemm_gflops(1024, Kind::BFloat16),
+        target_avx2_s,
+        update_bf16_s,
+        target_bf16_s,
+        bf16_greedy_agreement: agreement.map(|a| a.greedy),
+        bf16_max_abs_error: agreement.map(|a| a.max_abs_error),
     })
 }

@@ -343,6 +343,22 @@ pub(crate) fn bench_learner(a: BenchLearnerArgs) -> Result<()> {
         "| anchors: fp32 SGEMM 4096 / bf16 GEMM 1024 in libtorch (GFLOP/s) | {:.1} / {:.1} |",
         r.sgemm_gflops, r.bf16_gemm_gflops
     );
+    if let Some(s) = r.target_avx2_s {
+        println!("| target max, AVX2 kernels (s) | {s:.4} |");
+    }
+    match (r.update_bf16_s, r.target_bf16_s) {
+        (Some(u), Some(t)) => {
+            println!("| update, bf16 target max (s) | {u:.4} |");
+            println!("| target max, bf16 on AMX (s) | {t:.4} |");
+            if let (Some(a), Some(e)) = (r.bf16_greedy_agreement, r.bf16_max_abs_error) {
+                println!(
+                    "| bf16 vs fp32 on this batch: greedy agreement / largest max error | {:.3} / {e:.2e} |",
+                    a
+                );
+            }
+        }
+        _ => println!("| bf16 target max | not measured (needs the CPU and AMX-BF16) |"),
+    }
     if let Some(path) = a.json {
         std::fs::write(&path, serde_json::to_string_pretty(&r)?)
             .with_context(|| format!("writing {}", path.display()))?;

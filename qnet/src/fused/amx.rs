@@ -77,8 +77,8 @@ impl Kernels for Amx {
     }
     #[inline(always)]
     fn attention(qkv: &[f32], n: usize, att: &mut [f32]) {
-        // SAFETY: as above (AMX CPUs have AVX2 and FMA).
-        unsafe { avx2::attention(qkv, n, att) }
+        // SAFETY: as above (AMX CPUs have AVX-512F, AVX2 and FMA).
+        unsafe { avx512::attention(qkv, n, att) }
     }
     #[inline(always)]
     fn add_norm(x: &mut [f32], y: &[f32], rows: usize, g: &[f32], b: &[f32]) {
@@ -107,7 +107,11 @@ pub(super) unsafe fn tile<X, N: Tiled<X>>(net: &N, x: &X, tile: Tile, s: &mut Sc
 unsafe fn gemm(x: &[f32], rows: usize, w: &Dense, bias: &[f32], out: &mut [f32], relu: bool) {
     let (k, n) = (w.k, w.n);
     let padded = rows.div_ceil(TR) * TR;
-    if !(k == 32 || k == 64) || !n.is_multiple_of(32) || w.bf16.len() != k * n || padded > TILE_TOKENS {
+    if !(k == 32 || k == 64)
+        || !n.is_multiple_of(32)
+        || w.bf16.len() != k * n
+        || padded > TILE_TOKENS
+    {
         return avx512::gemm(x, rows, w, bias, out, relu);
     }
     assert!(bias.len() >= n && x.len() >= rows * k && out.len() >= padded * n);

@@ -251,7 +251,7 @@ unsafe fn hsum(v: __m256) -> f32 {
 /// Transposes an 8 x 8 block held as 8 row vectors.
 #[target_feature(enable = "avx2")]
 #[inline]
-unsafe fn transpose8(r: [__m256; 8]) -> [__m256; 8] {
+pub(super) unsafe fn transpose8(r: [__m256; 8]) -> [__m256; 8] {
     let t0 = _mm256_unpacklo_ps(r[0], r[1]);
     let t1 = _mm256_unpackhi_ps(r[0], r[1]);
     let t2 = _mm256_unpacklo_ps(r[2], r[3]);

@@ -1,7 +1,8 @@
 //! The AVX-512 kernels (fp32). Every function here requires a CPU with
 //! AVX-512F, AVX2 and FMA (callers check with [`super::Isa::detect`]).
-//! Attention stays on the AVX2 kernel: its eight lanes are the (at most
-//! eight) objects.
+
+// Index loops on purpose, as in the AVX2 kernels.
+#![allow(clippy::needless_range_loop)]
 
 use std::arch::x86_64::*;
 
@@ -17,8 +18,8 @@ impl Kernels for Avx512 {
     }
     #[inline(always)]
     fn attention(qkv: &[f32], n: usize, att: &mut [f32]) {
-        // SAFETY: as above (AVX-512F CPUs have AVX2 and FMA; checked by `detect`).
-        unsafe { avx2::attention(qkv, n, att) }
+        // SAFETY: as above.
+        unsafe { attention(qkv, n, att) }
     }
     #[inline(always)]
     fn add_norm(x: &mut [f32], y: &[f32], rows: usize, g: &[f32], b: &[f32]) {
@@ -194,4 +195,131 @@ pub(super) unsafe fn add_norm(x: &mut [f32], y: &[f32], rows: usize, g: &[f32], 
         _mm512_storeu_ps(xp, _mm512_fmadd_ps(_mm512_mul_ps(d0, inv), g0, b0));
         _mm512_storeu_ps(xp.add(16), _mm512_fmadd_ps(_mm512_mul_ps(d1, inv), g1, b1));
     }
+}
+
+/// `exp(x)` lane by lane for `x <= 0`: the AVX2 kernel's polynomial on 16
+/// lanes (inputs below -87 give 0).
+#[target_feature(enable = "avx512f")]
+#[inline]
+pub(super) unsafe fn exp_nonpositive(x: __m512) -> __m512 {
+    let lo = _mm512_set1_ps(-87.0);
+    let keep = _mm512_cmp_ps_mask(x, lo, _CMP_GE_OQ);
+    let x = _mm512_max_ps(x, lo);
+    let fx = _mm512_roundscale_ps(
+        _mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E)),
+        _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC,
+    );
+    let x = _mm512_fnmadd_ps(fx, _mm512_set1_ps(0.693_359_4), x);
+    let x = _mm512_fnmadd_ps(fx, _mm512_set1_ps(-2.121_944_4e-4), x);
+    let mut y = _mm512_set1_ps(1.987_569_1e-4);
+    y = _mm512_fmadd_ps(y, x, _mm512_set1_ps(1.398_199_9e-3));
+    y = _mm512_fmadd_ps(y, x, _mm512_set1_ps(8.333_452e-3));
+    y = _mm512_fmadd_ps(y, x, _mm512_set1_ps(4.166_579_6e-2));
+    y = _mm512_fmadd_ps(y, x, _mm512_set1_ps(1.666_666_5e-1));
+    y = _mm512_fmadd_ps(y, x, _mm512_set1_ps(0.5));
+    let x2 = _mm512_mul_ps(x, x);
+    y = _mm512_fmadd_ps(y, x2, _mm512_add_ps(x, _mm512_set1_ps(1.0)));
+    let e = _mm512_slli_epi32::<23>(_mm512_add_epi32(
+        _mm512_cvtps_epi32(fx),
+        _mm512_set1_epi32(127),
+    ));
+    _mm512_maskz_mov_ps(keep, _mm512_mul_ps(y, _mm512_castsi512_ps(e)))
+}
+
+/// Attention of one set of `n <= 8` tokens, two heads at a time: as the
+/// AVX2 kernel (queries across the lanes, softmax over keys lane-wise),
+/// with head `h` in lanes 0-7 and head `h + 1` in lanes 8-15. A key's (or
+/// value's) component `d` of both heads reaches its half by one permute.
+#[target_feature(enable = "avx512f,avx2,fma")]
+#[inline]
+pub(super) unsafe fn attention(qkv: &[f32], n: usize, att: &mut [f32]) {
+    assert!((1..=8).contains(&n) && qkv.len() >= n * QKV && att.len() >= n * D);
+    let scale = _mm256_set1_ps(1.0 / (DH as f32).sqrt());
+    let p = qkv.as_ptr();
+    let zero = _mm512_setzero_ps();
+    // idx[d]: component d of the first head in lanes 0-7, of the second in 8-15.
+    let idx: [__m512i; DH] = std::array::from_fn(|d| {
+        _mm512_setr_epi32(
+            d as i32,
+            d as i32,
+            d as i32,
+            d as i32,
+            d as i32,
+            d as i32,
+            d as i32,
+            d as i32,
+            (DH + d) as i32,
+            (DH + d) as i32,
+            (DH + d) as i32,
+            (DH + d) as i32,
+            (DH + d) as i32,
+            (DH + d) as i32,
+            (DH + d) as i32,
+            (DH + d) as i32,
+        )
+    });
+    for h in (0..HEADS).step_by(2) {
+        // qt[d]: lane i = query i's component d (first head), lane 8 + i the
+        // same for the second head; scaled.
+        let mut r0 = [_mm256_setzero_ps(); 8];
+        let mut r1 = [_mm256_setzero_ps(); 8];
+        for i in 0..n {
+            r0[i] = _mm256_mul_ps(_mm256_loadu_ps(p.add(i * QKV + h * DH)), scale);
+            r1[i] = _mm256_mul_ps(_mm256_loadu_ps(p.add(i * QKV + (h + 1) * DH)), scale);
+        }
+        let (t0, t1) = (avx2::transpose8(r0), avx2::transpose8(r1));
+        let qt: [__m512; DH] = std::array::from_fn(|d| join(t0[d], t1[d]));
+        // s[j]: lane i = score of query i against key j (per half).
+        let mut s = [zero; 8];
+        for j in 0..n {
+            let kv = _mm512_loadu_ps(p.add(j * QKV + D + h * DH));
+            let mut a = _mm512_mul_ps(qt[0], _mm512_permutexvar_ps(idx[0], kv));
+            for d in 1..DH {
+                a = _mm512_fmadd_ps(qt[d], _mm512_permutexvar_ps(idx[d], kv), a);
+            }
+            s[j] = a;
+        }
+        let mut mx = s[0];
+        for j in 1..n {
+            mx = _mm512_max_ps(mx, s[j]);
+        }
+        let mut sum = zero;
+        for j in 0..n {
+            s[j] = exp_nonpositive(_mm512_sub_ps(s[j], mx));
+            sum = _mm512_add_ps(sum, s[j]);
+        }
+        let inv = _mm512_div_ps(_mm512_set1_ps(1.0), sum);
+        // ot[d]: lane i = output component d of query i (per half).
+        let mut ot = [zero; DH];
+        for j in 0..n {
+            let w = _mm512_mul_ps(s[j], inv);
+            let vv = _mm512_loadu_ps(p.add(j * QKV + 2 * D + h * DH));
+            for d in 0..DH {
+                ot[d] = _mm512_fmadd_ps(w, _mm512_permutexvar_ps(idx[d], vv), ot[d]);
+            }
+        }
+        let lo = avx2::transpose8(std::array::from_fn(|d| _mm512_castps512_ps256(ot[d])));
+        let hi = avx2::transpose8(std::array::from_fn(|d| high(ot[d])));
+        for i in 0..n {
+            _mm256_storeu_ps(att.as_mut_ptr().add(i * D + h * DH), lo[i]);
+            _mm256_storeu_ps(att.as_mut_ptr().add(i * D + (h + 1) * DH), hi[i]);
+        }
+    }
+}
+
+/// `lo` in lanes 0-7, `hi` in lanes 8-15.
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn join(lo: __m256, hi: __m256) -> __m512 {
+    _mm512_castpd_ps(_mm512_insertf64x4::<1>(
+        _mm512_castps_pd(_mm512_castps256_ps512(lo)),
+        _mm256_castps_pd(hi),
+    ))
+}
+
+/// Lanes 8-15.
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn high(v: __m512) -> __m256 {
+    _mm256_castpd_ps(_mm512_extractf64x4_pd::<1>(_mm512_castps_pd(v)))
 }
