@@ -38,6 +38,15 @@ pub struct TargetAgreement {
     pub greedy: f64,
     /// Largest difference of the max over all actions.
     pub max_abs_error: f64,
+    /// Share of next states whose best two fp32 Q-values are within
+    /// [`TargetAgreement::NEAR_TIE`] of each other: there the greedy action
+    /// is decided below bf16's precision.
+    pub near_ties: f64,
+}
+
+impl TargetAgreement {
+    /// The Q-value gap [`TargetAgreement::near_ties`] counts as a tie.
+    pub const NEAR_TIE: f64 = 1e-3;
 }
 
 /// Learner hyper-parameters; the defaults are DESIGN.md's.
@@ -257,14 +266,19 @@ impl Dqn {
         self.target.set_scoring(self.online.scoring());
         let q = self.target.q_values(next);
         self.target.set_scoring(low);
+        let share = |t: Tensor| t.to_kind(Kind::Float).mean(Kind::Float).double_value(&[]);
         let same = q_low.argmax(1, false).eq_tensor(&q.argmax(1, false));
         let err = (q_low.amax([1], false) - q.amax([1], false)).abs().max();
+        let near_ties = if q.size()[1] < 2 {
+            0.0
+        } else {
+            let (top, _) = q.topk(2, 1, true, true);
+            share((top.select(1, 0) - top.select(1, 1)).lt(TargetAgreement::NEAR_TIE))
+        };
         Some(TargetAgreement {
-            greedy: same
-                .to_kind(Kind::Float)
-                .mean(Kind::Float)
-                .double_value(&[]),
+            greedy: share(same),
             max_abs_error: err.double_value(&[]),
+            near_ties,
         })
     }
 

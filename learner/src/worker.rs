@@ -307,6 +307,7 @@ pub fn run(
                     iteration = dqn.iteration,
                     greedy_agreement = a.greedy,
                     max_abs_error = a.max_abs_error,
+                    near_ties = a.near_ties,
                     "bf16 target max against fp32"
                 );
                 st.bf16_greedy_agreement = Some(a.greedy);

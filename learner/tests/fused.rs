@@ -146,10 +146,11 @@ fn the_bf16_target_max_agrees_with_fp32_on_real_observations() {
         let b = ObsBatch::from_observations(&refs, 7, Device::Cpu).unwrap();
         let scale = dqn.online.q_values(&b).abs().max().double_value(&[]);
         eprintln!(
-            "{name}: {} states, greedy agreement {:.3}, max error {:.2e} (TD targets {dy:.2e}, |Q| up to {scale:.3})",
+            "{name}: {} states, greedy agreement {:.3}, max error {:.2e} (TD targets {dy:.2e}, |Q| up to {scale:.3}), near ties {:.3}",
             obs.len() - 1,
             a.greedy,
-            a.max_abs_error
+            a.max_abs_error,
+            a.near_ties
         );
         assert!(
             dy <= 1e-2 * scale.max(1e-3),
