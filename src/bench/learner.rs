@@ -166,9 +166,6 @@ pub fn run(p: LearnerBenchParams) -> Result<LearnerBench> {
     });
     let (mut update_bf16_s, mut target_bf16_s, mut agreement) = (None, None, None);
     if p.device == Device::Cpu && Isa::amx_bf16().is_some() {
-        let before = dqn.online.var_store().variables();
-        let snapshot: Vec<(String, Tensor)> =
-            before.iter().map(|(k, v)| (k.clone(), v.copy())).collect();
         dqn.set_target_precision(TargetPrecision::Bf16)?;
         target_bf16_s = Some(time_targets(&dqn));
         agreement = dqn.target_agreement(&batch);
@@ -178,14 +175,6 @@ pub fn run(p: LearnerBenchParams) -> Result<LearnerBench> {
         }
         update_bf16_s = Some(t.elapsed().as_secs_f64() / n as f64);
         dqn.set_target_precision(TargetPrecision::Fp32)?;
-        // The libtorch comparison below starts from the same parameters.
-        tch::no_grad(|| {
-            for (k, mut v) in dqn.online.var_store().variables() {
-                if let Some((_, s)) = snapshot.iter().find(|(n, _)| *n == k) {
-                    v.copy_(s);
-                }
-            }
-        });
     }
     // The libtorch path, for comparison.
     dqn.target.set_scoring(Scoring::Libtorch);

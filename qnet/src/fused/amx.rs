@@ -98,9 +98,11 @@ pub(super) unsafe fn tile<X, N: Tiled<X>>(net: &N, x: &X, tile: Tile, s: &mut Sc
 
 /// `out = act(bias + bf16(x) bf16(W))` for `rows` rows: the input rows
 /// rounded to bf16 into 16-row tiles (the last one padded with zero rows),
-/// 32 output columns at a time from two accumulator tiles that start from
-/// the bias (a tile loaded with row stride 0). `out` is written in whole
-/// tiles: it must hold `rows` rounded up to 16 rows. Shapes other than `k`
+/// accumulator tiles started from the bias (a tile loaded with row stride
+/// 0), two row blocks per pass where there are two, and two 16-column
+/// blocks (`k` = 32) or one with both 32-row chunks of `W` (`k` = 64).
+/// `out` is written in whole tiles: it must hold `rows` rounded up to 16
+/// rows (the rows past `rows` are left meaningless). Shapes other than `k`
 /// in {32, 64} and `n` a multiple of 32 go to the AVX-512 kernel.
 #[target_feature(enable = "avx512f,avx512bf16,avx512bw")]
 #[inline]
