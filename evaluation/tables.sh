@@ -15,6 +15,10 @@ methods=naive,heuristic,rrt-connect,learned
     --piles-dir .cache/eval-piles --json evaluation/table1.json --png evaluation/table1.png
 "$BIN" eval --method "$methods" --checkpoint "$LEARNED" --valid 600 --noise \
     --piles-dir .cache/eval-piles --json evaluation/table2.json --png evaluation/table2.png
+# Table II's methods again with the fusion-lite trained with pose noise
+# (2026-12-17: run on freshly generated piles, see EVALUATION.md).
+"$BIN" eval --method "$methods" --checkpoint "$LEARNED,policies/fusion-lite-noise" --valid 600 --noise \
+    --piles-dir .cache/eval-piles --json evaluation/table2-noise-trained.json --png evaluation/table2-noise-trained.png
 # The same-budget comparison (3 000 iterations).
 "$BIN" eval --method heuristic,rrt-connect,learned --checkpoint "$SAME_BUDGET" --valid 600 \
     --piles-dir .cache/eval-piles --json evaluation/budget3k-table1.json --png evaluation/budget3k-table1.png
