@@ -254,14 +254,14 @@ impl Dqn {
 
     /// With a bf16 target max: how it agrees with fp32 (the online
     /// network's scoring) on the next states of `batch`; `None` in fp32 or
-    /// when every transition is terminal. Costs one more fp32 pass over
-    /// every action of those states.
+    /// when every transition is terminal. Costs two passes over every
+    /// action of those states (bf16 and fp32); leaves bf16 on.
     pub fn target_agreement(&mut self, batch: &Batch) -> Option<TargetAgreement> {
         let next = batch.next_obs.as_ref()?;
-        let low = self.target.scoring();
         if self.target_precision() == TargetPrecision::Fp32 {
             return None;
         }
+        let low = self.target.scoring();
         let q_low = self.target.q_values(next);
         self.target.set_scoring(self.online.scoring());
         let q = self.target.q_values(next);
