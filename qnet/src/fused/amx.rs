@@ -69,23 +69,7 @@ const CONFIG: TileConfig = TileConfig {
 
 pub(super) struct Amx;
 
-impl Kernels for Amx {
-    #[inline(always)]
-    fn gemm(x: &[f32], rows: usize, w: &Dense, bias: &[f32], out: &mut [f32], relu: bool) {
-        // SAFETY: only reached from `tile` below, which checked AMX.
-        unsafe { gemm(x, rows, w, bias, out, relu) }
-    }
-    #[inline(always)]
-    fn attention(qkv: &[f32], n: usize, att: &mut [f32]) {
-        // SAFETY: as above (AMX CPUs have AVX-512F, AVX2 and FMA).
-        unsafe { avx512::attention(qkv, n, att) }
-    }
-    #[inline(always)]
-    fn add_norm(x: &mut [f32], y: &[f32], rows: usize, g: &[f32], b: &[f32]) {
-        // SAFETY: as above.
-        unsafe { avx512::add_norm(x, y, rows, g, b) }
-    }
-}
+forward_kernels!(Amx, gemm, avx512::attention, avx512::add_norm);
 
 /// [`Tiled::tile`] with bf16 matrix products; sets the tile configuration
 /// for this thread and releases it after.

@@ -12,23 +12,7 @@ use super::*;
 
 struct Avx2;
 
-impl Kernels for Avx2 {
-    #[inline(always)]
-    fn gemm(x: &[f32], rows: usize, w: &Dense, bias: &[f32], out: &mut [f32], relu: bool) {
-        // SAFETY: only reached from the `target_feature` entry points below.
-        unsafe { gemm(x, rows, w, bias, out, relu) }
-    }
-    #[inline(always)]
-    fn attention(qkv: &[f32], n: usize, att: &mut [f32]) {
-        // SAFETY: as above.
-        unsafe { attention(qkv, n, att) }
-    }
-    #[inline(always)]
-    fn add_norm(x: &mut [f32], y: &[f32], rows: usize, g: &[f32], b: &[f32]) {
-        // SAFETY: as above.
-        unsafe { add_norm(x, y, rows, g, b) }
-    }
-}
+forward_kernels!(Avx2, gemm, attention, add_norm);
 
 /// [`Tiled::tile`] with the AVX2 kernels.
 #[target_feature(enable = "avx2,fma")]

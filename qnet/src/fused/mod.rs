@@ -533,7 +533,35 @@ pub fn time_gemm(isa: Isa, rows: usize, k: usize, n: usize, reps: usize) -> f64 
     t.elapsed().as_secs_f64()
 }
 
-/// The two kernels whose fast versions need intrinsics.
+/// `impl Kernels for $name` forwarding each kernel to the given
+/// `target_feature` functions. Only for the instruction-set modules, whose
+/// `tile` entry point (with those features enabled, and called only where
+/// the CPU has them) is the one way their kernels are reached.
+#[cfg(target_arch = "x86_64")]
+macro_rules! forward_kernels {
+    ($name:ident, $gemm:path, $attention:path, $add_norm:path) => {
+        impl Kernels for $name {
+            #[inline(always)]
+            fn gemm(x: &[f32], rows: usize, w: &Dense, bias: &[f32], out: &mut [f32], relu: bool) {
+                // SAFETY: only reached from the module's `target_feature`
+                // entry point, on a CPU with those features.
+                unsafe { $gemm(x, rows, w, bias, out, relu) }
+            }
+            #[inline(always)]
+            fn attention(qkv: &[f32], n: usize, att: &mut [f32]) {
+                // SAFETY: as above.
+                unsafe { $attention(qkv, n, att) }
+            }
+            #[inline(always)]
+            fn add_norm(x: &mut [f32], y: &[f32], rows: usize, g: &[f32], b: &[f32]) {
+                // SAFETY: as above.
+                unsafe { $add_norm(x, y, rows, g, b) }
+            }
+        }
+    };
+}
+
+/// The kernels whose fast versions need intrinsics.
 trait Kernels {
     /// `out[r] = act(bias + x[r] W)` for `rows` rows; `x`: `rows x k`,
     /// `out`: `rows x n`.
@@ -544,6 +572,13 @@ trait Kernels {
     /// `x = LayerNorm(x + y)` over `rows` rows of `D`.
     fn add_norm(x: &mut [f32], y: &[f32], rows: usize, g: &[f32], b: &[f32]);
 }
+
+#[cfg(target_arch = "x86_64")]
+mod amx;
+#[cfg(target_arch = "x86_64")]
+mod avx2;
+#[cfg(target_arch = "x86_64")]
+mod avx512;
 
 struct Portable;
 
@@ -735,13 +770,6 @@ fn flat_tile<K: Kernels>(net: &FlatNet, x: &FlatInputs, tile: Tile, s: &mut Scra
         }
     }
 }
-
-#[cfg(target_arch = "x86_64")]
-mod amx;
-#[cfg(target_arch = "x86_64")]
-mod avx2;
-#[cfg(target_arch = "x86_64")]
-mod avx512;
 
 #[cfg(test)]
 mod tests {
