@@ -126,19 +126,26 @@ pub fn run(p: LearnerBenchParams) -> Result<LearnerBench> {
         })
         .collect();
     let batch = Batch::new(&ts, 7, n, p.device)?;
-    dqn.update(&batch)?; // warm-up
     let n = p.updates.max(1);
-    let t = Instant::now();
-    for _ in 0..n {
+    // Mean seconds of one update, and of one target max (after a warm-up each).
+    let time_updates = |dqn: &mut Dqn| -> Result<f64> {
         dqn.update(&batch)?;
-    }
-    let total = t.elapsed().as_secs_f64();
-    let t = Instant::now();
-    for _ in 0..n {
+        let t = Instant::now();
+        for _ in 0..n {
+            dqn.update(&batch)?;
+        }
+        Ok(t.elapsed().as_secs_f64() / n as f64)
+    };
+    let time_targets = |dqn: &Dqn| {
         let _ = dqn.targets(&batch);
-    }
-    let target_s = t.elapsed().as_secs_f64();
-    let updates = n as f64;
+        let t = Instant::now();
+        for _ in 0..n {
+            let _ = dqn.targets(&batch);
+        }
+        t.elapsed().as_secs_f64() / n as f64
+    };
+    let update_s = time_updates(&mut dqn)?;
+    let target_s = time_targets(&dqn);
     let time_acts = |net: &QNet| -> Result<f64> {
         net.q_values_one(&obs[0])?; // warm-up
         let t = Instant::now();
@@ -149,14 +156,6 @@ pub fn run(p: LearnerBenchParams) -> Result<LearnerBench> {
     };
     let act_s = time_acts(&dqn.online)?;
     let scoring = format!("{:?}", dqn.target.scoring());
-    let time_targets = |dqn: &Dqn| {
-        let _ = dqn.targets(&batch);
-        let t = Instant::now();
-        for _ in 0..n {
-            let _ = dqn.targets(&batch);
-        }
-        t.elapsed().as_secs_f64() / n as f64
-    };
     let exact = dqn.target.scoring();
     let target_avx2_s = (exact == Scoring::Fused(Isa::Avx512)).then(|| {
         dqn.target.set_scoring(Scoring::Fused(Isa::Avx2Fma));
@@ -169,28 +168,18 @@ pub fn run(p: LearnerBenchParams) -> Result<LearnerBench> {
         dqn.set_target_precision(TargetPrecision::Bf16)?;
         target_bf16_s = Some(time_targets(&dqn));
         agreement = dqn.target_agreement(&batch);
-        let t = Instant::now();
-        for _ in 0..n {
-            dqn.update(&batch)?;
-        }
-        update_bf16_s = Some(t.elapsed().as_secs_f64() / n as f64);
+        update_bf16_s = Some(time_updates(&mut dqn)?);
         dqn.set_target_precision(TargetPrecision::Fp32)?;
     }
     // The libtorch path, for comparison.
     dqn.target.set_scoring(Scoring::Libtorch);
     dqn.online.set_scoring(Scoring::Libtorch);
-    let _ = dqn.targets(&batch);
-    let t = Instant::now();
-    for _ in 0..n {
-        let _ = dqn.targets(&batch);
-    }
-    let target_libtorch_s = t.elapsed().as_secs_f64() / updates;
+    let target_libtorch_s = time_targets(&dqn);
     let act_libtorch_s = time_acts(&dqn.online)?;
     let heads = net.head() as usize;
     let next_states = ts.iter().filter(|t| t.next_obs.is_some()).count();
     let motions = dqn.online.num_actions() / heads;
     let target_gflop = score_flops(p.model, motions, heads) * next_states as f64 / 1e9;
-    let target_s = target_s / updates;
     Ok(LearnerBench {
         model: p.model.to_string(),
         actions: p.actions.to_string(),
@@ -199,8 +188,8 @@ pub fn run(p: LearnerBenchParams) -> Result<LearnerBench> {
         device: format!("{:?}", p.device),
         threads: tch::get_num_threads(),
         parameters: dqn.online.num_parameters(),
-        update_s: total / updates,
-        updates_per_s: updates / total,
+        update_s,
+        updates_per_s: 1.0 / update_s,
         target_s,
         act_s,
         scoring,

@@ -75,9 +75,17 @@ forward_kernels!(Amx, gemm, avx512::attention, avx512::add_norm);
 /// for this thread and releases it after.
 #[target_feature(enable = "avx512f,avx512bf16,avx512bw,avx2,fma")]
 pub(super) unsafe fn tile<X, N: Tiled<X>>(net: &N, x: &X, tile: Tile, s: &mut Scratch) {
+    with_tiles(|| net.tile::<Amx>(x, tile, s))
+}
+
+/// Runs `f` with this thread's tile configuration set, and releases the
+/// tiles after. Requires [`available`].
+#[inline(always)]
+unsafe fn with_tiles<T>(f: impl FnOnce() -> T) -> T {
     asm!("ldtilecfg [{}]", in(reg) &CONFIG as *const TileConfig, options(nostack, readonly));
-    net.tile::<Amx>(x, tile, s);
+    let r = f();
     asm!("tilerelease", options(nostack, nomem));
+    r
 }
 
 /// `out = act(bias + bf16(x) bf16(W))` for `rows` rows: the input rows
@@ -254,7 +262,5 @@ pub(super) unsafe fn gemm_entry(
     out: &mut [f32],
     relu: bool,
 ) {
-    asm!("ldtilecfg [{}]", in(reg) &CONFIG as *const TileConfig, options(nostack, readonly));
-    gemm(x, rows, w, bias, out, relu);
-    asm!("tilerelease", options(nostack, nomem));
+    with_tiles(|| gemm(x, rows, w, bias, out, relu))
 }

@@ -26,40 +26,24 @@ pub(super) unsafe fn tile<X, N: Tiled<X>>(net: &N, x: &X, tile: Tile, s: &mut Sc
 /// use are compiled with constant `k` and `n` (fully unrolled).
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-unsafe fn gemm(x: &[f32], rows: usize, w: &Dense, bias: &[f32], out: &mut [f32], relu: bool) {
+pub(super) unsafe fn gemm(
+    x: &[f32],
+    rows: usize,
+    w: &Dense,
+    bias: &[f32],
+    out: &mut [f32],
+    relu: bool,
+) {
     let (k, n) = (w.k, w.n);
     assert!(n % 16 == 0 && bias.len() >= n);
     assert!(x.len() >= rows * k && out.len() >= rows * n && w.wt.len() == k * n);
-    let (xp, wp, bp, op) = (x.as_ptr(), w.wt.as_ptr(), bias.as_ptr(), out.as_mut_ptr());
-    match (k, n) {
-        (32, 96) => gemm_kn::<32, 96>(xp, rows, wp, bp, op, relu),
-        (32, 64) => gemm_kn::<32, 64>(xp, rows, wp, bp, op, relu),
-        (32, 32) => gemm_kn::<32, 32>(xp, rows, wp, bp, op, relu),
-        (64, 32) => gemm_kn::<64, 32>(xp, rows, wp, bp, op, relu),
-        (64, 64) => gemm_kn::<64, 64>(xp, rows, wp, bp, op, relu),
-        _ => {
-            // Any other shape: the portable loops (not used by the networks).
-            super::gemm_portable(x, rows, w, bias, out, relu)
-        }
+    if !gemm_compiled(x, rows, w, bias, out, relu) {
+        // Any other shape: the portable loops (not used by the networks).
+        super::gemm_portable(x, rows, w, bias, out, relu)
     }
 }
 
-#[target_feature(enable = "avx2,fma")]
-#[inline]
-unsafe fn gemm_kn<const K: usize, const N: usize>(
-    x: *const f32,
-    rows: usize,
-    w: *const f32,
-    b: *const f32,
-    o: *mut f32,
-    relu: bool,
-) {
-    if relu {
-        gemm_knr::<K, N, true>(x, rows, w, b, o)
-    } else {
-        gemm_knr::<K, N, false>(x, rows, w, b, o)
-    }
-}
+compiled_shapes!("avx2,fma");
 
 #[target_feature(enable = "avx2,fma")]
 #[inline]
@@ -178,18 +162,6 @@ unsafe fn add_norm(x: &mut [f32], y: &[f32], rows: usize, g: &[f32], b: &[f32]) 
             _mm256_storeu_ps(xp.add(8 * c), _mm256_fmadd_ps(t, gv[c], bv[c]));
         }
     }
-}
-
-#[target_feature(enable = "avx2,fma")]
-pub(super) unsafe fn gemm_entry(
-    x: &[f32],
-    rows: usize,
-    w: &Dense,
-    bias: &[f32],
-    out: &mut [f32],
-    relu: bool,
-) {
-    gemm(x, rows, w, bias, out, relu)
 }
 
 /// `exp(x)` lane by lane for `x <= 0` (Cephes' single-precision

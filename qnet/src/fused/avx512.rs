@@ -18,18 +18,6 @@ pub(super) unsafe fn tile<X, N: Tiled<X>>(net: &N, x: &X, tile: Tile, s: &mut Sc
     net.tile::<Avx512>(x, tile, s)
 }
 
-#[target_feature(enable = "avx512f,avx2,fma")]
-pub(super) unsafe fn gemm_entry(
-    x: &[f32],
-    rows: usize,
-    w: &Dense,
-    bias: &[f32],
-    out: &mut [f32],
-    relu: bool,
-) {
-    gemm(x, rows, w, bias, out, relu)
-}
-
 /// `out = act(bias + x W)` in register blocks of [`ROWS`] rows x 32
 /// columns (two vectors), column block outer so the `k x 32` weight block
 /// stays in L1 while every row block passes over it; constant shapes as in
@@ -47,34 +35,13 @@ pub(super) unsafe fn gemm(
     let (k, n) = (w.k, w.n);
     assert!(bias.len() >= n);
     assert!(x.len() >= rows * k && out.len() >= rows * n && w.wt.len() == k * n);
-    let (xp, wp, bp, op) = (x.as_ptr(), w.wt.as_ptr(), bias.as_ptr(), out.as_mut_ptr());
-    match (k, n) {
-        (32, 96) => gemm_kn::<32, 96>(xp, rows, wp, bp, op, relu),
-        (32, 64) => gemm_kn::<32, 64>(xp, rows, wp, bp, op, relu),
-        (32, 32) => gemm_kn::<32, 32>(xp, rows, wp, bp, op, relu),
-        (64, 32) => gemm_kn::<64, 32>(xp, rows, wp, bp, op, relu),
-        (64, 64) => gemm_kn::<64, 64>(xp, rows, wp, bp, op, relu),
+    if !gemm_compiled(x, rows, w, bias, out, relu) {
         // Any other shape: the portable loops (not used by the networks).
-        _ => super::gemm_portable(x, rows, w, bias, out, relu),
+        super::gemm_portable(x, rows, w, bias, out, relu)
     }
 }
 
-#[target_feature(enable = "avx512f")]
-#[inline]
-unsafe fn gemm_kn<const K: usize, const N: usize>(
-    x: *const f32,
-    rows: usize,
-    w: *const f32,
-    b: *const f32,
-    o: *mut f32,
-    relu: bool,
-) {
-    if relu {
-        gemm_knr::<K, N, true>(x, rows, w, b, o)
-    } else {
-        gemm_knr::<K, N, false>(x, rows, w, b, o)
-    }
-}
+compiled_shapes!("avx512f");
 
 /// Rows per register block: 12 x 32 columns is 24 accumulators, 2 weight
 /// vectors and a broadcast, of the 32 vector registers.

@@ -521,9 +521,9 @@ pub fn time_gemm(isa: Isa, rows: usize, k: usize, n: usize, reps: usize) -> f64 
         match isa {
             // SAFETY: checked above.
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2Fma => unsafe { avx2::gemm_entry(&x, rows, &w, &w.b, &mut out, false) },
+            Isa::Avx2Fma => unsafe { avx2::gemm(&x, rows, &w, &w.b, &mut out, false) },
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => unsafe { avx512::gemm_entry(&x, rows, &w, &w.b, &mut out, false) },
+            Isa::Avx512 => unsafe { avx512::gemm(&x, rows, &w, &w.b, &mut out, false) },
             #[cfg(target_arch = "x86_64")]
             Isa::AmxBf16 => unsafe { amx::gemm_entry(&x, rows, &w, &w.b, &mut out, false) },
             _ => gemm_portable(&x, rows, &w, &w.b, &mut out, false),
@@ -556,6 +556,55 @@ macro_rules! forward_kernels {
             fn add_norm(x: &mut [f32], y: &[f32], rows: usize, g: &[f32], b: &[f32]) {
                 // SAFETY: as above.
                 unsafe { $add_norm(x, y, rows, g, b) }
+            }
+        }
+    };
+}
+
+/// In an instruction-set module with a `gemm_knr::<K, N, RELU>` kernel:
+/// `gemm_compiled`, which runs the product for the shapes the networks use
+/// (compiled with constant `k`, `n` and ReLU) and returns `false` for any
+/// other shape. One list of shapes for every such module.
+#[cfg(target_arch = "x86_64")]
+macro_rules! compiled_shapes {
+    ($features:literal) => {
+        /// `gemm_knr` for the networks' shapes; `false` (nothing done) for others.
+        #[target_feature(enable = $features)]
+        #[inline]
+        unsafe fn gemm_compiled(
+            x: &[f32],
+            rows: usize,
+            w: &Dense,
+            bias: &[f32],
+            out: &mut [f32],
+            relu: bool,
+        ) -> bool {
+            let (xp, wp, bp, op) = (x.as_ptr(), w.wt.as_ptr(), bias.as_ptr(), out.as_mut_ptr());
+            match (w.k, w.n) {
+                (32, 96) => gemm_kn::<32, 96>(xp, rows, wp, bp, op, relu),
+                (32, 64) => gemm_kn::<32, 64>(xp, rows, wp, bp, op, relu),
+                (32, 32) => gemm_kn::<32, 32>(xp, rows, wp, bp, op, relu),
+                (64, 32) => gemm_kn::<64, 32>(xp, rows, wp, bp, op, relu),
+                (64, 64) => gemm_kn::<64, 64>(xp, rows, wp, bp, op, relu),
+                _ => return false,
+            }
+            true
+        }
+
+        #[target_feature(enable = $features)]
+        #[inline]
+        unsafe fn gemm_kn<const K: usize, const N: usize>(
+            x: *const f32,
+            rows: usize,
+            w: *const f32,
+            b: *const f32,
+            o: *mut f32,
+            relu: bool,
+        ) {
+            if relu {
+                gemm_knr::<K, N, true>(x, rows, w, b, o)
+            } else {
+                gemm_knr::<K, N, false>(x, rows, w, b, o)
             }
         }
     };
