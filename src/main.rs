@@ -64,6 +64,9 @@ enum Command {
     /// learner's parameters, evaluates every `eval.every`-th version on the
     /// unseen piles into RUN_DIR/eval.csv, serves `safepicking_eval_*` metrics.
     Evaluator(EvaluatorArgs),
+    /// The evaluation actor's learning curves of several runs in one chart
+    /// (seeds or networks side by side).
+    Curves(CurvesArgs),
     /// Fault-injection soak: trains with the replay service as its own
     /// process, SIGKILLs it, actors or the launcher at random times, and
     /// reports what was lost against what was acknowledged (RUN_DIR/soak.json).
@@ -110,6 +113,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Piles(PilesCommand::Generate(a)) => piles_generate(a),
         Command::Piles(PilesCommand::Scene(a)) => piles_scene(a),
         Command::Eval(a) => eval(a),
+        Command::Curves(a) => curves(a),
         Command::Map(a) => map(a),
         Command::Robot(a) => robot(a),
         Command::Bench(BenchCommand::Sim(a)) => bench_sim(a),

@@ -564,3 +564,48 @@ fn robot_dry_runs_executes_on_the_kinematic_arm_and_refuses_bad_input() {
         "refused"
     );
 }
+
+#[test]
+fn curves_draws_several_runs_in_one_chart_and_names_what_is_wrong() {
+    let dir = tempfile::tempdir().unwrap();
+    for (run, t) in [("a", [1.2, 0.7, 0.6]), ("b", [1.3, 0.8, 0.5])] {
+        let run = dir.path().join(run);
+        std::fs::create_dir_all(&run).unwrap();
+        let mut csv =
+            "iteration,episodes,translation,velocity,target_out_rate,failures\n".to_string();
+        for (k, t) in t.iter().enumerate() {
+            csv += &format!("{},41,{t},2.0,1.0,9\n", k * 500);
+        }
+        std::fs::write(run.join("eval.csv"), csv).unwrap();
+    }
+    let d = dir.path().to_str().unwrap();
+    let (ok, _, stderr) = run_in(
+        dir.path(),
+        &format!("curves --run seed0={d}/a --run seed1={d}/b --png @c.png"),
+    );
+    assert!(ok, "{stderr}");
+    let png = std::fs::read(dir.path().join("c.png")).unwrap();
+    assert!(
+        png.starts_with(b"\x89PNG") && png.len() > 10_000,
+        "{} bytes",
+        png.len()
+    );
+    for (args, want) in [
+        ("curves --run @a --png @x.png", "expected LABEL=RUN_DIR"),
+        (
+            "curves --run a={d}/missing --png @x.png",
+            "missing/eval.csv: No such file",
+        ),
+        (
+            "curves --run a={d}/a --column loss --png @x.png",
+            "unknown eval.csv column \"loss\"",
+        ),
+    ] {
+        let args = args.replace("{d}", d);
+        let (ok, _, stderr) = run_in(dir.path(), &args);
+        assert!(!ok, "{args}");
+        assert!(stderr.contains(want), "{args}: {stderr}");
+        // The cause is said once.
+        assert!(stderr.matches("No such file").count() <= 1, "{stderr}");
+    }
+}

@@ -44,12 +44,11 @@ pub enum FleetError {
     Telemetry(#[from] svc::telemetry::Error),
     #[error("writing the resolved config: {0}")]
     ConfigOut(#[from] toml::ser::Error),
-    #[error("{}: {source}", path.display())]
-    Csv {
-        path: PathBuf,
-        #[source]
-        source: csv::Error,
-    },
+    /// The CSV error's message names its cause (an I/O error, a bad
+    /// field), so it is not also given as the source (that printed it
+    /// twice).
+    #[error("{}: {error}", path.display())]
+    Csv { path: PathBuf, error: csv::Error },
 }
 
 pub type Result<T, E = FleetError> = std::result::Result<T, E>;

@@ -327,6 +327,33 @@ pub fn plot_run(run_dir: &Path) -> Result<Vec<PathBuf>, PlotError> {
     Ok(written)
 }
 
+/// Draws one column of `eval.csv` (`translation`, `velocity` or
+/// `target_out_rate`) of several runs into `out`, a line per run named by
+/// its label: the learning curves of seeds or networks side by side.
+/// Errors on an unknown column or a run without `eval.csv`.
+pub fn compare_runs(out: &Path, column: &str, runs: &[(String, PathBuf)]) -> Result<(), PlotError> {
+    let (_, title, y) = EVAL_CURVES
+        .iter()
+        .find(|(c, _, _)| *c == column)
+        .ok_or_else(|| PlotError::Draw {
+            path: out.to_path_buf(),
+            msg: format!(
+                "unknown eval.csv column {column:?} (expected one of {})",
+                EVAL_CURVES.map(|c| c.0).join(", ")
+            ),
+        })?;
+    let mut series = Vec::with_capacity(runs.len());
+    for (label, dir) in runs {
+        let rows: Vec<EvalPoint> = runlog::read(&dir.join("eval.csv")).map_err(Box::new)?;
+        let pts = rows
+            .iter()
+            .map(|r| (r.iteration as f64, field(r, column)))
+            .collect();
+        series.push((label.as_str(), pts));
+    }
+    line_chart(out, title, "learner iteration", y, &series)
+}
+
 /// One chart per curve of `file` in `run_dir` (nothing when it is missing)
 /// against the learner iteration: `plot-{prefix}{column}.png`.
 fn curves<T: serde::de::DeserializeOwned + serde::Serialize>(

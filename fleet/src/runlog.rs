@@ -76,9 +76,9 @@ impl MetricsRow {
 }
 
 fn csv_error(path: &Path) -> impl FnOnce(csv::Error) -> FleetError + '_ {
-    move |source| FleetError::Csv {
+    move |error| FleetError::Csv {
         path: path.to_path_buf(),
-        source,
+        error,
     }
 }
 

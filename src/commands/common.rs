@@ -29,6 +29,11 @@ pub(crate) struct ExperimentArgs {
     /// Override `learner.device`.
     #[arg(long, env = "SAFEPICKING_DEVICE")]
     pub(crate) device: Option<String>,
+    /// Override `learner.seed` and `actor.seed` (network initialisation and
+    /// exploration): another training seed of the same config. Give it its
+    /// own `--run-dir`.
+    #[arg(long, env = "SAFEPICKING_SEED")]
+    pub(crate) seed: Option<u64>,
 }
 
 impl ExperimentArgs {
@@ -53,6 +58,10 @@ impl ExperimentArgs {
         }
         if let Some(d) = &self.device {
             cfg.learner.device = d.clone();
+        }
+        if let Some(seed) = self.seed {
+            cfg.learner.seed = seed;
+            cfg.actor.seed = seed;
         }
         Ok(cfg.resolved())
     }
@@ -260,19 +269,61 @@ pub(crate) struct ScanArgs {
     /// Image width in pixels (height: three quarters of it).
     #[arg(long, default_value_t = 160)]
     pub(crate) width: usize,
+    /// Replace an object by its model only when its estimate leads every
+    /// disagreeing hypothesis by this score (`mapping::Agreement`; 0: off).
+    #[arg(long, default_value_t = mapping::Agreement::default().min_margin)]
+    pub(crate) min_margin: f64,
 }
 
 impl ScanArgs {
-    /// The default scan with these views and image size; fails on no
-    /// views or an image narrower than 8 pixels.
+    /// The default scan with these views, image size and replacement
+    /// margin; fails on no views, an image narrower than 8 pixels or a
+    /// negative margin.
     pub(crate) fn scan_config(&self) -> Result<fleet::perception::ScanConfig> {
         if self.views == 0 || self.width < 8 {
             anyhow::bail!("--views must be at least 1 and --width at least 8");
         }
+        if !(self.min_margin >= 0.0 && self.min_margin.is_finite()) {
+            anyhow::bail!(
+                "--min-margin {} must be a finite number >= 0",
+                self.min_margin
+            );
+        }
+        let d = fleet::perception::ScanConfig::default();
         Ok(fleet::perception::ScanConfig {
             views: self.views,
             intrinsics: sim::camera::Intrinsics::d435(self.width, self.width * 3 / 4),
-            ..fleet::perception::ScanConfig::default()
+            agreement: mapping::Agreement {
+                min_margin: self.min_margin,
+                ..d.agreement
+            },
+            ..d
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn seed_override_reseeds_the_learner_and_the_actors_only() {
+        let args = |seed| ExperimentArgs {
+            config: Some(PathBuf::from(concat!(
+                env!("CARGO_MANIFEST_DIR"),
+                "/config/policy-fusion.toml"
+            ))),
+            iterations: None,
+            run_dir: None,
+            transport: None,
+            device: None,
+            seed,
+        };
+        let base = args(None).load().unwrap();
+        assert_eq!((base.learner.seed, base.actor.seed), (0, 0));
+        let other = args(Some(7)).load().unwrap();
+        assert_eq!((other.learner.seed, other.actor.seed), (7, 7));
+        assert_eq!(other.learner.iterations, base.learner.iterations);
+        assert_eq!(other.run_dir, base.run_dir);
     }
 }

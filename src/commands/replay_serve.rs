@@ -57,6 +57,7 @@ pub(crate) fn replay_serve(a: ReplayServeArgs) -> Result<()> {
                 run_dir: None,
                 transport: a.transport.clone(),
                 device: None,
+                seed: None,
             }
             .load()?;
             e.validate()?;

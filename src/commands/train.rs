@@ -1,4 +1,4 @@
-//! `safepicking train` (the fleet launcher) and `safepicking soak` (faults injected into one).
+//! `safepicking train` (the fleet launcher), `safepicking curves` (runs' learning curves side by side) and `safepicking soak` (faults injected into one).
 
 use std::path::PathBuf;
 
@@ -37,6 +37,36 @@ pub(crate) struct SoakArgs {
     /// Seconds between the probe's checkpoint requests.
     #[arg(long, default_value_t = 20.0)]
     probe_checkpoint_s: f64,
+}
+
+#[derive(Args)]
+pub(crate) struct CurvesArgs {
+    /// A run to draw, `LABEL=RUN_DIR` (its `eval.csv`); repeat for each
+    /// seed or network.
+    #[arg(long = "run", required = true, value_parser = parse_labelled_run)]
+    runs: Vec<(String, PathBuf)>,
+    /// The `eval.csv` column: translation, velocity or target_out_rate.
+    #[arg(long, default_value = "translation")]
+    column: String,
+    /// Where the PNG goes.
+    #[arg(long)]
+    png: PathBuf,
+}
+
+fn parse_labelled_run(s: &str) -> std::result::Result<(String, PathBuf), String> {
+    match s.split_once('=') {
+        Some((label, dir)) if !label.is_empty() && !dir.is_empty() => {
+            Ok((label.to_string(), PathBuf::from(dir)))
+        }
+        _ => Err(format!("{s:?}: expected LABEL=RUN_DIR")),
+    }
+}
+
+/// The evaluation curves of several runs in one chart.
+pub(crate) fn curves(a: CurvesArgs) -> Result<()> {
+    fleet::plot::compare_runs(&a.png, &a.column, &a.runs)?;
+    eprintln!("wrote {}", a.png.display());
+    Ok(())
 }
 
 pub(crate) fn parse_weights(s: &str) -> std::result::Result<[f64; 3], String> {
