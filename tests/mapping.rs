@@ -9,7 +9,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 
 use fleet::perception::{class_models, scan_pile, ScanConfig};
-use mapping::DetectorNoise;
+use mapping::{Agreement, DetectorNoise};
 use rand::SeedableRng;
 use sim::camera::DepthNoise;
 use sim::objects::ObjectSetSpec;
@@ -114,7 +114,9 @@ fn depth_noise_and_an_imperfect_detector_still_map_the_pile() {
 /// perfect camera and detector and registered against its model: the
 /// estimate is within tolerance of the truth (ADD-S for the classes the
 /// models say are symmetric), and it replaces the object by its model only
-/// after two estimation rounds agreed.
+/// after two estimation rounds agreed (the ambiguity check off); with the
+/// default check it is replaced exactly when the estimate leads every
+/// disagreeing hypothesis by the margin, and so for most classes.
 #[test]
 fn each_class_pose_is_recovered_and_replaced_only_after_agreeing_estimates() {
     use rand::Rng;
@@ -127,6 +129,12 @@ fn each_class_pose_is_recovered_and_replaced_only_after_agreeing_estimates() {
     };
     let models = class_models(&set, cfg.intrinsics);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    let gate = Agreement::default();
+    let off = Agreement {
+        min_margin: 0.0,
+        ..gate
+    };
+    let mut gated_replaced = 0;
     for class in 0..set.len() {
         let truth = Isometry3::from_parts(
             Translation3::new(0.5, 0.01, 0.12),
@@ -145,22 +153,23 @@ fn each_class_pose_is_recovered_and_replaced_only_after_agreeing_estimates() {
         };
         let (world, handles) = spawn_pile(&set, &[object], Spawn::Asleep);
         let colliders = [handles[0].1];
-        let scan = |every: usize, rng: &mut rand_chacha::ChaCha8Rng| {
+        let scan = |every: usize, agreement: Agreement, rng: &mut rand_chacha::ChaCha8Rng| {
             let cfg = ScanConfig {
                 estimate_every: every,
+                agreement,
                 ..cfg
             };
             scan_pile(&world, &colliders, &[class], &models, &cfg, rng)
         };
-        let s = scan(5, &mut rng);
+        let s = scan(5, off, &mut rng);
         let name = &set.classes()[class].name;
         let obj = &s.map.objects()[0];
         let e = obj.estimate.expect("estimated");
         let model = &models[class];
         let (add, add_s) = (model.add(&truth, &e.pose), model.add_s(&truth, &e.pose));
         eprintln!(
-            "{name}: symmetric {}, replaced {}, inliers {:.2}, in free {:.3}, ADD {add:.4} m, ADD-S {add_s:.4} m",
-            model.symmetric, obj.replaced, e.inliers, e.in_free
+            "{name}: symmetric {}, replaced {}, inliers {:.2}, in free {:.3}, margin {:?}, ADD {add:.4} m, ADD-S {add_s:.4} m",
+            model.symmetric, obj.replaced, e.inliers, e.in_free, obj.margin
         );
         if model.symmetric {
             assert!(add_s < 0.01, "{name}: ADD-S {add_s}");
@@ -168,12 +177,35 @@ fn each_class_pose_is_recovered_and_replaced_only_after_agreeing_estimates() {
             assert!(add < 0.02, "{name}: ADD {add}");
         }
         assert!(obj.replaced, "{name}: estimates from 5 rounds never agreed");
+        // The default check refuses only an ambiguous estimate.
+        // (Its own generator, so the poses drawn for the next classes stay
+        // those the test was written with.)
+        let s = scan(
+            5,
+            gate,
+            &mut rand_chacha::ChaCha8Rng::seed_from_u64(class as u64),
+        );
+        let obj = &s.map.objects()[0];
+        let margin = obj.margin.expect("estimated");
+        eprintln!(
+            "{name} with the ambiguity check: replaced {}, margin {margin:.3}",
+            obj.replaced
+        );
+        assert!(
+            obj.replaced || margin < gate.min_margin,
+            "{name}: margin {margin}"
+        );
+        gated_replaced += obj.replaced as usize;
         // One round only (after the last view): nothing to agree with.
-        let s = scan(25, &mut rng);
+        let s = scan(25, gate, &mut rng);
         assert!(s.map.objects()[0].estimate.is_some());
         assert!(
             !s.map.objects()[0].replaced,
             "{name}: replaced after one estimate"
         );
     }
+    assert!(
+        gated_replaced >= 5,
+        "{gated_replaced} of 7 classes replaced with the check"
+    );
 }

@@ -282,6 +282,9 @@ pub struct PerceivedObject {
     /// Its pose estimate (object frame to world), if one was made.
     pub pose: Option<Isometry3<f64>>,
     pub replaced: bool,
+    /// The estimate's score lead over the best disagreeing hypothesis
+    /// ([`mapping::Agreement::margin`]).
+    pub margin: Option<f64>,
     /// Its mapped surface: the centres of its occupied cells.
     pub surface: Vec<Point3<f64>>,
 }
@@ -304,6 +307,10 @@ pub struct MappingQuality {
     pub add: Vec<f64>,
     pub add_s: Vec<f64>,
     pub symmetric: Vec<bool>,
+    /// ADD(-S) (m) of every mapped object with an estimate and a pile
+    /// object it stands for, replaced or not: what the pose rows carry.
+    #[serde(default)]
+    pub estimated_add_or_add_s: Vec<f64>,
     /// Seconds the scan took (render, map, pose estimation).
     pub seconds: f64,
 }
@@ -358,6 +365,7 @@ impl MappedPile {
                 views: m.views,
                 pose: m.estimate.map(|e| e.pose),
                 replaced: m.replaced,
+                margin: m.margin,
                 surface: m.surface(),
             })
             .collect();
@@ -378,13 +386,21 @@ impl MappedPile {
             seconds: s.render_s + s.map_s + s.pose_s,
             ..MappingQuality::default()
         };
-        for o in objects.iter().filter(|o| o.replaced) {
+        for o in &objects {
             let (Some(t), Some(pose), Some(model)) = (o.truth, o.pose, models.get(o.class)) else {
                 continue;
             };
-            q.add.push(model.add(&true_pose(t), &pose));
-            q.add_s.push(model.add_s(&true_pose(t), &pose));
-            q.symmetric.push(model.symmetric);
+            let (add, add_s) = (
+                model.add(&true_pose(t), &pose),
+                model.add_s(&true_pose(t), &pose),
+            );
+            q.estimated_add_or_add_s
+                .push(if model.symmetric { add_s } else { add });
+            if o.replaced {
+                q.add.push(add);
+                q.add_s.push(add_s);
+                q.symmetric.push(model.symmetric);
+            }
         }
         Self {
             objects,

@@ -17,7 +17,8 @@
 //! - [`pose`]: pose estimation of a mapped object against its class's
 //!   model (ICP from several starts, scored by inliers and by model points
 //!   in known-free space) and the agreement rule for replacing it by the
-//!   model (ADD < 0.02 m, ADD-S < 0.01 m for symmetric classes).
+//!   model (ADD < 0.02 m, ADD-S < 0.01 m for symmetric classes, and no
+//!   disagreeing hypothesis scoring nearly as well).
 //! - [`metric`]: the paper's real-world safety metric, the change between
 //!   heightmaps scanned before and after an extraction.
 

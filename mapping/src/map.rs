@@ -10,7 +10,7 @@ use nalgebra::{Isometry3, Point3, Vector3};
 use types::Intrinsics;
 
 use crate::octree::{Key, KeyGrid, Limits, OccupancyOctree, SensorModel};
-use crate::pose::{estimate_pose, Agreement, Model, PoseConfig, PoseEstimate};
+use crate::pose::{rank_poses, Agreement, Model, PoseConfig, PoseEstimate};
 use crate::tracking::{Assignment, Detection, Mask, Tracker, TrackingConfig};
 
 /// How views are fused.
@@ -79,9 +79,13 @@ pub struct MappedObject {
     pub views: usize,
     /// The latest pose estimate against its class's model.
     pub estimate: Option<PoseEstimate>,
-    /// Replaced by its model: two successive estimates agreed, and the
-    /// pose is [`MappedObject::estimate`]'s from then on.
+    /// Replaced by its model: two successive estimates agreed and the
+    /// latter was unambiguous ([`Agreement::replace`]); the pose is
+    /// [`MappedObject::estimate`]'s from then on.
     pub replaced: bool,
+    /// The latest estimate's score lead over the best disagreeing
+    /// hypothesis ([`Agreement::margin`]; infinite when none disagrees).
+    pub margin: Option<f64>,
 }
 
 impl MappedObject {
@@ -245,6 +249,7 @@ impl ObjectMap {
                         views: 0,
                         estimate: None,
                         replaced: false,
+                        margin: None,
                     });
                     self.objects.len() - 1
                 }
@@ -303,12 +308,14 @@ impl ObjectMap {
                 background.log_odds_at(p).is_some_and(|l| l < 0.0)
                     && cells.is_occupied(p) != Some(true)
             };
-            let Some(e) = estimate_pose(&obj.surface(), model, is_free, cfg) else {
+            let ranked = rank_poses(&obj.surface(), model, is_free, cfg);
+            let Some(&e) = ranked.first() else {
                 continue;
             };
             if let Some(prev) = obj.estimate {
-                obj.replaced = agreement.agree(model, &prev.pose, &e.pose);
+                obj.replaced = agreement.replace(model, &prev.pose, &ranked);
             }
+            obj.margin = agreement.margin(model, &ranked);
             obj.estimate = Some(e);
         }
     }

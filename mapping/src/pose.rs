@@ -271,8 +271,21 @@ pub fn estimate_pose(
     is_free: impl Fn(&Point3<f64>) -> bool,
     cfg: &PoseConfig,
 ) -> Option<PoseEstimate> {
+    rank_poses(observed, model, is_free, cfg).into_iter().next()
+}
+
+/// The hypotheses [`estimate_pose`] scores in full (`cfg.scored_starts`
+/// of them, fewer only with fewer starts), best score first; empty for
+/// fewer than 3 observed points. The runners-up tell how ambiguous the
+/// best one is ([`Agreement::margin`]).
+pub fn rank_poses(
+    observed: &[Point3<f64>],
+    model: &Model,
+    is_free: impl Fn(&Point3<f64>) -> bool,
+    cfg: &PoseConfig,
+) -> Vec<PoseEstimate> {
     if observed.len() < 3 {
-        return None;
+        return Vec::new();
     }
     let observed = strided(observed, cfg.max_points);
     let observed = &observed[..];
@@ -298,11 +311,16 @@ pub fn estimate_pose(
         }
     }
     results.sort_by(|a, b| b.0.total_cmp(&a.0));
-    results
+    let mut scored: Vec<PoseEstimate> = results
         .iter()
         .take(cfg.scored_starts.max(1))
         .map(|(_, pose)| score(observed, model, pose, &is_free, cfg))
-        .max_by(|a, b| a.score.total_cmp(&b.score))
+        .collect();
+    // Among equal scores the later start first (as `max_by` picked it
+    // before the runners-up were kept).
+    scored.reverse();
+    scored.sort_by(|a, b| b.score.total_cmp(&a.score));
+    scored
 }
 
 /// Point-to-point ICP from `start`: each observed point is matched to its
@@ -406,11 +424,18 @@ pub fn score(
 /// Successive estimates of one object, and whether they agree enough for
 /// the map to replace the object by its model: the last two estimates
 /// within `add` (ADD) of each other, or `add_s` (ADD-S) for symmetric
-/// classes (MoreFusion: 0.02 and 0.01 m).
+/// classes (MoreFusion: 0.02 and 0.01 m), and the last one unambiguous:
+/// no hypothesis that disagrees with it scores within `min_margin` of it.
+/// (Two rounds on the same growing map agree on a wrong pose as readily as
+/// on a right one when the part that tells them apart, such as a handle,
+/// is hidden; such an object keeps its estimate but is not replaced.)
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Agreement {
     pub add: f64,
     pub add_s: f64,
+    /// Score lead over the best disagreeing hypothesis (see
+    /// [`PoseEstimate::score`]; 0 turns the check off).
+    pub min_margin: f64,
 }
 
 impl Default for Agreement {
@@ -418,6 +443,7 @@ impl Default for Agreement {
         Self {
             add: 0.02,
             add_s: 0.01,
+            min_margin: 0.1,
         }
     }
 }
@@ -429,6 +455,30 @@ impl Agreement {
             model.add_s(a, b) < self.add_s
         } else {
             model.add(a, b) < self.add
+        }
+    }
+
+    /// The best hypothesis's score lead over the best one of `ranked`
+    /// (best first, as [`rank_poses`] gives them) that disagrees with it;
+    /// infinite when none does, `None` when `ranked` is empty.
+    pub fn margin(&self, model: &Model, ranked: &[PoseEstimate]) -> Option<f64> {
+        let best = ranked.first()?;
+        Some(
+            ranked[1..]
+                .iter()
+                .find(|h| !self.agree(model, &best.pose, &h.pose))
+                .map_or(f64::INFINITY, |h| best.score - h.score),
+        )
+    }
+
+    /// Whether the object may be replaced: `prev` and the best of `ranked`
+    /// agree and the best is unambiguous by `min_margin`.
+    pub fn replace(&self, model: &Model, prev: &Isometry3<f64>, ranked: &[PoseEstimate]) -> bool {
+        match (ranked.first(), self.margin(model, ranked)) {
+            (Some(best), Some(margin)) => {
+                self.agree(model, prev, &best.pose) && margin >= self.min_margin
+            }
+            _ => false,
         }
     }
 }
@@ -524,5 +574,57 @@ mod tests {
         // the estimate is one of them, so compare as a symmetric shape.
         let sym = Model::new(model.points().to_vec(), true);
         assert!(sym.add_s(&truth, &e.pose) < 0.005, "{e:?}");
+    }
+
+    /// A box's top face seen from above is explained as well by its half
+    /// turns: as a non-symmetric model the estimate is ambiguous (margin near 0, not
+    /// replaced even when two rounds agree); as a symmetric one every
+    /// runner-up that explains the view agrees with it, so it is replaced.
+    #[test]
+    fn an_ambiguous_estimate_is_not_replaced_and_a_symmetric_one_is() {
+        let points = box_points(0.08, 0.05, 0.03, 0.005);
+        let truth = Isometry3::from_parts(
+            Translation3::new(0.5, 0.02, 0.03),
+            UnitQuaternion::from_euler_angles(0.0, 0.0, 0.7),
+        );
+        let observed: Vec<Point3<f64>> = points
+            .iter()
+            .filter(|p| p.z > 0.029)
+            .map(|p| truth * p)
+            .collect();
+        // Seen from above: the space over the top face (z = 0.06) is known
+        // free, which rules out the box flipped up off its top face.
+        let free = |p: &Point3<f64>| p.z > 0.065;
+        let agreement = Agreement::default();
+        let plain = Model::new(points.clone(), false);
+        let ranked = rank_poses(&observed, &plain, free, &PoseConfig::default());
+        assert_eq!(ranked.len(), PoseConfig::default().scored_starts);
+        assert!(ranked.windows(2).all(|w| w[0].score >= w[1].score));
+        let margin = agreement.margin(&plain, &ranked).unwrap();
+        assert!(margin < agreement.min_margin, "margin {margin}");
+        assert!(!agreement.replace(&plain, &ranked[0].pose, &ranked));
+        // The margin is the lead over the first disagreeing runner-up.
+        let rival = ranked[1..]
+            .iter()
+            .find(|h| !agreement.agree(&plain, &ranked[0].pose, &h.pose))
+            .unwrap();
+        assert_eq!(margin, ranked[0].score - rival.score);
+        // With the check off, agreeing rounds replace it.
+        let off = Agreement {
+            min_margin: 0.0,
+            ..agreement
+        };
+        assert!(off.replace(&plain, &ranked[0].pose, &ranked));
+
+        let sym = Model::new(points, true);
+        let ranked = rank_poses(&observed, &sym, free, &PoseConfig::default());
+        let margin = agreement.margin(&sym, &ranked).unwrap();
+        assert!(margin >= agreement.min_margin, "margin {margin}");
+        assert!(agreement.replace(&sym, &ranked[0].pose, &ranked));
+        // Not when the previous round disagrees, and never without hypotheses.
+        let away = Isometry3::translation(0.1, 0.0, 0.0) * ranked[0].pose;
+        assert!(!agreement.replace(&sym, &away, &ranked));
+        assert!(!agreement.replace(&sym, &ranked[0].pose, &[]));
+        assert_eq!(agreement.margin(&sym, &[]), None);
     }
 }

@@ -259,7 +259,8 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
 /// The mapping-quality table of `--perception mapped`: detection recall
 /// of the visible objects, objects replaced by their model and the pose
 /// errors of those (ADD(-S): ADD-S for the symmetric classes, ADD for the
-/// others; then ADD and ADD-S of all), identities split, seconds per pile.
+/// others; then ADD and ADD-S of all), ADD(-S) of every estimated object
+/// (replaced or not), identities split, seconds per pile.
 fn mapping_table(q: &BTreeMap<u64, MappingQuality>) -> String {
     let sum = |f: fn(&MappingQuality) -> usize| q.values().map(f).sum::<usize>();
     let (visible, detected, mapped, replaced, split) = (
@@ -272,6 +273,10 @@ fn mapping_table(q: &BTreeMap<u64, MappingQuality>) -> String {
     let add: Vec<f64> = q.values().flat_map(|m| m.add.iter().copied()).collect();
     let add_s: Vec<f64> = q.values().flat_map(|m| m.add_s.iter().copied()).collect();
     let either: Vec<f64> = q.values().flat_map(|m| m.add_or_add_s()).collect();
+    let estimated: Vec<f64> = q
+        .values()
+        .flat_map(|m| m.estimated_add_or_add_s.iter().copied())
+        .collect();
     let mean = |v: &[f64]| {
         if v.is_empty() {
             f64::NAN
@@ -282,14 +287,16 @@ fn mapping_table(q: &BTreeMap<u64, MappingQuality>) -> String {
     let share = |a: usize, b: usize| 100.0 * a as f64 / b.max(1) as f64;
     let seconds = q.values().map(|m| m.seconds).sum::<f64>() / q.len().max(1) as f64;
     format!(
-        "| piles | visible objects | detected (recall) | mapped objects | replaced by model | ADD(-S) of replaced (m) | ADD | ADD-S | objects split | mapping s/pile |\n\
-         |---|---|---|---|---|---|---|---|---|---|\n\
-         | {} | {visible} | {detected} ({:.1} %) | {mapped} | {replaced} ({:.1} %) | {:.4} | {:.4} | {:.4} | {split} | {seconds:.2} |\n",
+        "| piles | visible objects | detected (recall) | mapped objects | replaced by model | ADD(-S) of replaced (m) | ADD | ADD-S | estimated objects | their ADD(-S) (m) | objects split | mapping s/pile |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|---|\n\
+         | {} | {visible} | {detected} ({:.1} %) | {mapped} | {replaced} ({:.1} %) | {:.4} | {:.4} | {:.4} | {} | {:.4} | {split} | {seconds:.2} |\n",
         q.len(),
         share(detected, visible),
         share(replaced, mapped),
         mean(&either),
         mean(&add),
         mean(&add_s),
+        estimated.len(),
+        mean(&estimated),
     )
 }

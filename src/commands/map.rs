@@ -99,8 +99,8 @@ pub(crate) fn map(a: MapArgs) -> Result<()> {
         q.split,
         q.seconds
     );
-    println!("\n| mapped | class | pile object | views | replaced | estimated xyz (m) | true xyz (m) | ADD (m) | ADD-S (m) |");
-    println!("|---|---|---|---|---|---|---|---|---|");
+    println!("\n| mapped | class | pile object | views | replaced | margin | estimated xyz (m) | true xyz (m) | ADD (m) | ADD-S (m) |");
+    println!("|---|---|---|---|---|---|---|---|---|---|");
     let mut rows = Vec::new();
     for (i, o) in mapped.objects.iter().enumerate() {
         let truth = o.truth.map(|t| pile.objects[t].isometry().cast::<f64>());
@@ -117,12 +117,17 @@ pub(crate) fn map(a: MapArgs) -> Result<()> {
         let f = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.4}"));
         let symmetric = models.get(o.class).is_some_and(|m| m.symmetric);
         println!(
-            "| {i} | {}{} | {} | {} | {} | {} | {} | {} | {} |",
+            "| {i} | {}{} | {} | {} | {} | {} | {} | {} | {} | {} |",
             set.classes()[o.class].name,
             if symmetric { " (symmetric)" } else { "" },
             o.truth.map_or("-".into(), |t| t.to_string()),
             o.views,
             if o.replaced { "yes" } else { "no" },
+            o.margin.map_or("-".into(), |m| if m.is_finite() {
+                format!("{m:.3}")
+            } else {
+                "none disagrees".into()
+            }),
             xyz(o.pose),
             xyz(truth),
             f(errors.map(|e| e.0)),
@@ -133,6 +138,8 @@ pub(crate) fn map(a: MapArgs) -> Result<()> {
             "pile_object": o.truth,
             "views": o.views,
             "replaced": o.replaced,
+            // null without an estimate or without a disagreeing hypothesis
+            "margin": o.margin.filter(|m| m.is_finite()),
             "symmetric": symmetric,
             "estimated_pose": o.pose.map(pose7),
             "true_pose": truth.map(pose7),
