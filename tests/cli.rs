@@ -581,7 +581,7 @@ fn curves_draws_several_runs_in_one_chart_and_names_what_is_wrong() {
     let d = dir.path().to_str().unwrap();
     let (ok, _, stderr) = run_in(
         dir.path(),
-        &format!("curves --run seed0={d}/a --run seed1={d}/b --png @c.png"),
+        &format!("curves --run seed0={d}/a --run seed1={d}/b/eval.csv --png @c.png"),
     );
     assert!(ok, "{stderr}");
     let png = std::fs::read(dir.path().join("c.png")).unwrap();

@@ -329,8 +329,9 @@ pub fn plot_run(run_dir: &Path) -> Result<Vec<PathBuf>, PlotError> {
 
 /// Draws one column of `eval.csv` (`translation`, `velocity` or
 /// `target_out_rate`) of several runs into `out`, a line per run named by
-/// its label: the learning curves of seeds or networks side by side.
-/// Errors on an unknown column or a run without `eval.csv`.
+/// its label: the learning curves of seeds or networks side by side. Each
+/// path is a run directory (its `eval.csv`) or such a file itself. Errors
+/// on an unknown column or a missing file.
 pub fn compare_runs(out: &Path, column: &str, runs: &[(String, PathBuf)]) -> Result<(), PlotError> {
     let (_, title, y) = EVAL_CURVES
         .iter()
@@ -344,7 +345,12 @@ pub fn compare_runs(out: &Path, column: &str, runs: &[(String, PathBuf)]) -> Res
         })?;
     let mut series = Vec::with_capacity(runs.len());
     for (label, dir) in runs {
-        let rows: Vec<EvalPoint> = runlog::read(&dir.join("eval.csv")).map_err(Box::new)?;
+        let file = if dir.is_file() {
+            dir.clone()
+        } else {
+            dir.join("eval.csv")
+        };
+        let rows: Vec<EvalPoint> = runlog::read(&file).map_err(Box::new)?;
         let pts = rows
             .iter()
             .map(|r| (r.iteration as f64, field(r, column)))

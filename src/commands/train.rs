@@ -41,8 +41,9 @@ pub(crate) struct SoakArgs {
 
 #[derive(Args)]
 pub(crate) struct CurvesArgs {
-    /// A run to draw, `LABEL=RUN_DIR` (its `eval.csv`); repeat for each
-    /// seed or network.
+    /// A run to draw, `LABEL=RUN_DIR` (its `eval.csv`) or `LABEL=FILE`
+    /// (an `eval.csv` kept elsewhere, such as evaluation/curves/); repeat
+    /// for each seed or network.
     #[arg(long = "run", required = true, value_parser = parse_labelled_run)]
     runs: Vec<(String, PathBuf)>,
     /// The `eval.csv` column: translation, velocity or target_out_rate.
