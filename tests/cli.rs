@@ -287,17 +287,20 @@ fn bench_sim_refuses_the_pybullet_anchor_on_the_built_in_set() {
 
 #[test]
 fn bench_learner_writes_the_documented_keys() {
-    bench(
+    let v = bench(
         "learner --model conv --batch 8 --updates 1 --device cpu",
         "| update (s) |",
-        &[
-            "update_s",
-            "updates_per_s",
-            "act_s",
-            "target_bf16_s",
-            "bf16_greedy_agreement",
-        ],
+        &["update_s", "updates_per_s", "act_s"],
     );
+    // The bf16 keys are numbers where the CPU has AMX-BF16, null elsewhere.
+    let amx = qnet::fused::Isa::amx_bf16().is_some();
+    for key in ["target_bf16_s", "update_bf16_s", "bf16_greedy_agreement"] {
+        if amx {
+            assert!(v[key].as_f64().unwrap() > 0.0, "{key}: {v}");
+        } else {
+            assert!(v[key].is_null(), "{key} without AMX: {v}");
+        }
+    }
     let (ok, _, stderr) = run(&["bench", "learner", "--model", "transformer-xl"]);
     assert!(!ok && stderr.contains("unknown model"), "{stderr}");
     let (ok, _, stderr) = run(&["bench", "learner", "--device", "tpu"]);
