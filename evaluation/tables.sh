@@ -24,6 +24,11 @@ methods=naive,heuristic,rrt-connect,learned
     --piles-dir .cache/eval-piles --json evaluation/budget3k-table1.json --png evaluation/budget3k-table1.png
 "$BIN" eval --method heuristic,rrt-connect,learned --checkpoint "$SAME_BUDGET,policies/fusion-noise,policies/pose-noise" --valid 600 --noise \
     --piles-dir .cache/eval-piles --json evaluation/budget3k-table2.json --png evaluation/budget3k-table2.png
+# The same budget with a second training seed of each network (policies/NAME-seed1:
+# `safepicking train --config config/policy-NAME.toml --seed 1`).
+"$BIN" eval --method heuristic,rrt-connect,learned \
+    --checkpoint policies/fusion,policies/fusion-seed1,policies/fusion-lite-3k,policies/fusion-lite-3k-seed1,policies/conv-3k,policies/conv-3k-seed1,policies/pose,policies/pose-seed1 \
+    --valid 600 --piles-dir .cache/eval-piles --json evaluation/budget3k-seeds-table1.json --png evaluation/budget3k-seeds-table1.png
 # Perception in the loop: every method on the wrist-camera map's observations and on the truth,
 # the same 100 piles (issue 17).
 "$BIN" eval --method "$methods" --checkpoint policies/fusion-lite,policies/fusion,policies/conv \

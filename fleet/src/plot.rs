@@ -333,7 +333,7 @@ pub fn plot_run(run_dir: &Path) -> Result<Vec<PathBuf>, PlotError> {
 /// path is a run directory (its `eval.csv`) or such a file itself. Errors
 /// on an unknown column or a missing file.
 pub fn compare_runs(out: &Path, column: &str, runs: &[(String, PathBuf)]) -> Result<(), PlotError> {
-    let (_, title, y) = EVAL_CURVES
+    let (_, _, y) = EVAL_CURVES
         .iter()
         .find(|(c, _, _)| *c == column)
         .ok_or_else(|| PlotError::Draw {
@@ -357,7 +357,9 @@ pub fn compare_runs(out: &Path, column: &str, runs: &[(String, PathBuf)]) -> Res
             .collect();
         series.push((label.as_str(), pts));
     }
-    line_chart(out, title, "learner iteration", y, &series)
+    // The runs' evaluation piles may differ (say which in the labels).
+    let title = format!("The evaluation actor's greedy policy: {column}");
+    line_chart(out, &title, "learner iteration", y, &series)
 }
 
 /// One chart per curve of `file` in `run_dir` (nothing when it is missing)
