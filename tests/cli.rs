@@ -120,7 +120,7 @@ fn eval_prints_the_table_and_writes_json() {
 fn bad_input_gives_clear_errors() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path().to_str().unwrap();
-    let cases: [(&[&str], &str); 7] = [
+    let cases: [(&[&str], &str); 8] = [
         (
             &["eval", "--objects", "nope", "--piles-dir", d],
             "unknown object set \"nope\"",
@@ -156,6 +156,10 @@ fn bad_input_gives_clear_errors() {
         (
             &["eval", "--valid", "0", "--piles-dir", d],
             "at least one pile",
+        ),
+        (
+            &["map", "--min-margin", "-0.5"],
+            "--min-margin -0.5 must be a finite number >= 0",
         ),
     ];
     for (args, want) in cases {

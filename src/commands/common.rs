@@ -31,7 +31,8 @@ pub(crate) struct ExperimentArgs {
     pub(crate) device: Option<String>,
     /// Override `learner.seed` and `actor.seed` (network initialisation and
     /// exploration): another training seed of the same config. Give it its
-    /// own `--run-dir`.
+    /// own `--run-dir`, and run it after, not beside, another run of that
+    /// config (they would share its `replay.shm.service`).
     #[arg(long, env = "SAFEPICKING_SEED")]
     pub(crate) seed: Option<u64>,
 }
@@ -271,7 +272,7 @@ pub(crate) struct ScanArgs {
     pub(crate) width: usize,
     /// Replace an object by its model only when its estimate leads every
     /// disagreeing hypothesis by this score (`mapping::Agreement`; 0: off).
-    #[arg(long, default_value_t = mapping::Agreement::default().min_margin)]
+    #[arg(long, allow_negative_numbers = true, default_value_t = mapping::Agreement::default().min_margin)]
     pub(crate) min_margin: f64,
 }
 
