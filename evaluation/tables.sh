@@ -29,6 +29,9 @@ methods=naive,heuristic,rrt-connect,learned
 "$BIN" eval --method heuristic,rrt-connect,learned \
     --checkpoint policies/fusion,policies/fusion-seed1,policies/fusion-lite-3k,policies/fusion-lite-3k-seed1,policies/conv-3k,policies/conv-3k-seed1,policies/pose,policies/pose-seed1 \
     --valid 600 --piles-dir .cache/eval-piles --json evaluation/budget3k-seeds-table1.json --png evaluation/budget3k-seeds-table1.png
+"$BIN" eval --method heuristic,rrt-connect,learned \
+    --checkpoint policies/fusion,policies/fusion-seed1,policies/fusion-lite-3k,policies/fusion-lite-3k-seed1,policies/conv-3k,policies/conv-3k-seed1,policies/pose,policies/pose-seed1 \
+    --valid 600 --noise --piles-dir .cache/eval-piles --json evaluation/budget3k-seeds-table2.json --png evaluation/budget3k-seeds-table2.png
 # Perception in the loop: every method on the wrist-camera map's observations and on the truth,
 # the same 100 piles (issue 17).
 "$BIN" eval --method "$methods" --checkpoint policies/fusion-lite,policies/fusion,policies/conv \
