@@ -10,11 +10,14 @@
 //!   intermediates through memory, and no per-operator dispatch is paid.
 //! * Rows of absent objects are never computed. They are masked out of every
 //!   attention and of the pooling, so they cannot change a Q-value.
-//! * Matrix products run in register-blocked kernels: AVX-512 (12 rows x 32
-//!   columns per pass) where the CPU has it, AVX2/FMA (5 x 16) otherwise,
-//!   portable loops without either; attention over the (at most 8) objects
-//!   keeps the queries across the eight lanes of a vector and uses a
-//!   vectorised exponential.
+//! * With AVX-512 the token networks run feature-major (`columns`): a
+//!   vector holds one feature of one object for 16 motions, so attention,
+//!   layer norm and pooling are vertical arithmetic and the matrix products
+//!   broadcast weights into whole token vectors. Elsewhere (the flat
+//!   networks, AVX2/FMA, portable loops, the bf16 option) activations are
+//!   row-major: register-blocked products (AVX-512 12 rows x 32 columns,
+//!   AVX2 5 x 16), attention over the (at most 8) objects with the queries
+//!   across the lanes of a vector, and a vectorised exponential.
 //!
 //! Results agree with the libtorch path to float rounding (tested to 1e-5),
 //! except with [`Isa::AmxBf16`], the reduced-precision option: its matrix
@@ -35,8 +38,13 @@ const DH: usize = D / HEADS;
 pub const HIDDEN: usize = 64;
 /// Most tokens in one tile (motions x present objects).
 pub const TILE_TOKENS: usize = 96;
-/// Motions per unit of work handed to a thread.
+/// Motions per unit of work handed to a thread (a multiple of 16, the
+/// motions of one vector in the feature-major kernels).
 const MOTIONS_PER_ITEM: usize = 48;
+const _: () = assert!(MOTIONS_PER_ITEM.is_multiple_of(16));
+/// Tokens the per-thread scratch holds: a row-major tile or a
+/// feature-major one (`columns::MAX_COLS` vectors of 16).
+const SCRATCH_TOKENS: usize = 160;
 /// Work (multiply-adds) below which one more thread does not pay: starting
 /// a thread, and sharing the cores with libtorch's OpenMP workers that spin
 /// after each operator, cost more than small calls gain (measured: a
@@ -289,6 +297,10 @@ impl TokenNet {
         let tokens: usize = x.mask.iter().filter(|m| **m).count() * x.m;
         let per_token = D * D + self.layers.len() * (QKV * D + D * D + 2 * FF * D);
         let threads = threads.min((tokens * per_token / MACS_PER_THREAD).max(1));
+        // AVX-512 runs the feature-major kernels, which read the action
+        // part transposed.
+        #[cfg(target_arch = "x86_64")]
+        let columns = (isa == Isa::Avx512).then(|| columns::ActColumns::new(x.act, x.m));
         let item = |bi: usize, m0: usize, m1: usize, out: &mut [f32], s: &mut Scratch| {
             let objs: Vec<usize> = (0..MAX_OBJECTS)
                 .filter(|&o| x.mask[bi * MAX_OBJECTS + o])
@@ -299,6 +311,13 @@ impl TokenNet {
                 for q in out.chunks_mut(h) {
                     q.copy_from_slice(&self.head.b);
                 }
+                return;
+            }
+            #[cfg(target_arch = "x86_64")]
+            if let Some(act) = &columns {
+                // SAFETY: `Isa::Avx512` is only chosen on CPUs with AVX-512F,
+                // AVX2 and FMA; `m0` is a multiple of 16 (`MOTIONS_PER_ITEM`).
+                unsafe { columns::token_item(self, x, act, bi, &objs, m0, m1, out, s) };
                 return;
             }
             let per_tile = (TILE_TOKENS / objs.len()).max(1);
@@ -343,11 +362,11 @@ struct Scratch {
 impl Scratch {
     fn new() -> Self {
         Self {
-            x: vec![0.0; TILE_TOKENS * D.max(HIDDEN)],
-            qkv: vec![0.0; TILE_TOKENS * QKV],
-            att: vec![0.0; TILE_TOKENS * D],
-            ff: vec![0.0; TILE_TOKENS * FF.max(HIDDEN)],
-            y: vec![0.0; TILE_TOKENS * D],
+            x: vec![0.0; SCRATCH_TOKENS * D.max(HIDDEN)],
+            qkv: vec![0.0; SCRATCH_TOKENS * QKV],
+            att: vec![0.0; SCRATCH_TOKENS * D],
+            ff: vec![0.0; SCRATCH_TOKENS * FF.max(HIDDEN)],
+            y: vec![0.0; SCRATCH_TOKENS * D],
         }
     }
 }
@@ -628,6 +647,8 @@ mod amx;
 mod avx2;
 #[cfg(target_arch = "x86_64")]
 mod avx512;
+#[cfg(target_arch = "x86_64")]
+mod columns;
 
 struct Portable;
 
