@@ -141,6 +141,59 @@ impl ConvEncoder {
         }
         h.flatten(1, -1)
     }
+
+    /// The layers for the fused encoder ([`fused::conv`]), a copy of the
+    /// current parameters.
+    #[cfg(target_arch = "x86_64")]
+    pub fn fused(&self) -> fused::conv::ConvStack {
+        let layers = self
+            .layers
+            .iter()
+            .map(|(w, b)| {
+                let s = w.size();
+                let (cout, cin) = (s[0] as usize, s[1] as usize);
+                fused::conv::ConvLayer::from_torch(&host(w), &host(b), cin, cout)
+            })
+            .collect();
+        fused::conv::ConvStack { layers }
+    }
+
+    /// [`ConvEncoder::forward`] without gradients: on a CPU with AVX-512
+    /// and `fused`, by the fused encoder on at most `threads` threads (the
+    /// same values to float rounding), otherwise by libtorch. Only for
+    /// evaluation: the result carries no gradient.
+    pub fn forward_eval(&self, x: &Tensor, fused: bool, threads: usize) -> Tensor {
+        #[cfg(target_arch = "x86_64")]
+        if fused
+            && fused::Isa::Avx512.supported()
+            && x.device() == tch::Device::Cpu
+            && x.dim() == 4
+        {
+            let s = x.size();
+            let (n, size) = (s[0] as usize, s[2] as usize);
+            let stack = self.fused();
+            let out = host_with(x, |v| stack.forward(v, n, size, threads));
+            return Tensor::from_slice(&out).view([s[0], stack.out_dim() as i64]);
+        }
+        let _ = (fused, threads);
+        self.forward(x)
+    }
+}
+
+/// `f` of a tensor's values as row-major `f32`, read in place where the
+/// tensor is a contiguous CPU float tensor (a batch of heightmaps is 16 MB),
+/// copied otherwise.
+fn host_with<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> R {
+    if t.device() == tch::Device::Cpu && t.kind() == Kind::Float && t.is_contiguous() {
+        let n = t.numel();
+        if n == 0 {
+            return f(&[]);
+        }
+        // SAFETY: as in `host`: `numel` f32 values from `data_ptr`, the
+        // tensor borrowed for the call.
+        return f(unsafe { std::slice::from_raw_parts(t.data_ptr() as *const f32, n) });
+    }
+    f(&host(t))
 }
 
 /// One post-norm transformer encoder layer with ReLU, as PyTorch's

@@ -32,7 +32,7 @@ use sim::actions::{ActionSet, ActionSetKind};
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
-use nets::{Actions, ConvOnly, Encoded, Fusion, FusionLite, PoseOnly};
+use nets::{Actions, ConvEval, ConvOnly, Encoded, Fusion, FusionLite, PoseOnly};
 
 /// The network variants (DESIGN.md section 2, "Network").
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
@@ -356,12 +356,25 @@ impl QNet {
             .sum()
     }
 
-    fn encode(&self, obs: &ObsBatch, train: bool) -> Encoded {
+    fn encode(&self, obs: &ObsBatch, train: bool, conv: ConvEval) -> Encoded {
         match &self.net {
-            Net::Fusion(n) => n.encode(obs),
-            Net::FusionLite(n) => n.encode(obs, train),
-            Net::Conv(n) => n.encode(obs),
+            Net::Fusion(n) => n.encode(obs, conv),
+            Net::FusionLite(n) => n.encode(obs, train, conv),
+            Net::Conv(n) => n.encode(obs, conv),
             Net::Pose(n) => n.encode(obs),
+        }
+    }
+
+    /// The heightmap encoder for evaluation without gradients: fused where
+    /// every motion is scored by the AVX-512 (or bf16) kernels on the CPU.
+    fn conv_eval(&self) -> ConvEval {
+        match self.scoring {
+            Scoring::Fused(fused::Isa::Avx512 | fused::Isa::AmxBf16)
+                if self.device() == Device::Cpu =>
+            {
+                ConvEval::Fused(tch::get_num_threads().max(1) as usize)
+            }
+            _ => ConvEval::Libtorch,
         }
     }
 
@@ -378,7 +391,7 @@ impl QNet {
     /// without gradients.
     pub fn q_values(&self, obs: &ObsBatch) -> Tensor {
         tch::no_grad(|| {
-            let enc = self.encode(obs, false);
+            let enc = self.encode(obs, false, self.conv_eval());
             self.fused_scores(obs, &enc, &self.motions, fused::Reduce::All)
                 .unwrap_or_else(|| self.score(&enc, Actions::All(&self.motions), false))
                 .reshape([obs.len(), self.num_q as i64])
@@ -398,7 +411,7 @@ impl QNet {
         let h = self.cfg.head();
         let motion = actions.divide_scalar_mode(h, "floor");
         let head = actions.remainder(h);
-        let enc = self.encode(obs, train);
+        let enc = self.encode(obs, train, ConvEval::Libtorch);
         let a = self.motions.index_select(0, &motion);
         let q = self
             .score(&enc, Actions::Paired(&a), train)
@@ -412,7 +425,7 @@ impl QNet {
     /// `chunk`; the fused kernels tile on their own).
     pub fn q_max(&self, obs: &ObsBatch, chunk: usize) -> Tensor {
         tch::no_grad(|| {
-            let enc = self.encode(obs, false);
+            let enc = self.encode(obs, false, self.conv_eval());
             if let Some(q) = self.fused_scores(obs, &enc, &self.motions, fused::Reduce::Max) {
                 return q;
             }

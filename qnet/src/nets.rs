@@ -61,6 +61,25 @@ fn add_actions(pre: &Tensor, act: &Tensor, all: bool) -> Tensor {
     }
 }
 
+/// How the heightmap encoder runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ConvEval {
+    /// libtorch, with gradients where enabled (training).
+    Libtorch,
+    /// The fused encoder on this many threads where the CPU has AVX-512
+    /// (libtorch elsewhere): evaluation without gradients only.
+    Fused(usize),
+}
+
+impl ConvEval {
+    fn run(self, conv: &ConvEncoder, obs: &ObsBatch) -> Tensor {
+        match self {
+            ConvEval::Libtorch => conv.forward(&obs.heightmap),
+            ConvEval::Fused(threads) => conv.forward_eval(&obs.heightmap, true, threads),
+        }
+    }
+}
+
 fn actions_of<'a>(a: Actions<'a>) -> (&'a Tensor, bool) {
     match a {
         Actions::All(t) => (t, true),
@@ -94,11 +113,9 @@ impl Fusion {
         }
     }
 
-    pub fn encode(&self, obs: &ObsBatch) -> Encoded {
-        let raw = self
-            .fc_raw
-            .forward(&self.conv.forward(&obs.heightmap))
-            .relu();
+    /// `conv`: evaluation with the fused encoder (see [`ConvEncoder::forward_eval`]).
+    pub fn encode(&self, obs: &ObsBatch, conv: ConvEval) -> Encoded {
+        let raw = self.fc_raw.forward(&conv.run(&self.conv, obs)).relu();
         let pre = token_part(&self.fc_pose, obs, self.tdim);
         let mix = self.fc_mix.partial(&raw, 0, D) + &self.fc_mix.b;
         Encoded::Tokens {
@@ -238,11 +255,8 @@ impl ConvOnly {
         }
     }
 
-    pub fn encode(&self, obs: &ObsBatch) -> Encoded {
-        let raw = self
-            .fc_raw
-            .forward(&self.conv.forward(&obs.heightmap))
-            .relu();
+    pub fn encode(&self, obs: &ObsBatch, conv: ConvEval) -> Encoded {
+        let raw = self.fc_raw.forward(&conv.run(&self.conv, obs)).relu();
         let fc1 = &self.mlp.fc1;
         Encoded::Flat(fc1.partial(&raw, 0, D) + fc1.partial(&obs.ee, D, EE) + &fc1.b)
     }
@@ -327,11 +341,8 @@ impl FusionLite {
     }
 
     /// The observation embedding, `B x D` (runs the transformer once per observation).
-    pub fn embed(&self, obs: &ObsBatch, train: bool) -> Tensor {
-        let raw = self
-            .fc_raw
-            .forward(&self.conv.forward(&obs.heightmap))
-            .relu();
+    pub fn embed(&self, obs: &ObsBatch, train: bool, conv: ConvEval) -> Tensor {
+        let raw = self.fc_raw.forward(&conv.run(&self.conv, obs)).relu();
         let tok = token_part(&self.fc_pose, obs, self.tdim).relu();
         let b = obs.len();
         let h = (self.fc_mix.partial(&tok, D, D)
@@ -340,8 +351,8 @@ impl FusionLite {
         self.transformer.forward_pooled(&h, &obs.mask, train)
     }
 
-    pub fn encode(&self, obs: &ObsBatch, train: bool) -> Encoded {
-        let e = self.embed(obs, train);
+    pub fn encode(&self, obs: &ObsBatch, train: bool, conv: ConvEval) -> Encoded {
+        let e = self.embed(obs, train, conv);
         Encoded::Flat(self.mlp.fc1.partial(&e, 0, D) + &self.mlp.fc1.b)
     }
 

@@ -180,3 +180,32 @@ fn the_bf16_option_stays_within_its_measured_error() {
 /// The bound of the bf16 option's error relative to the largest |Q|
 /// (see `the_bf16_option_stays_within_its_measured_error`).
 const BF16_REL_ERROR: f64 = 2e-2;
+
+#[test]
+fn the_fused_encoder_matches_libtorch() {
+    if !Isa::Avx512.supported() {
+        eprintln!("this CPU lacks AVX-512: the fused encoder is not used, nothing to check");
+        return;
+    }
+    tch::manual_seed(3);
+    let vs = tch::nn::VarStore::new(Device::Cpu);
+    let enc = qnet::layers::ConvEncoder::new(&(vs.root() / "conv"), 2);
+    // Heights and a mask channel as the observations carry them, and
+    // larger values (weights are small, so the deep layers see small inputs).
+    let x = Tensor::rand([5, 2, 128, 128], (tch::Kind::Float, Device::Cpu)) * 0.4;
+    for (name, x) in [("heights", x.shallow_clone()), ("scaled", &x * 25.0)] {
+        let want = tch::no_grad(|| enc.forward(&x));
+        let scale = want.abs().max().double_value(&[]).max(1e-6);
+        assert!(scale > 1e-4, "{name}: the encoder's output is not trivially zero");
+        for threads in [1, 2] {
+            let got = tch::no_grad(|| enc.forward_eval(&x, true, threads));
+            assert_eq!(got.size(), want.size());
+            let d = max_abs_diff(&got, &want);
+            assert!(d <= 1e-5 * scale.max(1.0), "{name}, {threads} threads: {d} (|out| <= {scale})");
+        }
+        // A strided (non-contiguous) input is copied, not misread.
+        let xt = x.transpose(2, 3).contiguous().transpose(2, 3);
+        let got = tch::no_grad(|| enc.forward_eval(&xt, true, 2));
+        assert!(max_abs_diff(&got, &want) <= 1e-5 * scale.max(1.0), "{name}: strided input");
+    }
+}

@@ -203,6 +203,18 @@ unsafe fn tile(
     }
 }
 
+/// `o = relu(b + W x)` over `cols` columns of 16 (row stride `stride`),
+/// with the layer's own bias: the encoder's convolutions ([`super::conv`]).
+///
+/// # Safety
+///
+/// The CPU must have AVX-512F; `x` must hold `w.k` rows and `o` `w.n`
+/// rows of `stride >= cols * 16` floats; `w.n` must be a multiple of 4.
+#[target_feature(enable = "avx512f")]
+pub(super) unsafe fn gemm_relu(x: *const f32, stride: usize, cols: usize, w: &Dense, o: *mut f32) {
+    gemm::<true, false>(x, stride, cols, w, w.b.as_ptr(), std::ptr::null(), o)
+}
+
 /// `o = act(bias + W x) [+ res]` over `cols` columns: `x` is `w.k` rows,
 /// `o` (and `res`) `w.n` rows, all of row stride `stride` floats. The
 /// residual is added after the bias-and-product sum, as the libtorch path
@@ -218,7 +230,10 @@ unsafe fn gemm<const RELU: bool, const RES: bool>(
     res: *const f32,
     o: *mut f32,
 ) {
-    assert!(w.n.is_multiple_of(8) && w.wt.len() == w.k * w.n);
+    assert!(w.n.is_multiple_of(4) && w.wt.len() == w.k * w.n);
+    // Blocks of 4 columns at most (up to 8 output rows each): each input
+    // vector then feeds at least 4 products, and the column block stays in L1.
+    let rf8 = w.n.is_multiple_of(8);
     let chunks = cols.div_ceil(4);
     let mut c0 = 0;
     for ch in 0..chunks {
@@ -226,15 +241,14 @@ unsafe fn gemm<const RELU: bool, const RES: bool>(
         let off = c0 * L;
         let (xs, os) = (x.add(off), o.add(off));
         let rs = if RES { res.add(off) } else { res };
-        match v {
-            1 => run::<8, 1, RELU, RES>(xs, stride, w, bias, rs, os),
-            2 => run::<8, 2, RELU, RES>(xs, stride, w, bias, rs, os),
-            3 => run::<8, 3, RELU, RES>(xs, stride, w, bias, rs, os),
-            4 => run::<4, 4, RELU, RES>(xs, stride, w, bias, rs, os),
-            5 => run::<4, 5, RELU, RES>(xs, stride, w, bias, rs, os),
-            6 => run::<4, 6, RELU, RES>(xs, stride, w, bias, rs, os),
-            7 => run::<2, 7, RELU, RES>(xs, stride, w, bias, rs, os),
-            _ => run::<2, 8, RELU, RES>(xs, stride, w, bias, rs, os),
+        match (v, rf8) {
+            (1, true) => run::<8, 1, RELU, RES>(xs, stride, w, bias, rs, os),
+            (2, true) => run::<8, 2, RELU, RES>(xs, stride, w, bias, rs, os),
+            (3, true) => run::<8, 3, RELU, RES>(xs, stride, w, bias, rs, os),
+            (1, false) => run::<4, 1, RELU, RES>(xs, stride, w, bias, rs, os),
+            (2, false) => run::<4, 2, RELU, RES>(xs, stride, w, bias, rs, os),
+            (3, false) => run::<4, 3, RELU, RES>(xs, stride, w, bias, rs, os),
+            _ => run::<4, 4, RELU, RES>(xs, stride, w, bias, rs, os),
         }
         c0 += v;
     }
@@ -272,7 +286,7 @@ unsafe fn run<const RF: usize, const V: usize, const RELU: bool, const RES: bool
 
 /// Output rows `0..RF` (weights `wt[i * n + r]`, bias `b[r]`) over `V`
 /// columns: `RF * V` accumulators, one weight broadcast per row and one
-/// load per column for each of the `k` inputs (at most 29 of the 32
+/// load per column for each of the `k` inputs (at most 28 of the 32
 /// vector registers for the shapes [`gemm`] uses).
 #[target_feature(enable = "avx512f")]
 #[inline]

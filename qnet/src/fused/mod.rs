@@ -649,6 +649,8 @@ mod avx2;
 mod avx512;
 #[cfg(target_arch = "x86_64")]
 mod columns;
+#[cfg(target_arch = "x86_64")]
+pub mod conv;
 
 struct Portable;
 
