@@ -131,12 +131,17 @@ impl ConvEncoder {
         // as fast on it for these few-channel images (measured, CPU). The
         // values are the same; only the strides differ.
         let mut h = x.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2]);
+        // ReLU and 2x2 max pooling commute (both are monotone), so the ReLU
+        // runs after the pooling, on a quarter of the values: the same
+        // numbers, and the same gradients (the pooling picks the same
+        // element) for less memory traffic forward and backward.
         for (i, (w, b)) in self.layers.iter().enumerate() {
-            h = h.conv2d(w, Some(b), [1, 1], [1, 1], [1, 1], 1).relu();
+            h = h.conv2d(w, Some(b), [1, 1], [1, 1], [1, 1], 1);
             h = if i + 1 < n {
-                h.max_pool2d([2, 2], [2, 2], [0, 0], [1, 1], false)
+                h.max_pool2d([2, 2], [2, 2], [0, 0], [1, 1], false).relu()
             } else {
-                h.avg_pool2d([4, 4], [4, 4], [0, 0], false, true, None::<i64>)
+                h.relu()
+                    .avg_pool2d([4, 4], [4, 4], [0, 0], false, true, None::<i64>)
             };
         }
         h.flatten(1, -1)
