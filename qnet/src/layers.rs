@@ -169,10 +169,7 @@ impl ConvEncoder {
     /// evaluation: the result carries no gradient.
     pub fn forward_eval(&self, x: &Tensor, fused: bool, threads: usize) -> Tensor {
         #[cfg(target_arch = "x86_64")]
-        if fused
-            && fused::Isa::Avx512.supported()
-            && x.device() == tch::Device::Cpu
-            && x.dim() == 4
+        if fused && fused::Isa::Avx512.supported() && x.device() == tch::Device::Cpu && x.dim() == 4
         {
             let s = x.size();
             let (n, size) = (s[0] as usize, s[2] as usize);

@@ -196,16 +196,25 @@ fn the_fused_encoder_matches_libtorch() {
     for (name, x) in [("heights", x.shallow_clone()), ("scaled", &x * 25.0)] {
         let want = tch::no_grad(|| enc.forward(&x));
         let scale = want.abs().max().double_value(&[]).max(1e-6);
-        assert!(scale > 1e-4, "{name}: the encoder's output is not trivially zero");
+        assert!(
+            scale > 1e-4,
+            "{name}: the encoder's output is not trivially zero"
+        );
         for threads in [1, 2] {
             let got = tch::no_grad(|| enc.forward_eval(&x, true, threads));
             assert_eq!(got.size(), want.size());
             let d = max_abs_diff(&got, &want);
-            assert!(d <= 1e-5 * scale.max(1.0), "{name}, {threads} threads: {d} (|out| <= {scale})");
+            assert!(
+                d <= 1e-5 * scale.max(1.0),
+                "{name}, {threads} threads: {d} (|out| <= {scale})"
+            );
         }
         // A strided (non-contiguous) input is copied, not misread.
         let xt = x.transpose(2, 3).contiguous().transpose(2, 3);
         let got = tch::no_grad(|| enc.forward_eval(&xt, true, 2));
-        assert!(max_abs_diff(&got, &want) <= 1e-5 * scale.max(1.0), "{name}: strided input");
+        assert!(
+            max_abs_diff(&got, &want) <= 1e-5 * scale.max(1.0),
+            "{name}: strided input"
+        );
     }
 }

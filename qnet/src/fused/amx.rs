@@ -264,3 +264,226 @@ pub(super) unsafe fn gemm_entry(
 ) {
     with_tiles(|| gemm(x, rows, w, bias, out, relu))
 }
+
+/// The token networks' feature-major tile ([`columns`]) with the matrix
+/// products on AMX; sets this thread's tile configuration for the item and
+/// releases it after. Requires [`available`]; `m0` a multiple of 16.
+#[target_feature(enable = "avx512f,avx512bf16,avx512bw,avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+pub(super) unsafe fn token_item(
+    net: &TokenNet,
+    x: &TokenInputs,
+    act: &columns::ActColumns,
+    bi: usize,
+    objs: &[usize],
+    m0: usize,
+    m1: usize,
+    out: &mut [f32],
+    s: &mut Scratch,
+) {
+    with_tiles(|| columns::token_item::<Columns>(net, x, act, bi, objs, m0, m1, out, s))
+}
+
+/// The feature-major product in bf16: output features x 16-token columns.
+/// The weight tiles are 16 output rows x 32 inputs of `W` (PyTorch's
+/// order, [`Dense::bf16_rows`]); each input tile is one column's 32 input
+/// features in (even, odd) pairs, as `TDPBF16PS` reads its second operand,
+/// rounded from the fp32 rows into `bf`; each 16 x 16 fp32 accumulator is
+/// 16 output rows of one column, stored straight into `o`. The bias (and
+/// residual, and ReLU) follow in one vector pass.
+struct Columns;
+
+impl columns::Product for Columns {
+    #[inline(always)]
+    unsafe fn gemm<const RELU: bool, const RES: bool>(
+        x: *const f32,
+        stride: usize,
+        cols: usize,
+        w: &Dense,
+        bias: *const f32,
+        res: *const f32,
+        o: *mut f32,
+        bf: *mut u16,
+    ) {
+        gemm_columns::<RELU, RES>(x, stride, cols, w, bias, res, o, bf)
+    }
+}
+
+#[target_feature(enable = "avx512f,avx512bf16,avx512bw")]
+#[inline]
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_columns<const RELU: bool, const RES: bool>(
+    x: *const f32,
+    stride: usize,
+    cols: usize,
+    w: &Dense,
+    bias: *const f32,
+    res: *const f32,
+    o: *mut f32,
+    bf: *mut u16,
+) {
+    let (k, n) = (w.k, w.n);
+    if w.bf16_rows.len() != k * n || !(k == 32 || k == 64) || !n.is_multiple_of(32) {
+        return columns::gemm::<RELU, RES>(x, stride, cols, w, bias, res, o);
+    }
+    assert!(cols <= columns::MAX_COLS);
+    let kcs = k / 32;
+    // Inputs in bf16 pairs: tile (kc, c) at `bf + (kc * cols + c) * 512`,
+    // row p = features kc*32 + 2p and + 2p + 1 of the column's 16 tokens,
+    // interleaved.
+    let idx = _mm512_set_epi16(
+        31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8, 23, 7, 22, 6, 21, 5, 20, 4,
+        19, 3, 18, 2, 17, 1, 16, 0,
+    );
+    for kc in 0..kcs {
+        for c in 0..cols {
+            let dst = bf.add((kc * cols + c) * 512);
+            for p in 0..16 {
+                let r0 = x.add((kc * 32 + 2 * p) * stride + c * 16);
+                let r1 = r0.add(stride);
+                let v: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(
+                    _mm512_loadu_ps(r1),
+                    _mm512_loadu_ps(r0),
+                ));
+                _mm512_storeu_si512(
+                    dst.add(p * 32) as *mut __m512i,
+                    _mm512_permutexvar_epi16(idx, v),
+                );
+            }
+        }
+    }
+    let wb = w.bf16_rows.as_ptr();
+    let sw = k * 2; // bytes per weight row
+    let so = stride * 4; // bytes per output row
+    let sb = 64usize; // bytes per input-tile row
+    for fb in (0..n / 16).step_by(2) {
+        let (a0, a1) = (wb.add(fb * 16 * k), wb.add((fb + 1) * 16 * k));
+        let mut c = 0;
+        while c < cols {
+            let pair = c + 1 < cols;
+            let o00 = o.add(fb * 16 * stride + c * 16);
+            let o10 = o00.add(16 * stride);
+            let b0 = bf.add(c * 512);
+            match (kcs, pair) {
+                (1, true) => asm!(
+                    "tilezero tmm0", "tilezero tmm1", "tilezero tmm2", "tilezero tmm3",
+                    "tileloadd tmm4, [{a0} + {sw}*1]",
+                    "tileloadd tmm5, [{a1} + {sw}*1]",
+                    "tileloadd tmm6, [{b0} + {sb}*1]",
+                    "tileloadd tmm7, [{b1} + {sb}*1]",
+                    "tdpbf16ps tmm0, tmm4, tmm6",
+                    "tdpbf16ps tmm1, tmm4, tmm7",
+                    "tdpbf16ps tmm2, tmm5, tmm6",
+                    "tdpbf16ps tmm3, tmm5, tmm7",
+                    "tilestored [{o00} + {so}*1], tmm0",
+                    "tilestored [{o01} + {so}*1], tmm1",
+                    "tilestored [{o10} + {so}*1], tmm2",
+                    "tilestored [{o11} + {so}*1], tmm3",
+                    a0 = in(reg) a0, a1 = in(reg) a1, sw = in(reg) sw,
+                    b0 = in(reg) b0, b1 = in(reg) b0.add(512), sb = in(reg) sb,
+                    o00 = in(reg) o00, o01 = in(reg) o00.add(16), o10 = in(reg) o10,
+                    o11 = in(reg) o10.add(16), so = in(reg) so,
+                    out("tmm0") _, out("tmm1") _, out("tmm2") _, out("tmm3") _,
+                    out("tmm4") _, out("tmm5") _, out("tmm6") _, out("tmm7") _,
+                    options(nostack),
+                ),
+                (1, false) => asm!(
+                    "tilezero tmm0", "tilezero tmm2",
+                    "tileloadd tmm4, [{a0} + {sw}*1]",
+                    "tileloadd tmm5, [{a1} + {sw}*1]",
+                    "tileloadd tmm6, [{b0} + {sb}*1]",
+                    "tdpbf16ps tmm0, tmm4, tmm6",
+                    "tdpbf16ps tmm2, tmm5, tmm6",
+                    "tilestored [{o00} + {so}*1], tmm0",
+                    "tilestored [{o10} + {so}*1], tmm2",
+                    a0 = in(reg) a0, a1 = in(reg) a1, sw = in(reg) sw,
+                    b0 = in(reg) b0, sb = in(reg) sb,
+                    o00 = in(reg) o00, o10 = in(reg) o10, so = in(reg) so,
+                    out("tmm0") _, out("tmm2") _, out("tmm4") _, out("tmm5") _,
+                    out("tmm6") _,
+                    options(nostack),
+                ),
+                (_, true) => {
+                    // k = 64: the second 32 inputs' weight columns are 64
+                    // bytes further on in each row, their input tiles
+                    // `cols` tiles further on.
+                    let b2 = b0.add(cols * 512);
+                    asm!(
+                        "tilezero tmm0", "tilezero tmm1", "tilezero tmm2", "tilezero tmm3",
+                        "tileloadd tmm4, [{a0} + {sw}*1]",
+                        "tileloadd tmm5, [{a1} + {sw}*1]",
+                        "tileloadd tmm6, [{b0} + {sb}*1]",
+                        "tileloadd tmm7, [{b1} + {sb}*1]",
+                        "tdpbf16ps tmm0, tmm4, tmm6",
+                        "tdpbf16ps tmm1, tmm4, tmm7",
+                        "tdpbf16ps tmm2, tmm5, tmm6",
+                        "tdpbf16ps tmm3, tmm5, tmm7",
+                        "tileloadd tmm4, [{a0h} + {sw}*1]",
+                        "tileloadd tmm5, [{a1h} + {sw}*1]",
+                        "tileloadd tmm6, [{b2} + {sb}*1]",
+                        "tileloadd tmm7, [{b3} + {sb}*1]",
+                        "tdpbf16ps tmm0, tmm4, tmm6",
+                        "tdpbf16ps tmm1, tmm4, tmm7",
+                        "tdpbf16ps tmm2, tmm5, tmm6",
+                        "tdpbf16ps tmm3, tmm5, tmm7",
+                        "tilestored [{o00} + {so}*1], tmm0",
+                        "tilestored [{o01} + {so}*1], tmm1",
+                        "tilestored [{o10} + {so}*1], tmm2",
+                        "tilestored [{o11} + {so}*1], tmm3",
+                        a0 = in(reg) a0, a1 = in(reg) a1, a0h = in(reg) a0.add(32),
+                        a1h = in(reg) a1.add(32), sw = in(reg) sw,
+                        b0 = in(reg) b0, b1 = in(reg) b0.add(512), b2 = in(reg) b2,
+                        b3 = in(reg) b2.add(512), sb = in(reg) sb,
+                        o00 = in(reg) o00, o01 = in(reg) o00.add(16), o10 = in(reg) o10,
+                        o11 = in(reg) o10.add(16), so = in(reg) so,
+                        out("tmm0") _, out("tmm1") _, out("tmm2") _, out("tmm3") _,
+                        out("tmm4") _, out("tmm5") _, out("tmm6") _, out("tmm7") _,
+                        options(nostack),
+                    )
+                }
+                (_, false) => {
+                    let b2 = b0.add(cols * 512);
+                    asm!(
+                        "tilezero tmm0", "tilezero tmm2",
+                        "tileloadd tmm4, [{a0} + {sw}*1]",
+                        "tileloadd tmm5, [{a1} + {sw}*1]",
+                        "tileloadd tmm6, [{b0} + {sb}*1]",
+                        "tdpbf16ps tmm0, tmm4, tmm6",
+                        "tdpbf16ps tmm2, tmm5, tmm6",
+                        "tileloadd tmm4, [{a0h} + {sw}*1]",
+                        "tileloadd tmm5, [{a1h} + {sw}*1]",
+                        "tileloadd tmm6, [{b2} + {sb}*1]",
+                        "tdpbf16ps tmm0, tmm4, tmm6",
+                        "tdpbf16ps tmm2, tmm5, tmm6",
+                        "tilestored [{o00} + {so}*1], tmm0",
+                        "tilestored [{o10} + {so}*1], tmm2",
+                        a0 = in(reg) a0, a1 = in(reg) a1, a0h = in(reg) a0.add(32),
+                        a1h = in(reg) a1.add(32), sw = in(reg) sw,
+                        b0 = in(reg) b0, b2 = in(reg) b2, sb = in(reg) sb,
+                        o00 = in(reg) o00, o10 = in(reg) o10, so = in(reg) so,
+                        out("tmm0") _, out("tmm2") _, out("tmm4") _, out("tmm5") _,
+                        out("tmm6") _,
+                        options(nostack),
+                    )
+                }
+            }
+            c += if pair { 2 } else { 1 };
+        }
+    }
+    // Bias, residual and ReLU, row by row.
+    let zero = _mm512_setzero_ps();
+    for f in 0..n {
+        let bv = _mm512_set1_ps(*bias.add(f));
+        let row = o.add(f * stride);
+        for c in 0..cols {
+            let mut v = _mm512_add_ps(_mm512_loadu_ps(row.add(c * 16)), bv);
+            if RES {
+                v = _mm512_add_ps(_mm512_loadu_ps(res.add(f * stride + c * 16)), v);
+            }
+            if RELU {
+                v = _mm512_max_ps(v, zero);
+            }
+            _mm512_storeu_ps(row.add(c * 16), v);
+        }
+    }
+}

@@ -62,6 +62,45 @@ impl ActColumns {
     }
 }
 
+/// The matrix product of a layer over a tile's columns: `o = act(bias + W
+/// x) [+ res]` (see [`gemm`]); `bf` is scratch for products that convert
+/// their input ([`Scratch::bf`]).
+pub(super) trait Product {
+    /// # Safety
+    ///
+    /// As [`gemm`], on a CPU with the implementation's instructions.
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn gemm<const RELU: bool, const RES: bool>(
+        x: *const f32,
+        stride: usize,
+        cols: usize,
+        w: &Dense,
+        bias: *const f32,
+        res: *const f32,
+        o: *mut f32,
+        bf: *mut u16,
+    );
+}
+
+/// The fp32 AVX-512 product.
+pub(super) struct Fp32;
+
+impl Product for Fp32 {
+    #[inline(always)]
+    unsafe fn gemm<const RELU: bool, const RES: bool>(
+        x: *const f32,
+        stride: usize,
+        cols: usize,
+        w: &Dense,
+        bias: *const f32,
+        res: *const f32,
+        o: *mut f32,
+        _bf: *mut u16,
+    ) {
+        gemm::<RELU, RES>(x, stride, cols, w, bias, res, o)
+    }
+}
+
 /// Scores motions `m0..m1` of observation `bi` (present objects `objs`,
 /// at least one) into `out` (`(m1 - m0) x H`), tile by tile. `m0` is a
 /// multiple of 16.
@@ -71,7 +110,8 @@ impl ActColumns {
 /// The CPU must have AVX-512F, AVX2 and FMA.
 #[target_feature(enable = "avx512f,avx2,fma")]
 #[allow(clippy::too_many_arguments)]
-pub(super) unsafe fn token_item(
+#[inline]
+pub(super) unsafe fn token_item<P: Product>(
     net: &TokenNet,
     x: &TokenInputs,
     act: &ActColumns,
@@ -96,7 +136,7 @@ pub(super) unsafe fn token_item(
     while start < m1 {
         let t = (g * L).min(m1 - start);
         let o = &mut out[(start - m0) * h..(start - m0 + t) * h];
-        tile(net, x, act, bi, objs, start, t, o, s);
+        tile::<P>(net, x, act, bi, objs, start, t, o, s);
         start += t;
     }
 }
@@ -104,7 +144,8 @@ pub(super) unsafe fn token_item(
 /// One tile: motions `m0..m0 + t` (`t <= g * 16`), `out` is `t x H`.
 #[target_feature(enable = "avx512f,avx2,fma")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn tile(
+#[inline]
+unsafe fn tile<P: Product>(
     net: &TokenNet,
     x: &TokenInputs,
     act: &ActColumns,
@@ -122,6 +163,7 @@ unsafe fn tile(
     let stride = cols * L;
     assert!(s.x.len() >= D * stride && s.y.len() >= D * stride && s.att.len() >= D * stride);
     assert!(s.qkv.len() >= QKV * stride && s.ff.len() >= FF * stride);
+    let bf = s.bf.as_mut_ptr();
     let (xp, yp, qp, ap, fp) = (
         s.x.as_mut_ptr(),
         s.y.as_mut_ptr(),
@@ -145,10 +187,19 @@ unsafe fn tile(
     }
     if let (Some(mix), Some(term)) = (&net.mix, x.mix) {
         let bias = &term[bi * D..(bi + 1) * D];
-        gemm::<true, false>(yp, stride, cols, mix, bias.as_ptr(), std::ptr::null(), xp);
+        P::gemm::<true, false>(
+            yp,
+            stride,
+            cols,
+            mix,
+            bias.as_ptr(),
+            std::ptr::null(),
+            xp,
+            bf,
+        );
     }
     for l in &net.layers {
-        gemm::<false, false>(
+        P::gemm::<false, false>(
             xp,
             stride,
             cols,
@@ -156,14 +207,15 @@ unsafe fn tile(
             l.qkv.b.as_ptr(),
             std::ptr::null(),
             qp,
+            bf,
         );
         for q in 0..g {
             attention(qp, ap, stride, q * n, n);
         }
         // y = x + out(att), then x = LayerNorm(y).
-        gemm::<false, true>(ap, stride, cols, &l.out, l.out.b.as_ptr(), xp, yp);
+        P::gemm::<false, true>(ap, stride, cols, &l.out, l.out.b.as_ptr(), xp, yp, bf);
         norm(yp, xp, stride, cols, &l.norm1.0, &l.norm1.1);
-        gemm::<true, false>(
+        P::gemm::<true, false>(
             xp,
             stride,
             cols,
@@ -171,8 +223,9 @@ unsafe fn tile(
             l.ff1.b.as_ptr(),
             std::ptr::null(),
             fp,
+            bf,
         );
-        gemm::<false, true>(fp, stride, cols, &l.ff2, l.ff2.b.as_ptr(), xp, yp);
+        P::gemm::<false, true>(fp, stride, cols, &l.ff2, l.ff2.b.as_ptr(), xp, yp, bf);
         norm(yp, xp, stride, cols, &l.norm2.0, &l.norm2.1);
     }
     // Mean over the objects of each group, then the head.
@@ -221,7 +274,7 @@ pub(super) unsafe fn gemm_relu(x: *const f32, stride: usize, cols: usize, w: &De
 /// adds the layer's output to its input.
 #[target_feature(enable = "avx512f")]
 #[inline]
-unsafe fn gemm<const RELU: bool, const RES: bool>(
+pub(super) unsafe fn gemm<const RELU: bool, const RES: bool>(
     x: *const f32,
     stride: usize,
     cols: usize,

@@ -112,8 +112,10 @@ impl Isa {
 
 /// A dense layer stored for the kernels: `wt` is `k x n` (the transpose of
 /// PyTorch's `n x k` weight), `b` has `n` entries, `bf16` the weights
-/// rounded to bf16 in AMX's tile order ([`pack_bf16`]; empty where the
-/// shape does not suit, and such layers run in fp32).
+/// rounded to bf16 in AMX's tile order ([`pack_bf16`]) and `bf16_rows`
+/// rounded to bf16 in PyTorch's `n x k` order (the feature-major AMX
+/// product's weight tiles); both empty where the shape does not suit (`k`
+/// a multiple of 32, `n` of 16), and such layers run in fp32.
 #[derive(Clone, Debug)]
 pub struct Dense {
     pub k: usize,
@@ -121,6 +123,7 @@ pub struct Dense {
     pub wt: Vec<f32>,
     pub b: Vec<f32>,
     pub bf16: Vec<u16>,
+    pub bf16_rows: Vec<u16>,
 }
 
 impl Dense {
@@ -129,7 +132,21 @@ impl Dense {
         assert_eq!(wt.len(), k * n, "weight shape");
         assert_eq!(b.len(), n, "bias shape");
         let bf16 = pack_bf16(&wt, k, n);
-        Dense { k, n, wt, b, bf16 }
+        let bf16_rows = if bf16.is_empty() {
+            Vec::new()
+        } else {
+            (0..n * k)
+                .map(|i| self::bf16(wt[(i % k) * n + i / k]))
+                .collect()
+        };
+        Dense {
+            k,
+            n,
+            wt,
+            b,
+            bf16,
+            bf16_rows,
+        }
     }
 
     /// From a PyTorch weight (`n x k_total`, row-major), using columns
@@ -300,7 +317,8 @@ impl TokenNet {
         // AVX-512 runs the feature-major kernels, which read the action
         // part transposed.
         #[cfg(target_arch = "x86_64")]
-        let columns = (isa == Isa::Avx512).then(|| columns::ActColumns::new(x.act, x.m));
+        let columns =
+            matches!(isa, Isa::Avx512 | Isa::AmxBf16).then(|| columns::ActColumns::new(x.act, x.m));
         let item = |bi: usize, m0: usize, m1: usize, out: &mut [f32], s: &mut Scratch| {
             let objs: Vec<usize> = (0..MAX_OBJECTS)
                 .filter(|&o| x.mask[bi * MAX_OBJECTS + o])
@@ -316,8 +334,17 @@ impl TokenNet {
             #[cfg(target_arch = "x86_64")]
             if let Some(act) = &columns {
                 // SAFETY: `Isa::Avx512` is only chosen on CPUs with AVX-512F,
-                // AVX2 and FMA; `m0` is a multiple of 16 (`MOTIONS_PER_ITEM`).
-                unsafe { columns::token_item(self, x, act, bi, &objs, m0, m1, out, s) };
+                // AVX2 and FMA, `Isa::AmxBf16` where AMX is granted too;
+                // `m0` is a multiple of 16 (`MOTIONS_PER_ITEM`).
+                unsafe {
+                    if isa == Isa::AmxBf16 {
+                        amx::token_item(self, x, act, bi, &objs, m0, m1, out, s)
+                    } else {
+                        columns::token_item::<columns::Fp32>(
+                            self, x, act, bi, &objs, m0, m1, out, s,
+                        )
+                    }
+                };
                 return;
             }
             let per_tile = (TILE_TOKENS / objs.len()).max(1);
@@ -357,6 +384,9 @@ struct Scratch {
     att: Vec<f32>,
     ff: Vec<f32>,
     y: Vec<f32>,
+    /// A feature-major tile's input in bf16 pairs (AMX): up to 64 input
+    /// features x `columns::MAX_COLS` columns of 16.
+    bf: Vec<u16>,
 }
 
 impl Scratch {
@@ -367,6 +397,7 @@ impl Scratch {
             att: vec![0.0; SCRATCH_TOKENS * D],
             ff: vec![0.0; SCRATCH_TOKENS * FF.max(HIDDEN)],
             y: vec![0.0; SCRATCH_TOKENS * D],
+            bf: vec![0; 64 * SCRATCH_TOKENS],
         }
     }
 }
