@@ -44,12 +44,14 @@ data:
 
     # Cost per update at batch 128 on a 2-core CPU (`safepicking bench learner`,
     # BENCHMARKS.md "Learner"): on an Intel Xeon with AVX-512 and AMX, fusion
-    # 0.65-0.73 s (0.52-0.55 s with target_precision = "bf16"), pose 0.46 s,
-    # fusion-lite and conv 0.28-0.29 s; on an AMD EPYC with AVX2 only, fusion
-    # 0.85-0.96 s, pose 0.68 s, fusion-lite 0.22-0.25 s, conv 0.18-0.20 s; about
-    # a quarter of that at batch 32. In training with one actor on the same
-    # cores, fusion at batch 128 ran 1.12 updates/s on the Xeon (1.46 with bf16)
-    # and 0.93 on the EPYC: 12 000 iterations in about 3.0 h (2.3 h) and 3.6 h.
+    # 0.39-0.41 s (0.29-0.30 s with target_precision = "bf16"), pose 0.33 s,
+    # fusion-lite 0.16 s, conv 0.13 s (2026-12-18, feature-major kernels and the
+    # fused encoder); on an AMD EPYC with AVX2 only (before those, 2026-12-17),
+    # fusion 0.85-0.96 s, pose 0.68 s, fusion-lite 0.22-0.25 s, conv 0.18-0.20 s;
+    # about a quarter of that at batch 32. In training with one actor on the same
+    # cores, fusion at batch 128 ran 1.8-1.95 updates/s on the Xeon once the
+    # replay was warm (600 iterations in 6 min 42 s with the start): 12 000
+    # iterations in about 2 h; on the EPYC 0.93 updates/s (3.6 h).
     # The defaults are the reference's (fusion, batch 128). For a first run on
     # such a machine, fusion-lite or conv at batch 32 learn in minutes.
     [learner]
