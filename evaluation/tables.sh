@@ -32,6 +32,11 @@ methods=naive,heuristic,rrt-connect,learned
 "$BIN" eval --method heuristic,rrt-connect,learned \
     --checkpoint policies/fusion,policies/fusion-seed1,policies/fusion-lite-3k,policies/fusion-lite-3k-seed1,policies/conv-3k,policies/conv-3k-seed1,policies/pose,policies/pose-seed1 \
     --valid 600 --noise --piles-dir .cache/eval-piles --json evaluation/budget3k-seeds-table2.json --png evaluation/budget3k-seeds-table2.png
+# The exact fusion at the 12 000-iteration budget (policies/fusion-12k, ckpt 11000, chosen on
+# the validation piles: evaluation/validation-fusion-12k.json) beside fusion-lite and the
+# 3 000-iteration fusion, on the same 600 piles.
+"$BIN" eval --method "$methods" --checkpoint policies/fusion-lite,policies/fusion,policies/fusion-12k \
+    --valid 600 --piles-dir .cache/eval-piles --json evaluation/table1-fusion-12k.json
 # Perception in the loop: every method on the wrist-camera map's observations and on the truth,
 # the same 100 piles (issue 17).
 "$BIN" eval --method "$methods" --checkpoint policies/fusion-lite,policies/fusion,policies/conv \

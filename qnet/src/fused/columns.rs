@@ -1,7 +1,9 @@
 //! The token networks (`fusion`, `pose`) on AVX-512 in feature-major
 //! layout: one vector holds one feature of the same object for 16 motions
 //! of one observation, so every step but the matrix products is vertical
-//! arithmetic on whole vectors.
+//! arithmetic on whole vectors. The products are a [`Product`]: fp32 here
+//! ([`Fp32`]), or bf16 on AMX tiles for the reduced-precision option
+//! (`super::amx`), whose results are then bounded as tested, not 1e-5.
 //!
 //! A tile is `g` groups of 16 motions times the `n` present objects: `g * n`
 //! *columns* of 16 tokens. An activation matrix has one row per feature,

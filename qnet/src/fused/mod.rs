@@ -10,14 +10,17 @@
 //!   intermediates through memory, and no per-operator dispatch is paid.
 //! * Rows of absent objects are never computed. They are masked out of every
 //!   attention and of the pooling, so they cannot change a Q-value.
-//! * With AVX-512 the token networks run feature-major (`columns`): a
-//!   vector holds one feature of one object for 16 motions, so attention,
-//!   layer norm and pooling are vertical arithmetic and the matrix products
-//!   broadcast weights into whole token vectors. Elsewhere (the flat
-//!   networks, AVX2/FMA, portable loops, the bf16 option) activations are
-//!   row-major: register-blocked products (AVX-512 12 rows x 32 columns,
-//!   AVX2 5 x 16), attention over the (at most 8) objects with the queries
-//!   across the lanes of a vector, and a vectorised exponential.
+//! * With AVX-512 (and with the bf16 option, whose products run on AMX) the
+//!   token networks run feature-major (`columns`): a vector holds one
+//!   feature of one object for 16 motions, so attention, layer norm and
+//!   pooling are vertical arithmetic and the matrix products broadcast
+//!   weights into whole token vectors. Elsewhere (the flat networks,
+//!   AVX2/FMA, portable loops) activations are row-major: register-blocked
+//!   products (AVX-512 12 rows x 32 columns, AVX2 5 x 16), attention over
+//!   the (at most 8) objects with the queries across the lanes of a vector,
+//!   and a vectorised exponential.
+//! * With AVX-512 the heightmap encoder's forward pass is fused too
+//!   ([`conv`]), for evaluation without gradients.
 //!
 //! Results agree with the libtorch path to float rounding (tested to 1e-5),
 //! except with [`Isa::AmxBf16`], the reduced-precision option: its matrix
@@ -45,6 +48,13 @@ const _: () = assert!(MOTIONS_PER_ITEM.is_multiple_of(16));
 /// Tokens the per-thread scratch holds: a row-major tile or a
 /// feature-major one (`columns::MAX_COLS` vectors of 16).
 const SCRATCH_TOKENS: usize = 160;
+#[cfg(target_arch = "x86_64")]
+const _: () = assert!(
+    SCRATCH_TOKENS >= TILE_TOKENS
+        && SCRATCH_TOKENS >= columns::MAX_COLS * 16
+        // The bf16 pair tiles of a 64-input product: 2 x MAX_COLS tiles of 512.
+        && 64 * SCRATCH_TOKENS >= 2 * columns::MAX_COLS * 512
+);
 /// Work (multiply-adds) below which one more thread does not pay: starting
 /// a thread, and sharing the cores with libtorch's OpenMP workers that spin
 /// after each operator, cost more than small calls gain (measured: a
@@ -314,8 +324,8 @@ impl TokenNet {
         let tokens: usize = x.mask.iter().filter(|m| **m).count() * x.m;
         let per_token = D * D + self.layers.len() * (QKV * D + D * D + 2 * FF * D);
         let threads = threads.min((tokens * per_token / MACS_PER_THREAD).max(1));
-        // AVX-512 runs the feature-major kernels, which read the action
-        // part transposed.
+        // AVX-512 and the bf16 option run the feature-major kernels, which
+        // read the action part transposed.
         #[cfg(target_arch = "x86_64")]
         let columns =
             matches!(isa, Isa::Avx512 | Isa::AmxBf16).then(|| columns::ActColumns::new(x.act, x.m));
