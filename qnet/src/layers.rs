@@ -164,12 +164,17 @@ impl ConvEncoder {
     }
 
     /// [`ConvEncoder::forward`] without gradients: on a CPU with AVX-512
-    /// and `fused`, by the fused encoder on at most `threads` threads (the
-    /// same values to float rounding), otherwise by libtorch. Only for
+    /// and `fused`, for square maps, by the fused encoder on at most
+    /// `threads` threads (the same values to float rounding), otherwise by
+    /// libtorch. Only for
     /// evaluation: the result carries no gradient.
     pub fn forward_eval(&self, x: &Tensor, fused: bool, threads: usize) -> Tensor {
         #[cfg(target_arch = "x86_64")]
-        if fused && fused::Isa::Avx512.supported() && x.device() == tch::Device::Cpu && x.dim() == 4
+        if fused
+            && fused::Isa::Avx512.supported()
+            && x.device() == tch::Device::Cpu
+            && x.dim() == 4
+            && x.size()[2] == x.size()[3]
         {
             let s = x.size();
             let (n, size) = (s[0] as usize, s[2] as usize);
