@@ -1,6 +1,7 @@
 //! Matrix products in bf16 on AMX tiles (fp32 accumulation), for the
-//! reduced-precision option ([`super::Isa::AmxBf16`]); everything else as
-//! the AVX-512 kernels do it, in fp32.
+//! reduced-precision option ([`super::Isa::AmxBf16`]): row-major for the
+//! flat networks, feature-major ([`columns`]) for the token networks, whose
+//! attention and layer norms stay fp32.
 //!
 //! Each product rounds its input rows and the weights to bf16 (8-bit
 //! mantissa, round to nearest even) and accumulates in fp32 (`TDPBF16PS`:
@@ -69,7 +70,7 @@ const CONFIG: TileConfig = TileConfig {
 
 pub(super) struct Amx;
 
-forward_kernels!(Amx, gemm, avx512::attention, avx512::add_norm);
+forward_kernels!(Amx, gemm, avx2::attention, avx2::add_norm);
 
 /// [`Tiled::tile`] with bf16 matrix products; sets the tile configuration
 /// for this thread and releases it after.

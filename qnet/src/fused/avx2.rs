@@ -115,7 +115,7 @@ unsafe fn block<const R: usize, const K: usize, const N: usize, const RELU: bool
 /// `x = LayerNorm(x + y)` over rows of `D = 32` (four vectors a row).
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-unsafe fn add_norm(x: &mut [f32], y: &[f32], rows: usize, g: &[f32], b: &[f32]) {
+pub(super) unsafe fn add_norm(x: &mut [f32], y: &[f32], rows: usize, g: &[f32], b: &[f32]) {
     assert!(x.len() >= rows * D && y.len() >= rows * D && g.len() == D && b.len() == D);
     let (gp, bp) = (g.as_ptr(), b.as_ptr());
     let gv = [

@@ -911,6 +911,25 @@ mod tests {
                     );
                 }
             }
+            if Isa::detect() == Isa::Avx512 {
+                for c in xs.chunks(16) {
+                    let mut a = [0.0f32; 16];
+                    a[..c.len()].copy_from_slice(c);
+                    let mut o = [0.0f32; 16];
+                    // SAFETY: AVX-512F checked above.
+                    unsafe {
+                        let v = avx512::exp_nonpositive(_mm512_loadu_ps(a.as_ptr()));
+                        _mm512_storeu_ps(o.as_mut_ptr(), v);
+                    }
+                    for (x, y) in a.iter().zip(o) {
+                        let want = x.exp();
+                        assert!(
+                            (y - want).abs() <= 4e-7 * want.max(1e-30),
+                            "AVX-512 {x}: {y} vs {want}"
+                        );
+                    }
+                }
+            }
         }
     }
 }
