@@ -11,8 +11,8 @@
 //! lane = motion), so
 //!
 //! * a matrix product `Y = W X` broadcasts one weight and multiplies it
-//!   into whole token vectors (register blocks of up to 8 columns times
-//!   2-8 output features), with no transposes, the bias (and, after the
+//!   into whole token vectors (register blocks of 8 output features x up
+//!   to 3 columns, or 4 x 4), with no transposes, the bias (and, after the
 //!   attention output and the second feed-forward layer, the residual)
 //!   added as the block is stored;
 //! * attention over the objects of a group is 16 motions' 8 x 8 score
