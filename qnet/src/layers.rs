@@ -69,15 +69,22 @@ impl Linear {
 /// libtorch call per tensor: the fused kernels read about 60 per action
 /// choice.
 pub(crate) fn host(t: &Tensor) -> Vec<f32> {
+    host_with(t, <[f32]>::to_vec)
+}
+
+/// `f` of a tensor's values as row-major `f32`, read in place where the
+/// tensor is a contiguous CPU float tensor (a batch of heightmaps is 16 MB),
+/// copied otherwise.
+fn host_with<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> R {
     if t.device() == tch::Device::Cpu && t.kind() == Kind::Float && t.is_contiguous() {
         let n = t.numel();
         if n == 0 {
-            return Vec::new();
+            return f(&[]);
         }
         // SAFETY: a contiguous CPU float tensor holds `numel` f32 values
         // from `data_ptr` (which accounts for the storage offset); `t` is
-        // borrowed, so the storage outlives the copy.
-        return unsafe { std::slice::from_raw_parts(t.data_ptr() as *const f32, n) }.to_vec();
+        // borrowed for the call, so the storage outlives the slice.
+        return f(unsafe { std::slice::from_raw_parts(t.data_ptr() as *const f32, n) });
     }
     let t = t
         .detach()
@@ -85,7 +92,7 @@ pub(crate) fn host(t: &Tensor) -> Vec<f32> {
         .to_kind(Kind::Float)
         .contiguous()
         .view([-1]);
-    Vec::<f32>::try_from(&t).expect("a float tensor converts to Vec<f32>")
+    f(&Vec::<f32>::try_from(&t).expect("a float tensor converts to Vec<f32>"))
 }
 
 /// The reference heightmap encoder: six 3x3 convolutions (4, 8, 16, 24, 32, 64
@@ -163,15 +170,13 @@ impl ConvEncoder {
         fused::conv::ConvStack { layers }
     }
 
-    /// [`ConvEncoder::forward`] without gradients: on a CPU with AVX-512
-    /// and `fused`, for square maps, by the fused encoder on at most
-    /// `threads` threads (the same values to float rounding), otherwise by
-    /// libtorch. Only for
+    /// [`ConvEncoder::forward`] without gradients: on a CPU with AVX-512,
+    /// for square maps, by the fused encoder on at most `threads` threads
+    /// (the same values to float rounding), otherwise by libtorch. Only for
     /// evaluation: the result carries no gradient.
-    pub fn forward_eval(&self, x: &Tensor, fused: bool, threads: usize) -> Tensor {
+    pub fn forward_eval(&self, x: &Tensor, threads: usize) -> Tensor {
         #[cfg(target_arch = "x86_64")]
-        if fused
-            && fused::Isa::Avx512.supported()
+        if fused::Isa::Avx512.supported()
             && x.device() == tch::Device::Cpu
             && x.dim() == 4
             && x.size()[2] == x.size()[3]
@@ -182,25 +187,9 @@ impl ConvEncoder {
             let out = host_with(x, |v| stack.forward(v, n, size, threads));
             return Tensor::from_slice(&out).view([s[0], stack.out_dim() as i64]);
         }
-        let _ = (fused, threads);
+        let _ = threads;
         self.forward(x)
     }
-}
-
-/// `f` of a tensor's values as row-major `f32`, read in place where the
-/// tensor is a contiguous CPU float tensor (a batch of heightmaps is 16 MB),
-/// copied otherwise.
-fn host_with<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> R {
-    if t.device() == tch::Device::Cpu && t.kind() == Kind::Float && t.is_contiguous() {
-        let n = t.numel();
-        if n == 0 {
-            return f(&[]);
-        }
-        // SAFETY: as in `host`: `numel` f32 values from `data_ptr`, the
-        // tensor borrowed for the call.
-        return f(unsafe { std::slice::from_raw_parts(t.data_ptr() as *const f32, n) });
-    }
-    f(&host(t))
 }
 
 /// One post-norm transformer encoder layer with ReLU, as PyTorch's

@@ -75,7 +75,7 @@ impl ConvEval {
     fn run(self, conv: &ConvEncoder, obs: &ObsBatch) -> Tensor {
         match self {
             ConvEval::Libtorch => conv.forward(&obs.heightmap),
-            ConvEval::Fused(threads) => conv.forward_eval(&obs.heightmap, true, threads),
+            ConvEval::Fused(threads) => conv.forward_eval(&obs.heightmap, threads),
         }
     }
 }

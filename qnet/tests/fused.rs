@@ -201,7 +201,7 @@ fn the_fused_encoder_matches_libtorch() {
             "{name}: the encoder's output is not trivially zero"
         );
         for threads in [1, 2] {
-            let got = tch::no_grad(|| enc.forward_eval(&x, true, threads));
+            let got = tch::no_grad(|| enc.forward_eval(&x, threads));
             assert_eq!(got.size(), want.size());
             let d = max_abs_diff(&got, &want);
             assert!(
@@ -211,7 +211,7 @@ fn the_fused_encoder_matches_libtorch() {
         }
         // A strided (non-contiguous) input is copied, not misread.
         let xt = x.transpose(2, 3).contiguous().transpose(2, 3);
-        let got = tch::no_grad(|| enc.forward_eval(&xt, true, 2));
+        let got = tch::no_grad(|| enc.forward_eval(&xt, 2));
         assert!(
             max_abs_diff(&got, &want) <= 1e-5 * scale.max(1.0),
             "{name}: strided input"
