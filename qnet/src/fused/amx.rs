@@ -104,7 +104,7 @@ unsafe fn gemm(x: &[f32], rows: usize, w: &Dense, bias: &[f32], out: &mut [f32],
     let padded = rows.div_ceil(TR) * TR;
     if !(k == 32 || k == 64)
         || !n.is_multiple_of(32)
-        || w.bf16.len() != k * n
+        || w.bf16_tiles().len() != k * n
         || padded > TILE_TOKENS
     {
         return avx512::gemm(x, rows, w, bias, out, relu);
@@ -125,7 +125,7 @@ unsafe fn gemm(x: &[f32], rows: usize, w: &Dense, bias: &[f32], out: &mut [f32],
     }
     std::ptr::write_bytes(ap.add(rows * k), 0, (padded - rows) * k);
     let nb = n / 16;
-    let wb = w.bf16.as_ptr();
+    let wb = w.bf16_tiles().as_ptr();
     let sa = k * 2;
     let sc = n * 4;
     // Two row blocks at a time where there are two (four accumulators in
@@ -324,7 +324,7 @@ unsafe fn gemm_columns<const RELU: bool, const RES: bool>(
     bf: *mut u16,
 ) {
     let (k, n) = (w.k, w.n);
-    if w.bf16_rows.len() != k * n || !(k == 32 || k == 64) || !n.is_multiple_of(32) {
+    if w.bf16_rows().len() != k * n || !(k == 32 || k == 64) || !n.is_multiple_of(32) {
         return columns::gemm::<RELU, RES>(x, stride, cols, w, bias, res, o);
     }
     assert!(cols <= columns::MAX_COLS);
@@ -353,7 +353,7 @@ unsafe fn gemm_columns<const RELU: bool, const RES: bool>(
             }
         }
     }
-    let wb = w.bf16_rows.as_ptr();
+    let wb = w.bf16_rows().as_ptr();
     let sw = k * 2; // bytes per weight row
     let so = stride * 4; // bytes per output row
     let sb = 64usize; // bytes per input-tile row

@@ -29,6 +29,8 @@
 //! calls) by observation and motion range; the call blocks until all are
 //! done. Nothing here allocates per token; each thread has its own scratch.
 
+use std::sync::OnceLock;
+
 use sim::observation::MAX_OBJECTS;
 
 /// Token width of the transformer networks.
@@ -121,19 +123,17 @@ impl Isa {
 }
 
 /// A dense layer stored for the kernels: `wt` is `k x n` (the transpose of
-/// PyTorch's `n x k` weight), `b` has `n` entries, `bf16` the weights
-/// rounded to bf16 in AMX's tile order ([`pack_bf16`]) and `bf16_rows`
-/// rounded to bf16 in PyTorch's `n x k` order (the feature-major AMX
-/// product's weight tiles); both empty where the shape does not suit (`k`
-/// a multiple of 32, `n` of 16), and such layers run in fp32.
+/// PyTorch's `n x k` weight), `b` has `n` entries. The bf16 copies the AMX
+/// products read ([`Dense::bf16_tiles`], [`Dense::bf16_rows`]) are made on
+/// first use, so the fp32 kernels never pay for them.
 #[derive(Clone, Debug)]
 pub struct Dense {
     pub k: usize,
     pub n: usize,
     pub wt: Vec<f32>,
     pub b: Vec<f32>,
-    pub bf16: Vec<u16>,
-    pub bf16_rows: Vec<u16>,
+    bf16_tiles: OnceLock<Vec<u16>>,
+    bf16_rows: OnceLock<Vec<u16>>,
 }
 
 impl Dense {
@@ -141,22 +141,37 @@ impl Dense {
     pub fn new(k: usize, n: usize, wt: Vec<f32>, b: Vec<f32>) -> Dense {
         assert_eq!(wt.len(), k * n, "weight shape");
         assert_eq!(b.len(), n, "bias shape");
-        let bf16 = pack_bf16(&wt, k, n);
-        let bf16_rows = if bf16.is_empty() {
-            Vec::new()
-        } else {
-            (0..n * k)
-                .map(|i| self::bf16(wt[(i % k) * n + i / k]))
-                .collect()
-        };
         Dense {
             k,
             n,
             wt,
             b,
-            bf16,
-            bf16_rows,
+            bf16_tiles: OnceLock::new(),
+            bf16_rows: OnceLock::new(),
         }
+    }
+
+    /// The weights rounded to bf16 in the row-major AMX product's tile
+    /// order ([`pack_bf16`]); empty where the shape does not suit (`k` a
+    /// multiple of 32, `n` of 16), and such layers run in fp32.
+    pub fn bf16_tiles(&self) -> &[u16] {
+        self.bf16_tiles
+            .get_or_init(|| pack_bf16(&self.wt, self.k, self.n))
+    }
+
+    /// The weights rounded to bf16 in PyTorch's `n x k` order (the
+    /// feature-major AMX product's weight tiles); empty where
+    /// [`Dense::bf16_tiles`] is.
+    pub fn bf16_rows(&self) -> &[u16] {
+        self.bf16_rows.get_or_init(|| {
+            let (k, n) = (self.k, self.n);
+            if !k.is_multiple_of(32) || !n.is_multiple_of(16) || k == 0 || n == 0 {
+                return Vec::new();
+            }
+            (0..n * k)
+                .map(|i| bf16(self.wt[(i % k) * n + i / k]))
+                .collect()
+        })
     }
 
     /// From a PyTorch weight (`n x k_total`, row-major), using columns
@@ -894,41 +909,47 @@ mod tests {
         if Isa::detect() != Isa::Portable {
             use std::arch::x86_64::*;
             let xs: Vec<f32> = (0..2000).map(|i| -(i as f32) * 0.05).collect();
-            for c in xs.chunks(8) {
-                let mut a = [0.0f32; 8];
-                a[..c.len()].copy_from_slice(c);
-                let mut o = [0.0f32; 8];
-                // SAFETY: AVX2 and FMA checked above.
-                unsafe {
-                    let v = avx2::exp_nonpositive(_mm256_loadu_ps(a.as_ptr()));
-                    _mm256_storeu_ps(o.as_mut_ptr(), v);
-                }
-                for (x, y) in a.iter().zip(o) {
-                    let want = x.exp();
-                    assert!(
-                        (y - want).abs() <= 4e-7 * want.max(1e-30),
-                        "{x}: {y} vs {want}"
-                    );
-                }
-            }
-            if Isa::detect() == Isa::Avx512 {
-                for c in xs.chunks(16) {
-                    let mut a = [0.0f32; 16];
+            // `exp` on `LANES` inputs at a time, every result within 4e-7 of std's.
+            fn check<const LANES: usize>(
+                xs: &[f32],
+                name: &str,
+                exp: impl Fn(&[f32; LANES]) -> [f32; LANES],
+            ) {
+                for c in xs.chunks(LANES) {
+                    let mut a = [0.0f32; LANES];
                     a[..c.len()].copy_from_slice(c);
-                    let mut o = [0.0f32; 16];
-                    // SAFETY: AVX-512F checked above.
-                    unsafe {
-                        let v = avx512::exp_nonpositive(_mm512_loadu_ps(a.as_ptr()));
-                        _mm512_storeu_ps(o.as_mut_ptr(), v);
-                    }
-                    for (x, y) in a.iter().zip(o) {
+                    for (x, y) in a.iter().zip(exp(&a)) {
                         let want = x.exp();
                         assert!(
                             (y - want).abs() <= 4e-7 * want.max(1e-30),
-                            "AVX-512 {x}: {y} vs {want}"
+                            "{name} {x}: {y} vs {want}"
                         );
                     }
                 }
+            }
+            check::<8>(&xs, "AVX2", |a| {
+                let mut o = [0.0f32; 8];
+                // SAFETY: AVX2 and FMA checked above.
+                unsafe {
+                    _mm256_storeu_ps(
+                        o.as_mut_ptr(),
+                        avx2::exp_nonpositive(_mm256_loadu_ps(a.as_ptr())),
+                    )
+                };
+                o
+            });
+            if Isa::detect() == Isa::Avx512 {
+                check::<16>(&xs, "AVX-512", |a| {
+                    let mut o = [0.0f32; 16];
+                    // SAFETY: AVX-512F checked above.
+                    unsafe {
+                        _mm512_storeu_ps(
+                            o.as_mut_ptr(),
+                            avx512::exp_nonpositive(_mm512_loadu_ps(a.as_ptr())),
+                        )
+                    };
+                    o
+                });
             }
         }
     }
