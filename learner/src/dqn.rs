@@ -34,8 +34,11 @@ pub enum TargetPrecision {
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct TargetAgreement {
     /// Share of next states whose greedy action (over every action) is the
-    /// same in both.
+    /// same in both: the bf16 option's action, from the fp32 rescoring of
+    /// its best bf16 candidates ([`qnet::BF16_RESCORED`]).
     pub greedy: f64,
+    /// The same for the bf16 Q-values alone, before the rescoring.
+    pub scan_greedy: f64,
     /// Largest difference of the max over all actions.
     pub max_abs_error: f64,
     /// Share of next states whose best two fp32 Q-values are within
@@ -254,21 +257,24 @@ impl Dqn {
 
     /// With a bf16 target max: how it agrees with fp32 (the online
     /// network's scoring) on the next states of `batch`; `None` in fp32 or
-    /// when every transition is terminal. Costs two passes over every
-    /// action of those states (bf16 and fp32); leaves bf16 on.
+    /// when every transition is terminal. Costs three passes over every
+    /// action of those states (the bf16 max, the bf16 Q-values alone, and
+    /// fp32); leaves bf16 on.
     pub fn target_agreement(&mut self, batch: &Batch) -> Option<TargetAgreement> {
         let next = batch.next_obs.as_ref()?;
         if self.target_precision() == TargetPrecision::Fp32 {
             return None;
         }
         let low = self.target.scoring();
-        let q_low = self.target.q_values(next);
+        let (max_low, arg_low) = self.target.q_best(next);
+        let scan = self.target.q_values(next).argmax(1, false);
         self.target.set_scoring(self.online.scoring());
         let q = self.target.q_values(next);
         self.target.set_scoring(low);
         let share = |t: Tensor| t.to_kind(Kind::Float).mean(Kind::Float).double_value(&[]);
-        let same = q_low.argmax(1, false).eq_tensor(&q.argmax(1, false));
-        let err = (q_low.amax([1], false) - q.amax([1], false)).abs().max();
+        let arg = q.argmax(1, false);
+        let same = arg_low.eq_tensor(&arg);
+        let err = (max_low - q.amax([1], false)).abs().max();
         let near_ties = if q.size()[1] < 2 {
             0.0
         } else {
@@ -277,6 +283,7 @@ impl Dqn {
         };
         Some(TargetAgreement {
             greedy: share(same),
+            scan_greedy: share(scan.eq_tensor(&arg)),
             max_abs_error: err.double_value(&[]),
             near_ties,
         })

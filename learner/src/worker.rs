@@ -306,6 +306,7 @@ pub fn run(
                 tracing::info!(
                     iteration = dqn.iteration,
                     greedy_agreement = a.greedy,
+                    scan_agreement = a.scan_greedy,
                     max_abs_error = a.max_abs_error,
                     near_ties = a.near_ties,
                     "bf16 target max against fp32"

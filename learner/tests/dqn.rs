@@ -320,8 +320,15 @@ fn the_target_precision_is_fp32_unless_bf16_is_asked_and_possible() {
                 (0.0..=1.0).contains(&a.greedy) && a.max_abs_error < 0.05,
                 "{a:?}"
             );
+            // The targets come from the fp32 rescoring of the best bf16
+            // candidates; the Q-values of the scan itself are bf16's.
             let d = (dqn.targets(&b) - &fp32).abs().max().double_value(&[]);
-            assert!(d > 0.0 && d < 0.05, "bf16 targets differ by {d}");
+            assert!(d < 0.05, "bf16 targets differ by {d}");
+            let next = b.next_obs.as_ref().unwrap();
+            let scan = dqn.target.q_values(next);
+            let exact = dqn.online.q_values(next);
+            let ds = (scan - exact).abs().max().double_value(&[]);
+            assert!(ds > 0.0 && ds < 0.05, "bf16 Q-values differ by {ds}");
             // The agreement check leaves bf16 on.
             assert_eq!(dqn.target_precision(), TargetPrecision::Bf16);
             dqn.set_target_precision(TargetPrecision::Fp32).unwrap();

@@ -111,9 +111,10 @@ fn shipped_policies_score_real_observations_as_libtorch_does() {
 
 /// The bf16 option on the shipped policies and real observations: the TD
 /// targets' error stays within the bound measured for it (with margin),
-/// and the greedy action agrees with fp32 on at least 95 % of the states
-/// (the training run's agreement on real replay batches is in
-/// BENCHMARKS.md, "bf16 target max").
+/// and the greedy action (from the fp32 rescoring of the best bf16
+/// candidates) agrees with fp32 on at least 99 % of the states, the bf16
+/// scan's own on at least 95 % (the training run's agreement on real
+/// replay batches is in BENCHMARKS.md, "bf16 target max").
 #[test]
 fn the_bf16_target_max_agrees_with_fp32_on_real_observations() {
     let Some(bf16) = Isa::amx_bf16() else {
@@ -146,9 +147,10 @@ fn the_bf16_target_max_agrees_with_fp32_on_real_observations() {
         let b = ObsBatch::from_observations(&refs, 7, Device::Cpu).unwrap();
         let scale = dqn.online.q_values(&b).abs().max().double_value(&[]);
         eprintln!(
-            "{name}: {} states, greedy agreement {:.3}, max error {:.2e} (TD targets {dy:.2e}, |Q| up to {scale:.3}), near ties {:.3}",
+            "{name}: {} states, greedy agreement {:.3} (bf16 scan alone {:.3}), max error {:.2e} (TD targets {dy:.2e}, |Q| up to {scale:.3}), near ties {:.3}",
             obs.len() - 1,
             a.greedy,
+            a.scan_greedy,
             a.max_abs_error,
             a.near_ties
         );
@@ -156,6 +158,11 @@ fn the_bf16_target_max_agrees_with_fp32_on_real_observations() {
             dy <= 1e-2 * scale.max(1e-3),
             "{name}: TD targets differ by {dy}"
         );
-        assert!(a.greedy >= 0.95, "{name}: greedy agreement {}", a.greedy);
+        assert!(a.greedy >= 0.99, "{name}: greedy agreement {}", a.greedy);
+        assert!(
+            a.scan_greedy >= 0.95,
+            "{name}: scan agreement {}",
+            a.scan_greedy
+        );
     }
 }

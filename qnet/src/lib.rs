@@ -178,6 +178,65 @@ impl Scoring {
     }
 }
 
+/// Motions per observation that the bf16 option's max ([`QNet::q_max`],
+/// [`QNet::q_best`]) rescores in fp32: those with the highest bf16
+/// Q-values. One vector of the feature-major kernels (16 motions), about
+/// 2 % of the fp32 work for 729 motions; the fp32 argmax was among them on
+/// every measured state (BENCHMARKS.md, "bf16 target max").
+pub const BF16_RESCORED: usize = 16;
+
+/// What [`QNet::fused_scores`] returns.
+#[derive(Clone, Copy)]
+enum Want {
+    All,
+    Best,
+}
+
+enum Scored {
+    /// `B x M x H`.
+    All(Tensor),
+    /// Per observation: the best Q-value and its action index.
+    Best(Vec<(f32, i64)>),
+}
+
+/// The max and first argmax of each `row`-long row of `q`.
+fn best_of(q: &[f32], row: usize) -> Vec<(f32, i64)> {
+    q.chunks(row)
+        .map(|r| {
+            let mut best = (f32::NEG_INFINITY, 0i64);
+            for (i, &v) in r.iter().enumerate() {
+                if v > best.0 {
+                    best = (v, i as i64);
+                }
+            }
+            best
+        })
+        .collect()
+}
+
+/// The `k` motions of each observation with the highest Q-value (the best
+/// head of `q`, `b x m x h`), in ascending motion order: `b x k`.
+fn top_motions(q: &[f32], b: usize, m: usize, h: usize, k: usize) -> Vec<usize> {
+    let mut out = Vec::with_capacity(b * k);
+    let mut score = vec![0.0f32; m];
+    let mut idx: Vec<usize> = Vec::with_capacity(m);
+    for bi in 0..b {
+        for (mi, s) in score.iter_mut().enumerate() {
+            let r = &q[(bi * m + mi) * h..(bi * m + mi + 1) * h];
+            *s = r.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        }
+        idx.clear();
+        idx.extend(0..m);
+        if k < m {
+            idx.select_nth_unstable_by(k - 1, |&a, &c| score[c].total_cmp(&score[a]));
+        }
+        let top = &mut idx[..k];
+        top.sort_unstable();
+        out.extend_from_slice(top);
+    }
+    out
+}
+
 enum Net {
     Fusion(Fusion),
     FusionLite(FusionLite),
@@ -260,16 +319,12 @@ impl QNet {
         }
     }
 
-    /// Every motion scored by the fused kernels (`B x M x H` for
-    /// [`fused::Reduce::All`], `B` for `Max`), or `None` where they do not
-    /// apply (libtorch scoring or a GPU).
-    fn fused_scores(
-        &self,
-        obs: &ObsBatch,
-        enc: &Encoded,
-        motions: &Tensor,
-        reduce: fused::Reduce,
-    ) -> Option<Tensor> {
+    /// Every motion scored by the fused kernels, or `None` where they do
+    /// not apply (libtorch scoring or a GPU): `B x M x H` for [`Want::All`],
+    /// each observation's best Q-value and action index for [`Want::Best`].
+    /// With the bf16 option, `Best` rescores the [`BF16_RESCORED`] motions
+    /// with the highest bf16 Q-values in fp32 and takes the best of those.
+    fn fused_scores(&self, obs: &ObsBatch, enc: &Encoded, want: Want) -> Option<Scored> {
         let Scoring::Fused(isa) = self.scoring else {
             return None;
         };
@@ -278,19 +333,35 @@ impl QNet {
         }
         let threads = tch::get_num_threads().max(1) as usize;
         let b = obs.len() as usize;
+        let motions = &self.motions;
         let m = motions.size()[0] as usize;
-        let (q, h) = match (&self.net, enc) {
-            (Net::Fusion(_) | Net::Pose(_), Encoded::Tokens { pre, mix, mask }) => {
-                let (tn, act) = match &self.net {
+        // Every Q-value in `isa`, and `k` chosen motions per observation
+        // in fp32 (the exact kernels of the same CPU).
+        let exact = fused::Isa::detect();
+        type Chosen<'a> = Box<dyn Fn(&[usize], usize) -> Vec<f32> + 'a>;
+        // Host copies of the inputs, borrowed by `chosen`.
+        let (pre, mix, act, mask);
+        let flat_pre;
+        let (all, chosen, h): (Vec<f32>, Chosen, usize);
+        match (&self.net, enc) {
+            (
+                Net::Fusion(_) | Net::Pose(_),
+                Encoded::Tokens {
+                    pre: p,
+                    mix: mx,
+                    mask: mk,
+                },
+            ) => {
+                let (tn, a) = match &self.net {
                     Net::Fusion(n) => (n.fused(), n.action_part(motions)),
                     Net::Pose(n) => (n.fused(), n.action_part(motions)),
                     _ => unreachable!(),
                 };
-                let pre = layers::host(pre);
-                let mix = mix.as_ref().map(layers::host);
-                let act = layers::host(&act);
-                let mask_t = mask.to_device(Device::Cpu).contiguous().view([-1]);
-                let mask = Vec::<bool>::try_from(&mask_t).expect("a bool mask");
+                pre = layers::host(p);
+                mix = mx.as_ref().map(layers::host);
+                act = layers::host(&a);
+                let mask_t = mk.to_device(Device::Cpu).contiguous().view([-1]);
+                mask = Vec::<bool>::try_from(&mask_t).expect("a bool mask");
                 let x = fused::TokenInputs {
                     b,
                     pre: &pre,
@@ -299,31 +370,47 @@ impl QNet {
                     act: &act,
                     m,
                 };
-                (tn.score(&x, reduce, isa, threads), tn.heads())
+                all = tn.score(&x, fused::Reduce::All, isa, threads);
+                h = tn.heads();
+                chosen = Box::new(move |c, k| tn.score_chosen(&x, c, k, exact, threads));
             }
-            (Net::Conv(_) | Net::FusionLite(_), Encoded::Flat(pre)) => {
+            (Net::Conv(_) | Net::FusionLite(_), Encoded::Flat(p)) => {
                 let mlp = match &self.net {
                     Net::Conv(n) => n.mlp(),
                     Net::FusionLite(n) => n.mlp(),
                     _ => unreachable!(),
                 };
-                let (fnet, act) = (mlp.fused(), mlp.action_part(motions));
-                let pre = layers::host(pre);
-                let act = layers::host(&act);
+                let (fnet, a) = (mlp.fused(), mlp.action_part(motions));
+                flat_pre = layers::host(p);
+                act = layers::host(&a);
                 let x = fused::FlatInputs {
                     b,
-                    pre: &pre,
+                    pre: &flat_pre,
                     act: &act,
                     m,
                 };
-                (fnet.score(&x, reduce, isa, threads), fnet.heads())
+                all = fnet.score(&x, fused::Reduce::All, isa, threads);
+                h = fnet.heads();
+                chosen = Box::new(move |c, k| fnet.score_chosen(&x, c, k, exact, threads));
             }
             _ => unreachable!("each network encodes its own kind"),
-        };
-        let t = Tensor::from_slice(&q);
-        Some(match reduce {
-            fused::Reduce::All => t.view([b as i64, m as i64, h as i64]),
-            fused::Reduce::Max => t,
+        }
+        Some(match want {
+            Want::All => Scored::All(Tensor::from_slice(&all).view([b as i64, m as i64, h as i64])),
+            Want::Best if isa.exact() => Scored::Best(best_of(&all, m * h)),
+            Want::Best => {
+                let k = BF16_RESCORED.min(m);
+                let cand = top_motions(&all, b, m, h, k);
+                let q = chosen(&cand, k);
+                let best = best_of(&q, k * h).into_iter().enumerate();
+                Scored::Best(
+                    best.map(|(bi, (v, j))| {
+                        let j = j as usize;
+                        (v, (cand[bi * k + j / h] * h + j % h) as i64)
+                    })
+                    .collect(),
+                )
+            }
         })
     }
 
@@ -392,9 +479,11 @@ impl QNet {
     pub fn q_values(&self, obs: &ObsBatch) -> Tensor {
         tch::no_grad(|| {
             let enc = self.encode(obs, false, self.conv_eval());
-            self.fused_scores(obs, &enc, &self.motions, fused::Reduce::All)
-                .unwrap_or_else(|| self.score(&enc, Actions::All(&self.motions), false))
-                .reshape([obs.len(), self.num_q as i64])
+            match self.fused_scores(obs, &enc, Want::All) {
+                Some(Scored::All(q)) => q,
+                _ => self.score(&enc, Actions::All(&self.motions), false),
+            }
+            .reshape([obs.len(), self.num_q as i64])
         })
     }
 
@@ -419,15 +508,34 @@ impl QNet {
         q.gather(1, &head.unsqueeze(1), false).squeeze_dim(1)
     }
 
+    /// Each observation's largest Q-value and its action index (`B` each,
+    /// float and int64), in evaluation mode without gradients. With the
+    /// bf16 option both come from the fp32 rescoring of the best bf16
+    /// candidates ([`BF16_RESCORED`]); otherwise they are the max and the
+    /// first argmax of [`QNet::q_values`].
+    pub fn q_best(&self, obs: &ObsBatch) -> (Tensor, Tensor) {
+        tch::no_grad(|| {
+            let enc = self.encode(obs, false, self.conv_eval());
+            if let Some(Scored::Best(best)) = self.fused_scores(obs, &enc, Want::Best) {
+                let (v, i): (Vec<f32>, Vec<i64>) = best.into_iter().unzip();
+                return (Tensor::from_slice(&v), Tensor::from_slice(&i));
+            }
+            let q = self.q_values(obs);
+            (q.amax([1], false), q.argmax(1, false))
+        })
+    }
+
     /// The largest Q-value over all actions of each observation, `B`, in
-    /// evaluation mode without gradients; the libtorch path scores `chunk`
-    /// motions at a time to bound memory (the result does not depend on
-    /// `chunk`; the fused kernels tile on their own).
+    /// evaluation mode without gradients (with the bf16 option, as
+    /// [`QNet::q_best`]); the libtorch path scores `chunk` motions at a
+    /// time to bound memory (the result does not depend on `chunk`; the
+    /// fused kernels tile on their own).
     pub fn q_max(&self, obs: &ObsBatch, chunk: usize) -> Tensor {
         tch::no_grad(|| {
             let enc = self.encode(obs, false, self.conv_eval());
-            if let Some(q) = self.fused_scores(obs, &enc, &self.motions, fused::Reduce::Max) {
-                return q;
+            if let Some(Scored::Best(best)) = self.fused_scores(obs, &enc, Want::Best) {
+                let v: Vec<f32> = best.into_iter().map(|(v, _)| v).collect();
+                return Tensor::from_slice(&v);
             }
             let m = self.motions.size()[0];
             let chunk = (chunk.max(1) as i64).min(m);

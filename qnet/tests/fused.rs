@@ -177,6 +177,74 @@ fn the_bf16_option_stays_within_its_measured_error() {
     }
 }
 
+/// `q_best` is the max and first argmax of `q_values` on every path.
+#[test]
+fn the_best_action_is_the_max_and_first_argmax_of_the_q_values() {
+    let obs = observations(5, 10);
+    let b = batch(&obs);
+    for kind in ModelKind::ALL {
+        tch::manual_seed(30);
+        let mut net = QNet::new(NetConfig::new(kind, ActionSetKind::Reference), Device::Cpu);
+        let mut scorings = vec![Scoring::Libtorch];
+        scorings.extend(isas().into_iter().map(Scoring::Fused));
+        for scoring in scorings {
+            net.set_scoring(scoring);
+            let q = net.q_values(&b);
+            let (v, i) = net.q_best(&b);
+            assert_eq!(
+                max_abs_diff(&v, &q.amax([1], false)),
+                0.0,
+                "{kind} {scoring:?}"
+            );
+            assert_eq!(
+                Vec::<i64>::try_from(&i).unwrap(),
+                Vec::<i64>::try_from(&q.argmax(1, false)).unwrap(),
+                "{kind} {scoring:?}"
+            );
+            assert_eq!(
+                max_abs_diff(&net.q_max(&b, 9), &v),
+                0.0,
+                "{kind} {scoring:?}"
+            );
+        }
+    }
+}
+
+/// The bf16 option's max rescores its best bf16 candidates in fp32: the
+/// value is exactly the fp32 Q-value of the action it names, never above
+/// the fp32 max, and that action is the fp32 greedy one wherever the fp32
+/// argmax is among the candidates (here: every state).
+#[test]
+fn the_bf16_max_is_an_fp32_q_value_of_its_best_candidates() {
+    let Some(bf16) = Isa::amx_bf16() else {
+        eprintln!("skipped: this CPU has no AMX-BF16 (or the kernel refused the tile state)");
+        return;
+    };
+    let obs = observations(6, 24);
+    let b = batch(&obs);
+    for (i, kind) in ModelKind::ALL.into_iter().enumerate() {
+        for set in [ActionSetKind::Paper, ActionSetKind::Reference] {
+            tch::manual_seed(40 + i as i64);
+            let mut net = QNet::new(NetConfig::new(kind, set), Device::Cpu);
+            let q = net.q_values(&b);
+            net.set_scoring(Scoring::Fused(bf16));
+            let (v, a) = net.q_best(&b);
+            assert_eq!(max_abs_diff(&net.q_max(&b, 9), &v), 0.0, "{kind} {set}");
+            let at = q.gather(1, &a.unsqueeze(1), false).squeeze_dim(1);
+            assert_eq!(
+                max_abs_diff(&at, &v),
+                0.0,
+                "{kind} {set}: not an fp32 value"
+            );
+            let below = (q.amax([1], false) - &v).min().double_value(&[]);
+            assert!(below >= 0.0, "{kind} {set}: above the fp32 max");
+            let same = a.eq_tensor(&q.argmax(1, false)).to_kind(tch::Kind::Float);
+            let share = same.mean(tch::Kind::Float).double_value(&[]);
+            assert_eq!(share, 1.0, "{kind} {set}: greedy agreement {share}");
+        }
+    }
+}
+
 /// The bound of the bf16 option's error relative to the largest |Q|
 /// (see `the_bf16_option_stays_within_its_measured_error`).
 const BF16_REL_ERROR: f64 = 2e-2;

@@ -66,12 +66,14 @@ pub struct LearnerBench {
     pub target_avx2_s: Option<f64>,
     /// With AMX-BF16 (`learner.target_precision = "bf16"`): the update and
     /// the target max with the bf16 target max, and on this batch's next
-    /// states the share whose greedy action agrees with fp32 and the
-    /// largest error of the max (synthetic observations; BENCHMARKS.md has
-    /// the agreement on real replay batches from a training run).
+    /// states the share whose greedy action agrees with fp32 (after the
+    /// fp32 rescoring of the best bf16 candidates, and from the bf16 scan
+    /// alone) and the largest error of the max (synthetic observations;
+    /// BENCHMARKS.md has the agreement on real replay batches).
     pub update_bf16_s: Option<f64>,
     pub target_bf16_s: Option<f64>,
     pub bf16_greedy_agreement: Option<f64>,
+    pub bf16_scan_agreement: Option<f64>,
     pub bf16_max_abs_error: Option<f64>,
 }
 
@@ -204,6 +206,7 @@ pub fn run(p: LearnerBenchParams) -> Result<LearnerBench> {
         update_bf16_s,
         target_bf16_s,
         bf16_greedy_agreement: agreement.map(|a| a.greedy),
+        bf16_scan_agreement: agreement.map(|a| a.scan_greedy),
         bf16_max_abs_error: agreement.map(|a| a.max_abs_error),
     })
 }

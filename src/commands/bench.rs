@@ -350,10 +350,13 @@ pub(crate) fn bench_learner(a: BenchLearnerArgs) -> Result<()> {
         (Some(u), Some(t)) => {
             println!("| update, bf16 target max (s) | {u:.4} |");
             println!("| target max, bf16 on AMX (s) | {t:.4} |");
-            if let (Some(a), Some(e)) = (r.bf16_greedy_agreement, r.bf16_max_abs_error) {
+            if let (Some(a), Some(sa), Some(e)) = (
+                r.bf16_greedy_agreement,
+                r.bf16_scan_agreement,
+                r.bf16_max_abs_error,
+            ) {
                 println!(
-                    "| bf16 vs fp32 on this batch: greedy agreement / largest max error | {:.3} / {e:.2e} |",
-                    a
+                    "| bf16 vs fp32 on this batch: greedy agreement (bf16 scan alone) / largest max error | {a:.3} ({sa:.3}) / {e:.2e} |"
                 );
             }
         }

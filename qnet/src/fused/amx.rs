@@ -15,6 +15,7 @@ use std::arch::asm;
 use std::arch::x86_64::*;
 use std::sync::OnceLock;
 
+use super::columns::Bufs;
 use super::*;
 
 /// Rows of one AMX tile.
@@ -289,63 +290,106 @@ pub(super) unsafe fn token_item(
 /// The weight tiles are 16 output rows x 32 inputs of `W` (PyTorch's
 /// order, [`Dense::bf16_rows`]); each input tile is one column's 32 input
 /// features in (even, odd) pairs, as `TDPBF16PS` reads its second operand,
-/// rounded from the fp32 rows into `bf`; each 16 x 16 fp32 accumulator is
-/// 16 output rows of one column, stored straight into `o`. The bias (and
-/// residual, and ReLU) follow in one vector pass.
+/// rounded from the fp32 rows into `bf` (or written so by the layer norm
+/// before); each 16 x 16 fp32 accumulator is 16 output rows of one
+/// column, started from the bias or the residual and stored straight into
+/// `o` ([`layer`]).
 struct Columns;
 
 impl columns::Product for Columns {
     #[inline(always)]
-    unsafe fn gemm<const RELU: bool, const RES: bool>(
-        x: *const f32,
-        stride: usize,
-        cols: usize,
-        w: &Dense,
-        bias: *const f32,
-        res: *const f32,
-        o: *mut f32,
-        bf: *mut u16,
-    ) {
-        gemm_columns::<RELU, RES>(x, stride, cols, w, bias, res, o, bf)
+    unsafe fn gemm_relu(x: *const f32, w: &Dense, bias: *const f32, o: *mut f32, b: &Bufs) {
+        gemm_relu(x, w, bias, o, b)
+    }
+
+    #[inline(always)]
+    unsafe fn layer(l: &Layer, b: &Bufs, fresh: bool) {
+        layer(l, b, fresh)
     }
 }
 
+/// One transformer layer with every product on AMX and no pass of its
+/// own after any product: the accumulators start from the bias
+/// (broadcast over the tokens) or from the residual, the feed-forward
+/// ReLU is applied as the second product rounds its input, and the bias
+/// of a product followed by a layer norm is added by the norm, which also
+/// writes its output in bf16 pairs for the next product. So each layer
+/// reads the tokens' fp32 rows only in the norms, the attention and the
+/// two roundings (attention output, hidden layer). `fresh`: `b.x` has no
+/// pair tiles in `b.bf` yet.
 #[target_feature(enable = "avx512f,avx512bf16,avx512bw")]
 #[inline]
-#[allow(clippy::too_many_arguments)]
-unsafe fn gemm_columns<const RELU: bool, const RES: bool>(
-    x: *const f32,
-    stride: usize,
-    cols: usize,
-    w: &Dense,
-    bias: *const f32,
-    res: *const f32,
-    o: *mut f32,
-    bf: *mut u16,
-) {
-    let (k, n) = (w.k, w.n);
-    if w.bf16_rows().len() != k * n || !(k == 32 || k == 64) || !n.is_multiple_of(32) {
-        return columns::gemm::<RELU, RES>(x, stride, cols, w, bias, res, o);
-    }
+unsafe fn layer(l: &Layer, b: &Bufs, fresh: bool) {
+    let (stride, cols) = (b.stride, b.cols);
     assert!(cols <= columns::MAX_COLS);
-    let kcs = k / 32;
-    // Inputs in bf16 pairs: tile (kc, c) at `bf + (kc * cols + c) * 512`,
-    // row p = features kc*32 + 2p and + 2p + 1 of the column's 16 tokens,
-    // interleaved.
-    let idx = _mm512_set_epi16(
+    let fits = |w: &Dense| w.bf16_rows().len() == w.k * w.n;
+    if ![&l.qkv, &l.out, &l.ff1, &l.ff2].into_iter().all(fits) {
+        return <columns::Fp32 as columns::Product>::layer(l, b, fresh);
+    }
+    // Bias rows broadcast over 16 tokens, the accumulators' start.
+    let mut bias = std::mem::MaybeUninit::<[f32; QKV * 16]>::uninit();
+    let bp = bias.as_mut_ptr() as *mut f32;
+    let broadcast = |v: &[f32]| {
+        for (f, &x) in v.iter().enumerate() {
+            _mm512_storeu_ps(bp.add(f * 16), _mm512_set1_ps(x));
+        }
+    };
+    if fresh {
+        to_pairs::<false>(b.x, stride, D, cols, b.bf);
+    }
+    broadcast(&l.qkv.b);
+    products(b.bf, cols, &l.qkv, bp, 16, 0, b.qkv, stride);
+    for q in 0..b.g {
+        columns::attention(b.qkv, b.att, stride, q * b.n, b.n);
+    }
+    to_pairs::<false>(b.att, stride, D, cols, b.bf);
+    // y = x + W att; the norm adds the bias.
+    products(b.bf, cols, &l.out, b.x, stride, 16, b.y, stride);
+    norm_pairs(b.y, b.x, stride, cols, &l.norm1, &l.out.b, b.bf);
+    broadcast(&l.ff1.b);
+    products(b.bf, cols, &l.ff1, bp, 16, 0, b.ff, stride);
+    to_pairs::<true>(b.ff, stride, FF, cols, b.bf);
+    products(b.bf, cols, &l.ff2, b.x, stride, 16, b.y, stride);
+    norm_pairs(b.y, b.x, stride, cols, &l.norm2, &l.ff2.b, b.bf);
+}
+
+/// The permutation that interleaves two rounded feature rows (low and
+/// high half of a `VCVTNE2PS2BF16` result) into `TDPBF16PS` pairs.
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn pair_index() -> __m512i {
+    _mm512_set_epi16(
         31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8, 23, 7, 22, 6, 21, 5, 20, 4,
         19, 3, 18, 2, 17, 1, 16, 0,
-    );
-    for kc in 0..kcs {
+    )
+}
+
+/// Rounds `k` feature rows (a multiple of 32) of `cols` columns to bf16
+/// pair tiles: tile `(kc, c)` at `bf + (kc * cols + c) * 512`, its row `p`
+/// features `kc * 32 + 2p` and `+ 1` of the column's 16 tokens,
+/// interleaved; with `RELU`, negative inputs become zero first.
+#[target_feature(enable = "avx512f,avx512bf16,avx512bw")]
+#[inline]
+unsafe fn to_pairs<const RELU: bool>(
+    x: *const f32,
+    stride: usize,
+    k: usize,
+    cols: usize,
+    bf: *mut u16,
+) {
+    let idx = pair_index();
+    let zero = _mm512_setzero_ps();
+    for kc in 0..k / 32 {
         for c in 0..cols {
             let dst = bf.add((kc * cols + c) * 512);
             for p in 0..16 {
                 let r0 = x.add((kc * 32 + 2 * p) * stride + c * 16);
-                let r1 = r0.add(stride);
-                let v: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(
-                    _mm512_loadu_ps(r1),
-                    _mm512_loadu_ps(r0),
-                ));
+                let (mut lo, mut hi) = (_mm512_loadu_ps(r0), _mm512_loadu_ps(r0.add(stride)));
+                if RELU {
+                    lo = _mm512_max_ps(lo, zero);
+                    hi = _mm512_max_ps(hi, zero);
+                }
+                let v: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
                 _mm512_storeu_si512(
                     dst.add(p * 32) as *mut __m512i,
                     _mm512_permutexvar_epi16(idx, v),
@@ -353,138 +397,264 @@ unsafe fn gemm_columns<const RELU: bool, const RES: bool>(
             }
         }
     }
+}
+
+/// `x = LayerNorm(y + bias)` column by column as `columns::norm` does,
+/// also written to `bf` in pair tiles (as [`to_pairs`] for `k` = 32).
+#[target_feature(enable = "avx512f,avx512bf16,avx512bw")]
+#[inline]
+unsafe fn norm_pairs(
+    y: *const f32,
+    x: *mut f32,
+    stride: usize,
+    cols: usize,
+    (g, beta): &(Vec<f32>, Vec<f32>),
+    bias: &[f32],
+    bf: *mut u16,
+) {
+    assert!(g.len() == D && beta.len() == D && bias.len() == D);
+    let mut c = 0;
+    while c + 4 <= cols {
+        norm_pairs_cols::<4>(y, x, stride, c, g, beta, bias, bf);
+        c += 4;
+    }
+    while c < cols {
+        norm_pairs_cols::<1>(y, x, stride, c, g, beta, bias, bf);
+        c += 1;
+    }
+}
+
+#[target_feature(enable = "avx512f,avx512bf16,avx512bw")]
+#[inline]
+#[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
+unsafe fn norm_pairs_cols<const V: usize>(
+    y: *const f32,
+    x: *mut f32,
+    stride: usize,
+    c0: usize,
+    g: &[f32],
+    beta: &[f32],
+    bias: &[f32],
+    bf: *mut u16,
+) {
+    let at = |f: usize, v: usize| f * stride + (c0 + v) * 16;
+    let inv_d = _mm512_set1_ps(1.0 / D as f32);
+    let mut sum = [_mm512_setzero_ps(); V];
+    for f in 0..D {
+        let bv = _mm512_set1_ps(bias[f]);
+        for v in 0..V {
+            sum[v] = _mm512_add_ps(sum[v], _mm512_add_ps(_mm512_loadu_ps(y.add(at(f, v))), bv));
+        }
+    }
+    let mean: [__m512; V] = std::array::from_fn(|v| _mm512_mul_ps(sum[v], inv_d));
+    let mut sq = [_mm512_setzero_ps(); V];
+    for f in 0..D {
+        let bv = _mm512_set1_ps(bias[f]);
+        for v in 0..V {
+            let d = _mm512_sub_ps(_mm512_add_ps(_mm512_loadu_ps(y.add(at(f, v))), bv), mean[v]);
+            sq[v] = _mm512_fmadd_ps(d, d, sq[v]);
+        }
+    }
+    let one = _mm512_set1_ps(1.0);
+    let eps = _mm512_set1_ps(1e-5);
+    let inv: [__m512; V] = std::array::from_fn(|v| {
+        _mm512_div_ps(one, _mm512_sqrt_ps(_mm512_fmadd_ps(sq[v], inv_d, eps)))
+    });
+    let idx = pair_index();
+    for p in 0..D / 2 {
+        let out = |f: usize, v: usize| {
+            let y = _mm512_add_ps(_mm512_loadu_ps(y.add(at(f, v))), _mm512_set1_ps(bias[f]));
+            let d = _mm512_sub_ps(y, mean[v]);
+            let r = _mm512_fmadd_ps(
+                _mm512_mul_ps(d, inv[v]),
+                _mm512_set1_ps(g[f]),
+                _mm512_set1_ps(beta[f]),
+            );
+            _mm512_storeu_ps(x.add(at(f, v)), r);
+            r
+        };
+        for v in 0..V {
+            let (lo, hi) = (out(2 * p, v), out(2 * p + 1, v));
+            let pr: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
+            _mm512_storeu_si512(
+                bf.add((c0 + v) * 512 + p * 32) as *mut __m512i,
+                _mm512_permutexvar_epi16(idx, pr),
+            );
+        }
+    }
+}
+
+/// `o = init + W bf` on AMX over `cols` columns: `w.n` output rows (a
+/// multiple of 32) of row stride `stride` floats, `bf` the input's pair
+/// tiles ([`to_pairs`]; `w.k` 32 or 64), the accumulator of row `f`,
+/// column `c` started from `init + f * irs + c * ics` (floats): the
+/// broadcast bias (`irs` 16, `ics` 0) or the residual rows (`stride`, 16).
+#[target_feature(enable = "avx512f,avx512bf16,avx512bw")]
+#[inline]
+#[allow(clippy::too_many_arguments)]
+unsafe fn products(
+    bf: *const u16,
+    cols: usize,
+    w: &Dense,
+    init: *const f32,
+    irs: usize,
+    ics: usize,
+    o: *mut f32,
+    stride: usize,
+) {
+    let (k, n) = (w.k, w.n);
+    assert!((k == 32 || k == 64) && n.is_multiple_of(32) && w.bf16_rows().len() == k * n);
     let wb = w.bf16_rows().as_ptr();
-    let sw = k * 2; // bytes per weight row
-    let so = stride * 4; // bytes per output row
-    let sb = 64usize; // bytes per input-tile row
+    // Byte strides: a weight row is `k` bf16 (64 or 128 bytes: the input
+    // tiles' row stride `sb`, scaled by 1 or 2), an output row `stride`
+    // floats, an init row `irs` floats. The second 16 weight rows are
+    // `16 k` bf16 further on, the second 32 inputs' weights 64 bytes on.
+    let so = stride * 4;
+    let si = irs * 4;
+    let sb = 64usize;
     for fb in (0..n / 16).step_by(2) {
-        let (a0, a1) = (wb.add(fb * 16 * k), wb.add((fb + 1) * 16 * k));
+        let a0 = wb.add(fb * 16 * k);
         let mut c = 0;
         while c < cols {
             let pair = c + 1 < cols;
             let o00 = o.add(fb * 16 * stride + c * 16);
             let o10 = o00.add(16 * stride);
+            let i00 = init.add(fb * 16 * irs + c * ics);
+            let i10 = i00.add(16 * irs);
             let b0 = bf.add(c * 512);
-            match (kcs, pair) {
-                (1, true) => asm!(
-                    "tilezero tmm0", "tilezero tmm1", "tilezero tmm2", "tilezero tmm3",
-                    "tileloadd tmm4, [{a0} + {sw}*1]",
-                    "tileloadd tmm5, [{a1} + {sw}*1]",
+            let b2 = b0.add(cols * 512);
+            match (k, pair) {
+                (32, true) => asm!(
+                    "tileloadd tmm0, [{i00} + {si}*1]",
+                    "tileloadd tmm1, [{i01} + {si}*1]",
+                    "tileloadd tmm2, [{i10} + {si}*1]",
+                    "tileloadd tmm3, [{i11} + {si}*1]",
+                    "tileloadd tmm4, [{a0} + {sb}*1]",
+                    "tileloadd tmm5, [{a0} + {sb}*1 + 1024]",
                     "tileloadd tmm6, [{b0} + {sb}*1]",
-                    "tileloadd tmm7, [{b1} + {sb}*1]",
+                    "tileloadd tmm7, [{b0} + {sb}*1 + 1024]",
                     "tdpbf16ps tmm0, tmm4, tmm6",
                     "tdpbf16ps tmm1, tmm4, tmm7",
                     "tdpbf16ps tmm2, tmm5, tmm6",
                     "tdpbf16ps tmm3, tmm5, tmm7",
                     "tilestored [{o00} + {so}*1], tmm0",
-                    "tilestored [{o01} + {so}*1], tmm1",
+                    "tilestored [{o00} + {so}*1 + 64], tmm1",
                     "tilestored [{o10} + {so}*1], tmm2",
-                    "tilestored [{o11} + {so}*1], tmm3",
-                    a0 = in(reg) a0, a1 = in(reg) a1, sw = in(reg) sw,
-                    b0 = in(reg) b0, b1 = in(reg) b0.add(512), sb = in(reg) sb,
-                    o00 = in(reg) o00, o01 = in(reg) o00.add(16), o10 = in(reg) o10,
-                    o11 = in(reg) o10.add(16), so = in(reg) so,
+                    "tilestored [{o10} + {so}*1 + 64], tmm3",
+                    i00 = in(reg) i00, i01 = in(reg) i00.add(ics), i10 = in(reg) i10,
+                    i11 = in(reg) i10.add(ics), si = in(reg) si,
+                    a0 = in(reg) a0, b0 = in(reg) b0, sb = in(reg) sb,
+                    o00 = in(reg) o00, o10 = in(reg) o10, so = in(reg) so,
                     out("tmm0") _, out("tmm1") _, out("tmm2") _, out("tmm3") _,
                     out("tmm4") _, out("tmm5") _, out("tmm6") _, out("tmm7") _,
                     options(nostack),
                 ),
-                (1, false) => asm!(
-                    "tilezero tmm0", "tilezero tmm2",
-                    "tileloadd tmm4, [{a0} + {sw}*1]",
-                    "tileloadd tmm5, [{a1} + {sw}*1]",
+                (32, false) => asm!(
+                    "tileloadd tmm0, [{i00} + {si}*1]",
+                    "tileloadd tmm2, [{i10} + {si}*1]",
+                    "tileloadd tmm4, [{a0} + {sb}*1]",
+                    "tileloadd tmm5, [{a0} + {sb}*1 + 1024]",
                     "tileloadd tmm6, [{b0} + {sb}*1]",
                     "tdpbf16ps tmm0, tmm4, tmm6",
                     "tdpbf16ps tmm2, tmm5, tmm6",
                     "tilestored [{o00} + {so}*1], tmm0",
                     "tilestored [{o10} + {so}*1], tmm2",
-                    a0 = in(reg) a0, a1 = in(reg) a1, sw = in(reg) sw,
-                    b0 = in(reg) b0, sb = in(reg) sb,
+                    i00 = in(reg) i00, i10 = in(reg) i10, si = in(reg) si,
+                    a0 = in(reg) a0, b0 = in(reg) b0, sb = in(reg) sb,
                     o00 = in(reg) o00, o10 = in(reg) o10, so = in(reg) so,
                     out("tmm0") _, out("tmm2") _, out("tmm4") _, out("tmm5") _,
                     out("tmm6") _,
                     options(nostack),
                 ),
-                (_, true) => {
-                    // k = 64: the second 32 inputs' weight columns are 64
-                    // bytes further on in each row, their input tiles
-                    // `cols` tiles further on.
-                    let b2 = b0.add(cols * 512);
-                    asm!(
-                        "tilezero tmm0", "tilezero tmm1", "tilezero tmm2", "tilezero tmm3",
-                        "tileloadd tmm4, [{a0} + {sw}*1]",
-                        "tileloadd tmm5, [{a1} + {sw}*1]",
-                        "tileloadd tmm6, [{b0} + {sb}*1]",
-                        "tileloadd tmm7, [{b1} + {sb}*1]",
-                        "tdpbf16ps tmm0, tmm4, tmm6",
-                        "tdpbf16ps tmm1, tmm4, tmm7",
-                        "tdpbf16ps tmm2, tmm5, tmm6",
-                        "tdpbf16ps tmm3, tmm5, tmm7",
-                        "tileloadd tmm4, [{a0h} + {sw}*1]",
-                        "tileloadd tmm5, [{a1h} + {sw}*1]",
-                        "tileloadd tmm6, [{b2} + {sb}*1]",
-                        "tileloadd tmm7, [{b3} + {sb}*1]",
-                        "tdpbf16ps tmm0, tmm4, tmm6",
-                        "tdpbf16ps tmm1, tmm4, tmm7",
-                        "tdpbf16ps tmm2, tmm5, tmm6",
-                        "tdpbf16ps tmm3, tmm5, tmm7",
-                        "tilestored [{o00} + {so}*1], tmm0",
-                        "tilestored [{o01} + {so}*1], tmm1",
-                        "tilestored [{o10} + {so}*1], tmm2",
-                        "tilestored [{o11} + {so}*1], tmm3",
-                        a0 = in(reg) a0, a1 = in(reg) a1, a0h = in(reg) a0.add(32),
-                        a1h = in(reg) a1.add(32), sw = in(reg) sw,
-                        b0 = in(reg) b0, b1 = in(reg) b0.add(512), b2 = in(reg) b2,
-                        b3 = in(reg) b2.add(512), sb = in(reg) sb,
-                        o00 = in(reg) o00, o01 = in(reg) o00.add(16), o10 = in(reg) o10,
-                        o11 = in(reg) o10.add(16), so = in(reg) so,
-                        out("tmm0") _, out("tmm1") _, out("tmm2") _, out("tmm3") _,
-                        out("tmm4") _, out("tmm5") _, out("tmm6") _, out("tmm7") _,
-                        options(nostack),
-                    )
-                }
-                (_, false) => {
-                    let b2 = b0.add(cols * 512);
-                    asm!(
-                        "tilezero tmm0", "tilezero tmm2",
-                        "tileloadd tmm4, [{a0} + {sw}*1]",
-                        "tileloadd tmm5, [{a1} + {sw}*1]",
-                        "tileloadd tmm6, [{b0} + {sb}*1]",
-                        "tdpbf16ps tmm0, tmm4, tmm6",
-                        "tdpbf16ps tmm2, tmm5, tmm6",
-                        "tileloadd tmm4, [{a0h} + {sw}*1]",
-                        "tileloadd tmm5, [{a1h} + {sw}*1]",
-                        "tileloadd tmm6, [{b2} + {sb}*1]",
-                        "tdpbf16ps tmm0, tmm4, tmm6",
-                        "tdpbf16ps tmm2, tmm5, tmm6",
-                        "tilestored [{o00} + {so}*1], tmm0",
-                        "tilestored [{o10} + {so}*1], tmm2",
-                        a0 = in(reg) a0, a1 = in(reg) a1, a0h = in(reg) a0.add(32),
-                        a1h = in(reg) a1.add(32), sw = in(reg) sw,
-                        b0 = in(reg) b0, b2 = in(reg) b2, sb = in(reg) sb,
-                        o00 = in(reg) o00, o10 = in(reg) o10, so = in(reg) so,
-                        out("tmm0") _, out("tmm2") _, out("tmm4") _, out("tmm5") _,
-                        out("tmm6") _,
-                        options(nostack),
-                    )
-                }
+                // k = 64: the input tiles of the second 32 inputs are
+                // `cols` tiles further on (`b2`).
+                (_, true) => asm!(
+                    "tileloadd tmm0, [{i00} + {si}*1]",
+                    "tileloadd tmm1, [{i01} + {si}*1]",
+                    "tileloadd tmm2, [{i10} + {si}*1]",
+                    "tileloadd tmm3, [{i11} + {si}*1]",
+                    "tileloadd tmm4, [{a0} + {sb}*2]",
+                    "tileloadd tmm5, [{a0} + {sb}*2 + 2048]",
+                    "tileloadd tmm6, [{b0} + {sb}*1]",
+                    "tileloadd tmm7, [{b0} + {sb}*1 + 1024]",
+                    "tdpbf16ps tmm0, tmm4, tmm6",
+                    "tdpbf16ps tmm1, tmm4, tmm7",
+                    "tdpbf16ps tmm2, tmm5, tmm6",
+                    "tdpbf16ps tmm3, tmm5, tmm7",
+                    "tileloadd tmm4, [{a0} + {sb}*2 + 64]",
+                    "tileloadd tmm5, [{a0} + {sb}*2 + 2112]",
+                    "tileloadd tmm6, [{b2} + {sb}*1]",
+                    "tileloadd tmm7, [{b2} + {sb}*1 + 1024]",
+                    "tdpbf16ps tmm0, tmm4, tmm6",
+                    "tdpbf16ps tmm1, tmm4, tmm7",
+                    "tdpbf16ps tmm2, tmm5, tmm6",
+                    "tdpbf16ps tmm3, tmm5, tmm7",
+                    "tilestored [{o00} + {so}*1], tmm0",
+                    "tilestored [{o00} + {so}*1 + 64], tmm1",
+                    "tilestored [{o10} + {so}*1], tmm2",
+                    "tilestored [{o10} + {so}*1 + 64], tmm3",
+                    i00 = in(reg) i00, i01 = in(reg) i00.add(ics), i10 = in(reg) i10,
+                    i11 = in(reg) i10.add(ics), si = in(reg) si,
+                    a0 = in(reg) a0, b0 = in(reg) b0, b2 = in(reg) b2, sb = in(reg) sb,
+                    o00 = in(reg) o00, o10 = in(reg) o10, so = in(reg) so,
+                    out("tmm0") _, out("tmm1") _, out("tmm2") _, out("tmm3") _,
+                    out("tmm4") _, out("tmm5") _, out("tmm6") _, out("tmm7") _,
+                    options(nostack),
+                ),
+                (_, false) => asm!(
+                    "tileloadd tmm0, [{i00} + {si}*1]",
+                    "tileloadd tmm2, [{i10} + {si}*1]",
+                    "tileloadd tmm4, [{a0} + {sb}*2]",
+                    "tileloadd tmm5, [{a0} + {sb}*2 + 2048]",
+                    "tileloadd tmm6, [{b0} + {sb}*1]",
+                    "tdpbf16ps tmm0, tmm4, tmm6",
+                    "tdpbf16ps tmm2, tmm5, tmm6",
+                    "tileloadd tmm4, [{a0} + {sb}*2 + 64]",
+                    "tileloadd tmm5, [{a0} + {sb}*2 + 2112]",
+                    "tileloadd tmm6, [{b2} + {sb}*1]",
+                    "tdpbf16ps tmm0, tmm4, tmm6",
+                    "tdpbf16ps tmm2, tmm5, tmm6",
+                    "tilestored [{o00} + {so}*1], tmm0",
+                    "tilestored [{o10} + {so}*1], tmm2",
+                    i00 = in(reg) i00, i10 = in(reg) i10, si = in(reg) si,
+                    a0 = in(reg) a0, b0 = in(reg) b0, b2 = in(reg) b2, sb = in(reg) sb,
+                    o00 = in(reg) o00, o10 = in(reg) o10, so = in(reg) so,
+                    out("tmm0") _, out("tmm2") _, out("tmm4") _, out("tmm5") _,
+                    out("tmm6") _,
+                    options(nostack),
+                ),
             }
             c += if pair { 2 } else { 1 };
         }
     }
-    // Bias, residual and ReLU, row by row.
+}
+
+/// `o = relu(bias + W x)` over the tile's columns: rounded into pair
+/// tiles, the accumulators started from the broadcast bias, the ReLU in
+/// one pass after. Shapes the tiles do not suit run in fp32.
+#[target_feature(enable = "avx512f,avx512bf16,avx512bw")]
+#[inline]
+unsafe fn gemm_relu(x: *const f32, w: &Dense, bias: *const f32, o: *mut f32, b: &Bufs) {
+    let (k, n, stride, cols) = (w.k, w.n, b.stride, b.cols);
+    if w.bf16_rows().len() != k * n || !(k == 32 || k == 64) || !n.is_multiple_of(32) || n > QKV {
+        return columns::gemm::<true, false>(x, stride, cols, w, bias, std::ptr::null(), o);
+    }
+    assert!(cols <= columns::MAX_COLS);
+    to_pairs::<false>(x, stride, k, cols, b.bf);
+    let mut bb = std::mem::MaybeUninit::<[f32; QKV * 16]>::uninit();
+    let bp = bb.as_mut_ptr() as *mut f32;
+    for f in 0..n {
+        _mm512_storeu_ps(bp.add(f * 16), _mm512_set1_ps(*bias.add(f)));
+    }
+    products(b.bf, cols, w, bp, 16, 0, o, stride);
     let zero = _mm512_setzero_ps();
     for f in 0..n {
-        let bv = _mm512_set1_ps(*bias.add(f));
         let row = o.add(f * stride);
         for c in 0..cols {
-            let mut v = _mm512_add_ps(_mm512_loadu_ps(row.add(c * 16)), bv);
-            if RES {
-                v = _mm512_add_ps(_mm512_loadu_ps(res.add(f * stride + c * 16)), v);
-            }
-            if RELU {
-                v = _mm512_max_ps(v, zero);
-            }
-            _mm512_storeu_ps(row.add(c * 16), v);
+            _mm512_storeu_ps(
+                row.add(c * 16),
+                _mm512_max_ps(_mm512_loadu_ps(row.add(c * 16)), zero),
+            );
         }
     }
 }

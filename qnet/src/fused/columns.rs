@@ -64,24 +64,46 @@ impl ActColumns {
     }
 }
 
-/// The matrix product of a layer over a tile's columns: `o = act(bias + W
-/// x) [+ res]` (see [`gemm`]); `bf` is scratch for products that convert
-/// their input ([`Scratch::bf`]).
+/// A tile's activation buffers (see [`tile`]): feature rows of `stride`
+/// floats over `cols` columns, `g` groups of the `n` present objects.
+pub(super) struct Bufs {
+    /// `D` rows: the tokens, a layer's input and output.
+    pub(super) x: *mut f32,
+    /// `D` rows: the sum before a layer norm.
+    pub(super) y: *mut f32,
+    /// `3D` rows: queries, keys, values.
+    pub(super) qkv: *mut f32,
+    /// `D` rows: the attention's output.
+    pub(super) att: *mut f32,
+    /// `FF` rows: the feed-forward hidden layer.
+    pub(super) ff: *mut f32,
+    /// Inputs of the bf16 products ([`Scratch::bf`]).
+    pub(super) bf: *mut u16,
+    pub(super) stride: usize,
+    pub(super) cols: usize,
+    pub(super) g: usize,
+    pub(super) n: usize,
+}
+
+/// The matrix products of a tile, and the transformer layers built on
+/// them: fp32 here ([`Fp32`]), bf16 on AMX (`super::amx`).
 pub(super) trait Product {
+    /// `o = relu(bias + W x)` over the tile's columns (`x` and `o` rows of
+    /// `b.stride` floats; the mixing layer).
+    ///
     /// # Safety
     ///
     /// As [`gemm`], on a CPU with the implementation's instructions.
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn gemm<const RELU: bool, const RES: bool>(
-        x: *const f32,
-        stride: usize,
-        cols: usize,
-        w: &Dense,
-        bias: *const f32,
-        res: *const f32,
-        o: *mut f32,
-        bf: *mut u16,
-    );
+    unsafe fn gemm_relu(x: *const f32, w: &Dense, bias: *const f32, o: *mut f32, b: &Bufs);
+
+    /// One transformer layer, `b.x` in place (the other buffers are
+    /// scratch). `fresh`: `b.x` was not written by the previous layer.
+    ///
+    /// # Safety
+    ///
+    /// As [`gemm`] for every buffer of `b`, on a CPU with the
+    /// implementation's instructions.
+    unsafe fn layer(l: &Layer, b: &Bufs, fresh: bool);
 }
 
 /// The fp32 AVX-512 product.
@@ -89,17 +111,24 @@ pub(super) struct Fp32;
 
 impl Product for Fp32 {
     #[inline(always)]
-    unsafe fn gemm<const RELU: bool, const RES: bool>(
-        x: *const f32,
-        stride: usize,
-        cols: usize,
-        w: &Dense,
-        bias: *const f32,
-        res: *const f32,
-        o: *mut f32,
-        _bf: *mut u16,
-    ) {
-        gemm::<RELU, RES>(x, stride, cols, w, bias, res, o)
+    unsafe fn gemm_relu(x: *const f32, w: &Dense, bias: *const f32, o: *mut f32, b: &Bufs) {
+        gemm::<true, false>(x, b.stride, b.cols, w, bias, std::ptr::null(), o)
+    }
+
+    #[inline(always)]
+    unsafe fn layer(l: &Layer, b: &Bufs, _fresh: bool) {
+        let (stride, cols) = (b.stride, b.cols);
+        let null = std::ptr::null();
+        gemm::<false, false>(b.x, stride, cols, &l.qkv, l.qkv.b.as_ptr(), null, b.qkv);
+        for q in 0..b.g {
+            attention(b.qkv, b.att, stride, q * b.n, b.n);
+        }
+        // y = x + out(att), then x = LayerNorm(y).
+        gemm::<false, true>(b.att, stride, cols, &l.out, l.out.b.as_ptr(), b.x, b.y);
+        norm(b.y, b.x, stride, cols, &l.norm1.0, &l.norm1.1);
+        gemm::<true, false>(b.x, stride, cols, &l.ff1, l.ff1.b.as_ptr(), null, b.ff);
+        gemm::<false, true>(b.ff, stride, cols, &l.ff2, l.ff2.b.as_ptr(), b.x, b.y);
+        norm(b.y, b.x, stride, cols, &l.norm2.0, &l.norm2.1);
     }
 }
 
@@ -187,48 +216,24 @@ unsafe fn tile<P: Product>(
             }
         }
     }
+    let bufs = Bufs {
+        x: xp,
+        y: yp,
+        qkv: qp,
+        att: ap,
+        ff: fp,
+        bf,
+        stride,
+        cols,
+        g,
+        n,
+    };
     if let (Some(mix), Some(term)) = (&net.mix, x.mix) {
         let bias = &term[bi * D..(bi + 1) * D];
-        P::gemm::<true, false>(
-            yp,
-            stride,
-            cols,
-            mix,
-            bias.as_ptr(),
-            std::ptr::null(),
-            xp,
-            bf,
-        );
+        P::gemm_relu(yp, mix, bias.as_ptr(), xp, &bufs);
     }
-    for l in &net.layers {
-        P::gemm::<false, false>(
-            xp,
-            stride,
-            cols,
-            &l.qkv,
-            l.qkv.b.as_ptr(),
-            std::ptr::null(),
-            qp,
-            bf,
-        );
-        for q in 0..g {
-            attention(qp, ap, stride, q * n, n);
-        }
-        // y = x + out(att), then x = LayerNorm(y).
-        P::gemm::<false, true>(ap, stride, cols, &l.out, l.out.b.as_ptr(), xp, yp, bf);
-        norm(yp, xp, stride, cols, &l.norm1.0, &l.norm1.1);
-        P::gemm::<true, false>(
-            xp,
-            stride,
-            cols,
-            &l.ff1,
-            l.ff1.b.as_ptr(),
-            std::ptr::null(),
-            fp,
-            bf,
-        );
-        P::gemm::<false, true>(fp, stride, cols, &l.ff2, l.ff2.b.as_ptr(), xp, yp, bf);
-        norm(yp, xp, stride, cols, &l.norm2.0, &l.norm2.1);
+    for (i, l) in net.layers.iter().enumerate() {
+        P::layer(l, &bufs, i == 0);
     }
     // Mean over the objects of each group, then the head.
     let hn = net.head.n;
@@ -404,7 +409,14 @@ unsafe fn block<const RF: usize, const V: usize, const RELU: bool, const RES: bo
 /// 1e-5), four columns at a time for independent sums.
 #[target_feature(enable = "avx512f")]
 #[inline]
-unsafe fn norm(y: *const f32, x: *mut f32, stride: usize, cols: usize, g: &[f32], b: &[f32]) {
+pub(super) unsafe fn norm(
+    y: *const f32,
+    x: *mut f32,
+    stride: usize,
+    cols: usize,
+    g: &[f32],
+    b: &[f32],
+) {
     assert!(g.len() == D && b.len() == D);
     let mut c = 0;
     while c + 4 <= cols {
@@ -463,7 +475,7 @@ unsafe fn norm_cols<const V: usize>(
 /// receives `D` rows.
 #[target_feature(enable = "avx512f")]
 #[inline]
-unsafe fn attention(qkv: *const f32, att: *mut f32, stride: usize, c0: usize, n: usize) {
+pub(super) unsafe fn attention(qkv: *const f32, att: *mut f32, stride: usize, c0: usize, n: usize) {
     match n {
         1 => attention_n::<1>(qkv, att, stride, c0),
         2 => attention_n::<2>(qkv, att, stride, c0),

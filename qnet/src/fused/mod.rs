@@ -335,48 +335,121 @@ impl TokenNet {
     /// layout. Panics on inconsistent shapes (a programming error).
     pub fn score(&self, x: &TokenInputs, reduce: Reduce, isa: Isa, threads: usize) -> Vec<f32> {
         self.check(x);
-        let h = self.heads();
-        let tokens: usize = x.mask.iter().filter(|m| **m).count() * x.m;
-        let per_token = D * D + self.layers.len() * (QKV * D + D * D + 2 * FF * D);
-        let threads = threads.min((tokens * per_token / MACS_PER_THREAD).max(1));
+        let threads = self.threads_for(x, x.m, threads);
         // AVX-512 and the bf16 option run the feature-major kernels, which
         // read the action part transposed.
-        #[cfg(target_arch = "x86_64")]
-        let columns =
-            matches!(isa, Isa::Avx512 | Isa::AmxBf16).then(|| columns::ActColumns::new(x.act, x.m));
+        let columns = Columns::of(isa, x.act, x.m);
         let item = |bi: usize, m0: usize, m1: usize, out: &mut [f32], s: &mut Scratch| {
-            let objs: Vec<usize> = (0..MAX_OBJECTS)
-                .filter(|&o| x.mask[bi * MAX_OBJECTS + o])
-                .collect();
-            if objs.is_empty() {
-                // No token: the pooled vector is zero (the libtorch path
-                // never sees this, batches refuse observations without objects).
-                for q in out.chunks_mut(h) {
-                    q.copy_from_slice(&self.head.b);
-                }
-                return;
-            }
-            #[cfg(target_arch = "x86_64")]
-            if let Some(act) = &columns {
-                // SAFETY: `Isa::Avx512` is only chosen on CPUs with AVX-512F,
-                // AVX2 and FMA, `Isa::AmxBf16` where AMX is granted too;
-                // `m0` is a multiple of 16 (`MOTIONS_PER_ITEM`).
-                unsafe {
-                    if isa == Isa::AmxBf16 {
-                        amx::token_item(self, x, act, bi, &objs, m0, m1, out, s)
-                    } else {
-                        columns::token_item::<columns::Fp32>(
-                            self, x, act, bi, &objs, m0, m1, out, s,
-                        )
-                    }
-                };
-                return;
-            }
-            let per_tile = (TILE_TOKENS / objs.len()).max(1);
-            let tile = Tile::motions(bi, &objs, m0..m1, out);
-            score_item(self, x, tile, per_tile, s, isa);
+            self.score_motions(x, &columns, isa, bi, m0, m1, out, s)
         };
-        run_items(x.b, x.m, h, reduce, threads, item)
+        run_items(x.b, x.m, self.heads(), reduce, threads, item)
+    }
+
+    /// Scores `k` chosen motions of each observation, `b x k x H`:
+    /// `chosen[bi * k + j]` is the `j`-th motion (a row of `x.act`) of
+    /// observation `bi`. Each Q-value is the one [`TokenNet::score`] gives
+    /// that motion with the same `isa` (the same arithmetic per token).
+    /// Panics on inconsistent shapes or an index past `x.m`.
+    pub fn score_chosen(
+        &self,
+        x: &TokenInputs,
+        chosen: &[usize],
+        k: usize,
+        isa: Isa,
+        threads: usize,
+    ) -> Vec<f32> {
+        self.check(x);
+        assert_eq!(chosen.len(), x.b * k, "chosen shape");
+        assert!(
+            chosen.iter().all(|&m| m < x.m),
+            "chosen motion out of range"
+        );
+        let mut act = vec![0.0f32; x.b * k * D];
+        for (row, &m) in act.chunks_mut(D).zip(chosen) {
+            row.copy_from_slice(&x.act[m * D..(m + 1) * D]);
+        }
+        let threads = self.threads_for(x, k, threads);
+        let item = |bi: usize, m0: usize, m1: usize, out: &mut [f32], s: &mut Scratch| {
+            // Observation `bi` alone, with its own `k` motions.
+            let xi = TokenInputs {
+                act: &act[bi * k * D..(bi + 1) * k * D],
+                m: k,
+                ..*x
+            };
+            let columns = Columns::of(isa, xi.act, k);
+            self.score_motions(&xi, &columns, isa, bi, m0, m1, out, s)
+        };
+        run_items(x.b, k, self.heads(), Reduce::All, threads, item)
+    }
+
+    /// At most `threads`, fewer where `m` motions per observation are too
+    /// little work ([`MACS_PER_THREAD`]).
+    fn threads_for(&self, x: &TokenInputs, m: usize, threads: usize) -> usize {
+        let tokens: usize = x.mask.iter().filter(|m| **m).count() * m;
+        let per_token = D * D + self.layers.len() * (QKV * D + D * D + 2 * FF * D);
+        threads.min((tokens * per_token / MACS_PER_THREAD).max(1))
+    }
+
+    /// Motions `m0..m1` of observation `bi` into `out` (`(m1 - m0) x H`).
+    #[allow(clippy::too_many_arguments)]
+    fn score_motions(
+        &self,
+        x: &TokenInputs,
+        columns: &Columns,
+        isa: Isa,
+        bi: usize,
+        m0: usize,
+        m1: usize,
+        out: &mut [f32],
+        s: &mut Scratch,
+    ) {
+        let objs: Vec<usize> = (0..MAX_OBJECTS)
+            .filter(|&o| x.mask[bi * MAX_OBJECTS + o])
+            .collect();
+        if objs.is_empty() {
+            // No token: the pooled vector is zero (the libtorch path
+            // never sees this, batches refuse observations without objects).
+            for q in out.chunks_mut(self.heads()) {
+                q.copy_from_slice(&self.head.b);
+            }
+            return;
+        }
+        #[cfg(target_arch = "x86_64")]
+        if let Some(act) = &columns.0 {
+            // SAFETY: `Isa::Avx512` is only chosen on CPUs with AVX-512F,
+            // AVX2 and FMA, `Isa::AmxBf16` where AMX is granted too;
+            // `m0` is a multiple of 16 (`MOTIONS_PER_ITEM`).
+            unsafe {
+                if isa == Isa::AmxBf16 {
+                    amx::token_item(self, x, act, bi, &objs, m0, m1, out, s)
+                } else {
+                    columns::token_item::<columns::Fp32>(self, x, act, bi, &objs, m0, m1, out, s)
+                }
+            };
+            return;
+        }
+        let _ = columns;
+        let per_tile = (TILE_TOKENS / objs.len()).max(1);
+        let tile = Tile::motions(bi, &objs, m0..m1, out);
+        score_item(self, x, tile, per_tile, s, isa);
+    }
+}
+
+/// The action part transposed for the feature-major kernels, where `isa`
+/// runs them (AVX-512 and the bf16 option); empty elsewhere.
+struct Columns(#[cfg(target_arch = "x86_64")] Option<columns::ActColumns>);
+
+impl Columns {
+    fn of(isa: Isa, act: &[f32], m: usize) -> Self {
+        #[cfg(target_arch = "x86_64")]
+        return Columns(
+            matches!(isa, Isa::Avx512 | Isa::AmxBf16).then(|| columns::ActColumns::new(act, m)),
+        );
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            let _ = (isa, act, m);
+            Columns()
+        }
     }
 }
 
@@ -399,6 +472,41 @@ impl FlatNet {
             score_item(self, x, tile, TILE_TOKENS, s, isa);
         };
         run_items(x.b, x.m, h, reduce, threads, item)
+    }
+
+    /// Scores `k` chosen motions of each observation, `b x k x H`, as
+    /// [`TokenNet::score_chosen`] does for the token networks.
+    pub fn score_chosen(
+        &self,
+        x: &FlatInputs,
+        chosen: &[usize],
+        k: usize,
+        isa: Isa,
+        threads: usize,
+    ) -> Vec<f32> {
+        assert_eq!(x.pre.len(), x.b * HIDDEN, "pre shape");
+        assert_eq!(x.act.len(), x.m * HIDDEN, "act shape");
+        assert_eq!(chosen.len(), x.b * k, "chosen shape");
+        assert!(
+            chosen.iter().all(|&m| m < x.m),
+            "chosen motion out of range"
+        );
+        let mut act = vec![0.0f32; x.b * k * HIDDEN];
+        for (row, &m) in act.chunks_mut(HIDDEN).zip(chosen) {
+            row.copy_from_slice(&x.act[m * HIDDEN..(m + 1) * HIDDEN]);
+        }
+        let macs = x.b * k * HIDDEN * (2 * HIDDEN + self.heads());
+        let threads = threads.min((macs / MACS_PER_THREAD).max(1));
+        let item = |bi: usize, m0: usize, m1: usize, out: &mut [f32], s: &mut Scratch| {
+            let xi = FlatInputs {
+                act: &act[bi * k * HIDDEN..(bi + 1) * k * HIDDEN],
+                m: k,
+                ..*x
+            };
+            let tile = Tile::motions(bi, &[], m0..m1, out);
+            score_item(self, &xi, tile, TILE_TOKENS, s, isa);
+        };
+        run_items(x.b, k, self.heads(), Reduce::All, threads, item)
     }
 }
 
@@ -950,6 +1058,100 @@ mod tests {
                     };
                     o
                 });
+            }
+        }
+    }
+
+    /// Random inputs in `[-scale, scale)`.
+    fn random(rng: &mut impl rand::Rng, n: usize, scale: f32) -> Vec<f32> {
+        (0..n).map(|_| rng.gen_range(-scale..scale)).collect()
+    }
+
+    /// `score_chosen` gives each chosen motion the Q-values `score` gives
+    /// it, for both kinds of network and every instruction set this CPU
+    /// has (bitwise where the kernels run feature-major, whose lanes are
+    /// independent; to float rounding elsewhere).
+    #[test]
+    fn chosen_motions_score_as_in_the_full_pass() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let (b, m, k) = (5, 81, 16);
+        let chosen: Vec<usize> = (0..b * k).map(|_| rng.gen_range(0..m)).collect();
+        let mut isas = vec![Isa::Portable, Isa::Avx2Fma, Isa::Avx512];
+        isas.extend(Isa::amx_bf16());
+        for kind in [crate::ModelKind::Fusion, crate::ModelKind::Pose] {
+            tch::manual_seed(5);
+            let net = crate::QNet::new(
+                crate::NetConfig::new(kind, sim::actions::ActionSetKind::Reference),
+                tch::Device::Cpu,
+            );
+            let tn = net.fused_token_net().expect("a token network");
+            let pre = random(&mut rng, b * MAX_OBJECTS * D, 1.0);
+            let mix = random(&mut rng, b * D, 1.0);
+            let act = random(&mut rng, m * D, 1.0);
+            let mask: Vec<bool> = (0..b * MAX_OBJECTS)
+                .map(|i| i % MAX_OBJECTS <= i / 3)
+                .collect();
+            let x = TokenInputs {
+                b,
+                pre: &pre,
+                mix: tn.mix.is_some().then_some(&mix[..]),
+                mask: &mask,
+                act: &act,
+                m,
+            };
+            let h = tn.heads();
+            for &isa in isas.iter().filter(|i| i.supported()) {
+                let all = tn.score(&x, Reduce::All, isa, 2);
+                let got = tn.score_chosen(&x, &chosen, k, isa, 2);
+                let exact = matches!(isa, Isa::Avx512 | Isa::AmxBf16);
+                for bi in 0..b {
+                    for j in 0..k {
+                        for c in 0..h {
+                            let want = all[(bi * m + chosen[bi * k + j]) * h + c];
+                            let g = got[(bi * k + j) * h + c];
+                            let tol = if exact {
+                                0.0
+                            } else {
+                                1e-6 * want.abs().max(1.0)
+                            };
+                            assert!((g - want).abs() <= tol, "{kind} {isa:?}: {g} vs {want}");
+                        }
+                    }
+                }
+            }
+        }
+        let flat = FlatNet {
+            fc2: Dense::new(
+                HIDDEN,
+                HIDDEN,
+                random(&mut rng, HIDDEN * HIDDEN, 0.2),
+                random(&mut rng, HIDDEN, 0.2),
+            ),
+            head: Dense::new(HIDDEN, 3, random(&mut rng, HIDDEN * 3, 0.2), vec![0.1; 3]),
+        };
+        let pre = random(&mut rng, b * HIDDEN, 1.0);
+        let act = random(&mut rng, m * HIDDEN, 1.0);
+        let x = FlatInputs {
+            b,
+            pre: &pre,
+            act: &act,
+            m,
+        };
+        for &isa in isas.iter().filter(|i| i.supported()) {
+            let all = flat.score(&x, Reduce::All, isa, 2);
+            let got = flat.score_chosen(&x, &chosen, k, isa, 2);
+            for bi in 0..b {
+                for j in 0..k {
+                    for c in 0..3 {
+                        let want = all[(bi * m + chosen[bi * k + j]) * 3 + c];
+                        let g = got[(bi * k + j) * 3 + c];
+                        assert!(
+                            (g - want).abs() <= 1e-6 * want.abs().max(1.0),
+                            "flat {isa:?}"
+                        );
+                    }
+                }
             }
         }
     }
