@@ -6,6 +6,7 @@
 //!   has, the bf16 option included (`fast`: the fastest exact one only;
 //!   `avx512`, `amxbf16`, ...: that one);
 //! * `... -- gemm`: the matrix-product kernels alone on 96-row blocks;
+//! * `... -- conv`: the fused heightmap encoder on one target max's maps;
 //! * `... -- act`: one action choice of every network, libtorch and fused,
 //!   on one and two threads.
 
@@ -25,6 +26,23 @@ fn main() {
                 let flop = 2.0 * (96 * k * n * reps) as f64;
                 println!("{isa:?} gemm 96x{k}x{n}: {:.1} GFLOP/s", flop / s / 1e9);
             }
+        }
+        return;
+    }
+    if std::env::args().nth(1).as_deref() == Some("conv") {
+        // The heightmap encoder of one target max (128 maps), fused.
+        tch::manual_seed(0);
+        let vs = tch::nn::VarStore::new(Device::Cpu);
+        let enc = qnet::layers::ConvEncoder::new(&(vs.root() / "conv"), 2);
+        let size = sim::observation::HEIGHTMAP_SIZE as i64;
+        let x = tch::Tensor::rand([128, 2, size, size], (tch::Kind::Float, Device::Cpu));
+        for _ in 0..8 {
+            let t = Instant::now();
+            let _ = enc.forward_eval(&x, 2);
+            println!(
+                "fused encoder, 128 maps, 2 threads: {:.4} s",
+                t.elapsed().as_secs_f64()
+            );
         }
         return;
     }

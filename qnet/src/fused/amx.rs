@@ -489,6 +489,11 @@ unsafe fn norm_pairs_cols<const V: usize>(
 /// tiles ([`to_pairs`]; `w.k` 32 or 64), the accumulator of row `f`,
 /// column `c` started from `init + f * irs + c * ics` (floats): the
 /// broadcast bias (`irs` 16, `ics` 0) or the residual rows (`stride`, 16).
+///
+/// The weight tiles of a pass (32 output rows for `k` = 32, 16 for 64)
+/// stay loaded while the columns go by two at a time on disjoint tile
+/// registers, so one column's loads overlap the other's products (tile
+/// registers are not renamed: reusing one waits for its last use).
 #[target_feature(enable = "avx512f,avx512bf16,avx512bw")]
 #[inline]
 #[allow(clippy::too_many_arguments)]
@@ -507,124 +512,114 @@ unsafe fn products(
     let wb = w.bf16_rows().as_ptr();
     // Byte strides: a weight row is `k` bf16 (64 or 128 bytes: the input
     // tiles' row stride `sb`, scaled by 1 or 2), an output row `stride`
-    // floats, an init row `irs` floats. The second 16 weight rows are
-    // `16 k` bf16 further on, the second 32 inputs' weights 64 bytes on.
-    let so = stride * 4;
-    let si = irs * 4;
-    let sb = 64usize;
-    for fb in (0..n / 16).step_by(2) {
-        let a0 = wb.add(fb * 16 * k);
-        let mut c = 0;
-        while c < cols {
-            let pair = c + 1 < cols;
-            let o00 = o.add(fb * 16 * stride + c * 16);
-            let o10 = o00.add(16 * stride);
-            let i00 = init.add(fb * 16 * irs + c * ics);
-            let i10 = i00.add(16 * irs);
-            let b0 = bf.add(c * 512);
-            let b2 = b0.add(cols * 512);
-            match (k, pair) {
-                (32, true) => asm!(
-                    "tileloadd tmm0, [{i00} + {si}*1]",
-                    "tileloadd tmm1, [{i01} + {si}*1]",
-                    "tileloadd tmm2, [{i10} + {si}*1]",
-                    "tileloadd tmm3, [{i11} + {si}*1]",
-                    "tileloadd tmm4, [{a0} + {sb}*1]",
-                    "tileloadd tmm5, [{a0} + {sb}*1 + 1024]",
-                    "tileloadd tmm6, [{b0} + {sb}*1]",
-                    "tileloadd tmm7, [{b0} + {sb}*1 + 1024]",
-                    "tdpbf16ps tmm0, tmm4, tmm6",
-                    "tdpbf16ps tmm1, tmm4, tmm7",
-                    "tdpbf16ps tmm2, tmm5, tmm6",
-                    "tdpbf16ps tmm3, tmm5, tmm7",
-                    "tilestored [{o00} + {so}*1], tmm0",
-                    "tilestored [{o00} + {so}*1 + 64], tmm1",
-                    "tilestored [{o10} + {so}*1], tmm2",
-                    "tilestored [{o10} + {so}*1 + 64], tmm3",
-                    i00 = in(reg) i00, i01 = in(reg) i00.add(ics), i10 = in(reg) i10,
-                    i11 = in(reg) i10.add(ics), si = in(reg) si,
-                    a0 = in(reg) a0, b0 = in(reg) b0, sb = in(reg) sb,
-                    o00 = in(reg) o00, o10 = in(reg) o10, so = in(reg) so,
-                    out("tmm0") _, out("tmm1") _, out("tmm2") _, out("tmm3") _,
-                    out("tmm4") _, out("tmm5") _, out("tmm6") _, out("tmm7") _,
-                    options(nostack),
-                ),
-                (32, false) => asm!(
-                    "tileloadd tmm0, [{i00} + {si}*1]",
-                    "tileloadd tmm2, [{i10} + {si}*1]",
-                    "tileloadd tmm4, [{a0} + {sb}*1]",
-                    "tileloadd tmm5, [{a0} + {sb}*1 + 1024]",
-                    "tileloadd tmm6, [{b0} + {sb}*1]",
-                    "tdpbf16ps tmm0, tmm4, tmm6",
-                    "tdpbf16ps tmm2, tmm5, tmm6",
-                    "tilestored [{o00} + {so}*1], tmm0",
-                    "tilestored [{o10} + {so}*1], tmm2",
-                    i00 = in(reg) i00, i10 = in(reg) i10, si = in(reg) si,
-                    a0 = in(reg) a0, b0 = in(reg) b0, sb = in(reg) sb,
-                    o00 = in(reg) o00, o10 = in(reg) o10, so = in(reg) so,
-                    out("tmm0") _, out("tmm2") _, out("tmm4") _, out("tmm5") _,
-                    out("tmm6") _,
-                    options(nostack),
-                ),
-                // k = 64: the input tiles of the second 32 inputs are
-                // `cols` tiles further on (`b2`).
-                (_, true) => asm!(
-                    "tileloadd tmm0, [{i00} + {si}*1]",
-                    "tileloadd tmm1, [{i01} + {si}*1]",
-                    "tileloadd tmm2, [{i10} + {si}*1]",
-                    "tileloadd tmm3, [{i11} + {si}*1]",
-                    "tileloadd tmm4, [{a0} + {sb}*2]",
-                    "tileloadd tmm5, [{a0} + {sb}*2 + 2048]",
-                    "tileloadd tmm6, [{b0} + {sb}*1]",
-                    "tileloadd tmm7, [{b0} + {sb}*1 + 1024]",
-                    "tdpbf16ps tmm0, tmm4, tmm6",
-                    "tdpbf16ps tmm1, tmm4, tmm7",
-                    "tdpbf16ps tmm2, tmm5, tmm6",
-                    "tdpbf16ps tmm3, tmm5, tmm7",
-                    "tileloadd tmm4, [{a0} + {sb}*2 + 64]",
-                    "tileloadd tmm5, [{a0} + {sb}*2 + 2112]",
-                    "tileloadd tmm6, [{b2} + {sb}*1]",
-                    "tileloadd tmm7, [{b2} + {sb}*1 + 1024]",
-                    "tdpbf16ps tmm0, tmm4, tmm6",
-                    "tdpbf16ps tmm1, tmm4, tmm7",
-                    "tdpbf16ps tmm2, tmm5, tmm6",
-                    "tdpbf16ps tmm3, tmm5, tmm7",
-                    "tilestored [{o00} + {so}*1], tmm0",
-                    "tilestored [{o00} + {so}*1 + 64], tmm1",
-                    "tilestored [{o10} + {so}*1], tmm2",
-                    "tilestored [{o10} + {so}*1 + 64], tmm3",
-                    i00 = in(reg) i00, i01 = in(reg) i00.add(ics), i10 = in(reg) i10,
-                    i11 = in(reg) i10.add(ics), si = in(reg) si,
-                    a0 = in(reg) a0, b0 = in(reg) b0, b2 = in(reg) b2, sb = in(reg) sb,
-                    o00 = in(reg) o00, o10 = in(reg) o10, so = in(reg) so,
-                    out("tmm0") _, out("tmm1") _, out("tmm2") _, out("tmm3") _,
-                    out("tmm4") _, out("tmm5") _, out("tmm6") _, out("tmm7") _,
-                    options(nostack),
-                ),
-                (_, false) => asm!(
-                    "tileloadd tmm0, [{i00} + {si}*1]",
-                    "tileloadd tmm2, [{i10} + {si}*1]",
-                    "tileloadd tmm4, [{a0} + {sb}*2]",
-                    "tileloadd tmm5, [{a0} + {sb}*2 + 2048]",
-                    "tileloadd tmm6, [{b0} + {sb}*1]",
-                    "tdpbf16ps tmm0, tmm4, tmm6",
-                    "tdpbf16ps tmm2, tmm5, tmm6",
-                    "tileloadd tmm4, [{a0} + {sb}*2 + 64]",
-                    "tileloadd tmm5, [{a0} + {sb}*2 + 2112]",
-                    "tileloadd tmm6, [{b2} + {sb}*1]",
-                    "tdpbf16ps tmm0, tmm4, tmm6",
-                    "tdpbf16ps tmm2, tmm5, tmm6",
-                    "tilestored [{o00} + {so}*1], tmm0",
-                    "tilestored [{o10} + {so}*1], tmm2",
-                    i00 = in(reg) i00, i10 = in(reg) i10, si = in(reg) si,
-                    a0 = in(reg) a0, b0 = in(reg) b0, b2 = in(reg) b2, sb = in(reg) sb,
-                    o00 = in(reg) o00, o10 = in(reg) o10, so = in(reg) so,
-                    out("tmm0") _, out("tmm2") _, out("tmm4") _, out("tmm5") _,
-                    out("tmm6") _,
-                    options(nostack),
-                ),
-            }
-            c += if pair { 2 } else { 1 };
+    // floats, an init row `irs` floats; `ic` bytes from one column's init
+    // to the next. The second 16 weight rows are `16 k` bf16 further on,
+    // the second 32 inputs' weights 64 bytes on, their input tiles `cols`
+    // tiles on.
+    let (so, si, ic, sb) = (stride * 4, irs * 4, ics * 4, 64usize);
+    let (pairs, odd) = (cols / 2, cols % 2);
+    if k == 32 {
+        for fb in (0..n / 16).step_by(2) {
+            let i = init.add(fb * 16 * irs);
+            let ot = o.add(fb * 16 * stride);
+            asm!(
+                "tileloadd tmm0, [{a0} + {sb}*1]",
+                "tileloadd tmm1, [{a0} + {sb}*1 + 1024]",
+                "test {cnt}, {cnt}",
+                "jz 3f",
+                "2:",
+                "tileloadd tmm2, [{b} + {sb}*1]",
+                "tileloadd tmm3, [{i} + {si}*1]",
+                "tileloadd tmm4, [{ih} + {si}*1]",
+                "tdpbf16ps tmm3, tmm0, tmm2",
+                "tdpbf16ps tmm4, tmm1, tmm2",
+                "tilestored [{o} + {so}*1], tmm3",
+                "tilestored [{oh} + {so}*1], tmm4",
+                "add {i}, {ic}",
+                "add {ih}, {ic}",
+                "tileloadd tmm5, [{b} + {sb}*1 + 1024]",
+                "tileloadd tmm6, [{i} + {si}*1]",
+                "tileloadd tmm7, [{ih} + {si}*1]",
+                "tdpbf16ps tmm6, tmm0, tmm5",
+                "tdpbf16ps tmm7, tmm1, tmm5",
+                "tilestored [{o} + {so}*1 + 64], tmm6",
+                "tilestored [{oh} + {so}*1 + 64], tmm7",
+                "add {i}, {ic}",
+                "add {ih}, {ic}",
+                "add {b}, 2048",
+                "add {o}, 128",
+                "add {oh}, 128",
+                "dec {cnt}",
+                "jnz 2b",
+                "3:",
+                "test {odd}, {odd}",
+                "jz 4f",
+                "tileloadd tmm2, [{b} + {sb}*1]",
+                "tileloadd tmm3, [{i} + {si}*1]",
+                "tileloadd tmm4, [{ih} + {si}*1]",
+                "tdpbf16ps tmm3, tmm0, tmm2",
+                "tdpbf16ps tmm4, tmm1, tmm2",
+                "tilestored [{o} + {so}*1], tmm3",
+                "tilestored [{oh} + {so}*1], tmm4",
+                "4:",
+                a0 = in(reg) wb.add(fb * 16 * k), sb = in(reg) sb,
+                b = inout(reg) bf => _, i = inout(reg) i => _,
+                ih = inout(reg) i.add(16 * irs) => _, si = in(reg) si, ic = in(reg) ic,
+                o = inout(reg) ot => _, oh = inout(reg) ot.add(16 * stride) => _,
+                so = in(reg) so, cnt = inout(reg) pairs => _, odd = in(reg) odd,
+                out("tmm0") _, out("tmm1") _, out("tmm2") _, out("tmm3") _,
+                out("tmm4") _, out("tmm5") _, out("tmm6") _, out("tmm7") _,
+                options(nostack),
+            );
+        }
+    } else {
+        for fb in 0..n / 16 {
+            let i = init.add(fb * 16 * irs);
+            let ot = o.add(fb * 16 * stride);
+            asm!(
+                "tileloadd tmm0, [{a0} + {sb}*2]",
+                "tileloadd tmm1, [{a0} + {sb}*2 + 64]",
+                "test {cnt}, {cnt}",
+                "jz 3f",
+                "2:",
+                "tileloadd tmm2, [{b} + {sb}*1]",
+                "tileloadd tmm3, [{b2} + {sb}*1]",
+                "tileloadd tmm4, [{i} + {si}*1]",
+                "tdpbf16ps tmm4, tmm0, tmm2",
+                "tdpbf16ps tmm4, tmm1, tmm3",
+                "tilestored [{o} + {so}*1], tmm4",
+                "add {i}, {ic}",
+                "tileloadd tmm5, [{b} + {sb}*1 + 1024]",
+                "tileloadd tmm6, [{b2} + {sb}*1 + 1024]",
+                "tileloadd tmm7, [{i} + {si}*1]",
+                "tdpbf16ps tmm7, tmm0, tmm5",
+                "tdpbf16ps tmm7, tmm1, tmm6",
+                "tilestored [{o} + {so}*1 + 64], tmm7",
+                "add {i}, {ic}",
+                "add {b}, 2048",
+                "add {b2}, 2048",
+                "add {o}, 128",
+                "dec {cnt}",
+                "jnz 2b",
+                "3:",
+                "test {odd}, {odd}",
+                "jz 4f",
+                "tileloadd tmm2, [{b} + {sb}*1]",
+                "tileloadd tmm3, [{b2} + {sb}*1]",
+                "tileloadd tmm4, [{i} + {si}*1]",
+                "tdpbf16ps tmm4, tmm0, tmm2",
+                "tdpbf16ps tmm4, tmm1, tmm3",
+                "tilestored [{o} + {so}*1], tmm4",
+                "4:",
+                a0 = in(reg) wb.add(fb * 16 * k), sb = in(reg) sb,
+                b = inout(reg) bf => _, b2 = inout(reg) bf.add(cols * 512) => _,
+                i = inout(reg) i => _, si = in(reg) si, ic = in(reg) ic,
+                o = inout(reg) ot => _, so = in(reg) so,
+                cnt = inout(reg) pairs => _, odd = in(reg) odd,
+                out("tmm0") _, out("tmm1") _, out("tmm2") _, out("tmm3") _,
+                out("tmm4") _, out("tmm5") _, out("tmm6") _, out("tmm7") _,
+                options(nostack),
+            );
         }
     }
 }

@@ -491,39 +491,74 @@ pub(super) unsafe fn attention(qkv: *const f32, att: *mut f32, stride: usize, c0
 #[target_feature(enable = "avx512f")]
 #[inline]
 unsafe fn attention_n<const N: usize>(qkv: *const f32, att: *mut f32, stride: usize, c0: usize) {
+    for h in 0..HEADS {
+        let mut i = 0;
+        while i + 3 <= N {
+            queries::<N, 3>(qkv, att, stride, c0, h, i);
+            i += 3;
+        }
+        match N - i {
+            2 => queries::<N, 2>(qkv, att, stride, c0, h, i),
+            1 => queries::<N, 1>(qkv, att, stride, c0, h, i),
+            _ => {}
+        }
+    }
+}
+
+/// Queries `i..i + Q` of head `h` against the `N` keys: each key and
+/// value vector is loaded once for the `Q` queries (the arithmetic per
+/// query is the same for any `Q`).
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn queries<const N: usize, const Q: usize>(
+    qkv: *const f32,
+    att: *mut f32,
+    stride: usize,
+    c0: usize,
+    h: usize,
+    i: usize,
+) {
     let scale = _mm512_set1_ps(1.0 / (DH as f32).sqrt());
     let col = |row: usize, j: usize| qkv.add(row * stride + (c0 + j) * L);
-    for h in 0..HEADS {
-        for i in 0..N {
-            // s[j]: query i against key j, for 16 motions.
-            let mut s = [_mm512_setzero_ps(); N];
-            for d in 0..DH {
-                let q = _mm512_mul_ps(_mm512_loadu_ps(col(h * DH + d, i)), scale);
-                for j in 0..N {
-                    s[j] = _mm512_fmadd_ps(q, _mm512_loadu_ps(col(D + h * DH + d, j)), s[j]);
-                }
+    // s[a][j]: query i + a against key j, for 16 motions.
+    let mut s = [[_mm512_setzero_ps(); N]; Q];
+    for d in 0..DH {
+        let q: [__m512; Q] =
+            std::array::from_fn(|a| _mm512_mul_ps(_mm512_loadu_ps(col(h * DH + d, i + a)), scale));
+        for j in 0..N {
+            let k = _mm512_loadu_ps(col(D + h * DH + d, j));
+            for a in 0..Q {
+                s[a][j] = _mm512_fmadd_ps(q[a], k, s[a][j]);
             }
-            let mut mx = s[0];
-            for j in 1..N {
-                mx = _mm512_max_ps(mx, s[j]);
+        }
+    }
+    for sa in s.iter_mut() {
+        let mut mx = sa[0];
+        for j in 1..N {
+            mx = _mm512_max_ps(mx, sa[j]);
+        }
+        let mut sum = _mm512_setzero_ps();
+        for j in 0..N {
+            sa[j] = exp_nonpositive(_mm512_sub_ps(sa[j], mx));
+            sum = _mm512_add_ps(sum, sa[j]);
+        }
+        let inv = _mm512_div_ps(_mm512_set1_ps(1.0), sum);
+        for j in 0..N {
+            sa[j] = _mm512_mul_ps(sa[j], inv);
+        }
+    }
+    for d in 0..DH {
+        let vrow = 2 * D + h * DH + d;
+        let v0 = _mm512_loadu_ps(col(vrow, 0));
+        let mut o: [__m512; Q] = std::array::from_fn(|a| _mm512_mul_ps(s[a][0], v0));
+        for j in 1..N {
+            let v = _mm512_loadu_ps(col(vrow, j));
+            for a in 0..Q {
+                o[a] = _mm512_fmadd_ps(s[a][j], v, o[a]);
             }
-            let mut sum = _mm512_setzero_ps();
-            for j in 0..N {
-                s[j] = exp_nonpositive(_mm512_sub_ps(s[j], mx));
-                sum = _mm512_add_ps(sum, s[j]);
-            }
-            let inv = _mm512_div_ps(_mm512_set1_ps(1.0), sum);
-            for j in 0..N {
-                s[j] = _mm512_mul_ps(s[j], inv);
-            }
-            for d in 0..DH {
-                let vrow = 2 * D + h * DH + d;
-                let mut o = _mm512_mul_ps(s[0], _mm512_loadu_ps(col(vrow, 0)));
-                for j in 1..N {
-                    o = _mm512_fmadd_ps(s[j], _mm512_loadu_ps(col(vrow, j)), o);
-                }
-                _mm512_storeu_ps(att.add((h * DH + d) * stride + (c0 + i) * L), o);
-            }
+        }
+        for a in 0..Q {
+            _mm512_storeu_ps(att.add((h * DH + d) * stride + (c0 + i + a) * L), o[a]);
         }
     }
 }
