@@ -44,9 +44,9 @@ data:
 
     # Cost per update at batch 128 on a 2-core CPU (`safepicking bench learner`,
     # BENCHMARKS.md "Learner"): on an Intel Xeon with AVX-512 and AMX, fusion
-    # 0.39-0.41 s (0.29-0.30 s with target_precision = "bf16"), pose 0.33 s,
-    # fusion-lite 0.16 s, conv 0.13 s (2026-12-18, feature-major kernels and the
-    # fused encoder); on an AMD EPYC with AVX2 only (before those, 2026-12-17),
+    # 0.38-0.40 s (0.28-0.29 s with target_precision = "bf16"), pose 0.27 s,
+    # fusion-lite 0.14 s, conv 0.12 s (2026-12-18, feature-major kernels and the
+    # direct fused encoder); on an AMD EPYC with AVX2 only (2026-12-17),
     # fusion 0.85-0.96 s, pose 0.68 s, fusion-lite 0.22-0.25 s, conv 0.18-0.20 s;
     # about a quarter of that at batch 32. In training with one actor on the same
     # cores, fusion at batch 128 ran 1.8-1.95 updates/s on the Xeon once the
