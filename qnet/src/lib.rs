@@ -182,7 +182,8 @@ impl Scoring {
 /// [`QNet::q_best`]) rescores in fp32: those with the highest bf16
 /// Q-values. One vector of the feature-major kernels (16 motions), about
 /// 2 % of the fp32 work for 729 motions; the fp32 argmax was among them on
-/// every measured state (BENCHMARKS.md, "bf16 target max").
+/// every measured state (BENCHMARKS.md, "bf16 rescoring, query blocks,
+/// direct encoder").
 pub const BF16_RESCORED: usize = 16;
 
 /// What [`QNet::fused_scores`] returns.
@@ -520,7 +521,10 @@ impl QNet {
                 let (v, i): (Vec<f32>, Vec<i64>) = best.into_iter().unzip();
                 return (Tensor::from_slice(&v), Tensor::from_slice(&i));
             }
-            let q = self.q_values(obs);
+            // Not fused: the libtorch path.
+            let q = self
+                .score(&enc, Actions::All(&self.motions), false)
+                .reshape([obs.len(), self.num_q as i64]);
             (q.amax([1], false), q.argmax(1, false))
         })
     }
