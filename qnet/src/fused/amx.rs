@@ -322,6 +322,8 @@ impl columns::Product for Columns {
 unsafe fn layer(l: &Layer, b: &Bufs, fresh: bool) {
     let (stride, cols) = (b.stride, b.cols);
     assert!(cols <= columns::MAX_COLS);
+    // Every layer has the same shapes (`TokenNet::check`), so either all
+    // run here (and `fresh` is right) or all in fp32.
     let fits = |w: &Dense| w.bf16_rows().len() == w.k * w.n;
     if ![&l.qkv, &l.out, &l.ff1, &l.ff2].into_iter().all(fits) {
         return <columns::Fp32 as columns::Product>::layer(l, b, fresh);
