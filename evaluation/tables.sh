@@ -37,6 +37,10 @@ methods=naive,heuristic,rrt-connect,learned
 # 3 000-iteration fusion, on the same 600 piles.
 "$BIN" eval --method "$methods" --checkpoint policies/fusion-lite,policies/fusion,policies/fusion-12k \
     --valid 600 --piles-dir .cache/eval-piles --json evaluation/table1-fusion-12k.json
+# The exact fusion at the reference batch of 128 (policies/fusion-b128, chosen on the validation
+# piles: evaluation/validation-fusion-b128.json) beside the Pose+Raw policies shipped before.
+"$BIN" eval --method "$methods" --checkpoint policies/fusion-lite,policies/fusion-12k,policies/fusion-b128 \
+    --valid 600 --piles-dir .cache/eval-piles --json evaluation/table1-fusion-b128.json
 # Perception in the loop: every method on the wrist-camera map's observations and on the truth,
 # the same 100 piles (issue 17).
 "$BIN" eval --method "$methods" --checkpoint policies/fusion-lite,policies/fusion,policies/conv \
