@@ -49,9 +49,9 @@ data:
     # direct fused encoder); on an AMD EPYC with AVX2 only (2026-12-17),
     # fusion 0.85-0.96 s, pose 0.68 s, fusion-lite 0.22-0.25 s, conv 0.18-0.20 s;
     # about a quarter of that at batch 32. In training with one actor on the same
-    # cores, fusion at batch 128 ran 1.8-1.95 updates/s on the Xeon once the
-    # replay was warm (600 iterations in 6 min 42 s with the start): 12 000
-    # iterations in about 2 h; on the EPYC 0.93 updates/s (3.6 h).
+    # cores, fusion at batch 128 ran 1.94-2.24 updates/s on the Xeon once the
+    # replay was at its ratio (the actor sets the pace): 12 000 iterations took
+    # 2 h 17 min with benchmarks beside it; on the EPYC 0.93 updates/s (3.6 h).
     # The defaults are the reference's (fusion, batch 128). For a first run on
     # such a machine, fusion-lite or conv at batch 32 learn in minutes.
     [learner]
