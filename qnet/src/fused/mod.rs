@@ -359,15 +359,7 @@ impl TokenNet {
         threads: usize,
     ) -> Vec<f32> {
         self.check(x);
-        assert_eq!(chosen.len(), x.b * k, "chosen shape");
-        assert!(
-            chosen.iter().all(|&m| m < x.m),
-            "chosen motion out of range"
-        );
-        let mut act = vec![0.0f32; x.b * k * D];
-        for (row, &m) in act.chunks_mut(D).zip(chosen) {
-            row.copy_from_slice(&x.act[m * D..(m + 1) * D]);
-        }
+        let act = chosen_rows(x.act, D, x.m, chosen, x.b * k);
         let threads = self.threads_for(x, k, threads);
         let item = |bi: usize, m0: usize, m1: usize, out: &mut [f32], s: &mut Scratch| {
             // Observation `bi` alone, with its own `k` motions.
@@ -486,15 +478,7 @@ impl FlatNet {
     ) -> Vec<f32> {
         assert_eq!(x.pre.len(), x.b * HIDDEN, "pre shape");
         assert_eq!(x.act.len(), x.m * HIDDEN, "act shape");
-        assert_eq!(chosen.len(), x.b * k, "chosen shape");
-        assert!(
-            chosen.iter().all(|&m| m < x.m),
-            "chosen motion out of range"
-        );
-        let mut act = vec![0.0f32; x.b * k * HIDDEN];
-        for (row, &m) in act.chunks_mut(HIDDEN).zip(chosen) {
-            row.copy_from_slice(&x.act[m * HIDDEN..(m + 1) * HIDDEN]);
-        }
+        let act = chosen_rows(x.act, HIDDEN, x.m, chosen, x.b * k);
         let macs = x.b * k * HIDDEN * (2 * HIDDEN + self.heads());
         let threads = threads.min((macs / MACS_PER_THREAD).max(1));
         let item = |bi: usize, m0: usize, m1: usize, out: &mut [f32], s: &mut Scratch| {
@@ -508,6 +492,19 @@ impl FlatNet {
         };
         run_items(x.b, k, self.heads(), Reduce::All, threads, item)
     }
+}
+
+/// The rows of `act` (`m` rows of `width`) that `chosen` names, in its
+/// order: the action parts of `score_chosen`. Panics unless `chosen` has
+/// `n` entries, each below `m`.
+fn chosen_rows(act: &[f32], width: usize, m: usize, chosen: &[usize], n: usize) -> Vec<f32> {
+    assert_eq!(chosen.len(), n, "chosen shape");
+    assert!(chosen.iter().all(|&c| c < m), "chosen motion out of range");
+    chosen
+        .iter()
+        .flat_map(|&c| &act[c * width..(c + 1) * width])
+        .copied()
+        .collect()
 }
 
 /// Per-thread scratch, sized for one tile.
