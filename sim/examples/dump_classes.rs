@@ -8,8 +8,7 @@ use sim::objects::ObjectSetSpec;
 fn parts(s: &SharedShape) -> Vec<Vec<[f32; 3]>> {
     match s.as_compound() {
         Some(c) => c.shapes().iter().flat_map(|(_, p)| parts(p)).collect(),
-        None => vec![s
-            .as_convex_polyhedron()
+        None => vec![sim::objects::hull::FastHull::polyhedron_of(&**s)
             .expect("convex parts (a mesh set)")
             .points()
             .iter()

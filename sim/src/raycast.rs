@@ -95,19 +95,20 @@ impl RayHull {
     }
 
     fn part(pose: &Isometry<f32>, s: &SharedShape) -> Part {
-        let points: Option<Vec<Point<f32>>> = if let Some(p) = s.as_convex_polyhedron() {
-            Some(p.points().iter().map(|q| pose * q).collect())
-        } else {
-            s.as_cuboid().map(|c| {
-                let h = c.half_extents;
-                (0..8)
-                    .map(|i| {
-                        let sign = |k: usize| if i >> k & 1 == 1 { 1.0 } else { -1.0 };
-                        pose * Point::new(sign(0) * h.x, sign(1) * h.y, sign(2) * h.z)
-                    })
-                    .collect()
-            })
-        };
+        let points: Option<Vec<Point<f32>>> =
+            if let Some(p) = crate::objects::hull::FastHull::polyhedron_of(&**s) {
+                Some(p.points().iter().map(|q| pose * q).collect())
+            } else {
+                s.as_cuboid().map(|c| {
+                    let h = c.half_extents;
+                    (0..8)
+                        .map(|i| {
+                            let sign = |k: usize| if i >> k & 1 == 1 { 1.0 } else { -1.0 };
+                            pose * Point::new(sign(0) * h.x, sign(1) * h.y, sign(2) * h.z)
+                        })
+                        .collect()
+                })
+            };
         match points.as_deref().and_then(hull_planes) {
             Some(planes) => Part::Planes {
                 aabb: Aabb::from_points(points.as_deref().unwrap_or_default()),

@@ -9,6 +9,7 @@ use std::path::{Path, PathBuf};
 use rapier3d::na::UnitQuaternion;
 use rapier3d::prelude::{Isometry, Point, SharedShape, Translation, Vector};
 
+use super::hull::FastHull;
 use super::{ObjectClass, ObjectSet, ObjectSource};
 use crate::error::{Result, SimError};
 
@@ -186,7 +187,7 @@ pub fn load_urdf_class(urdf: &Path, name: &str) -> Result<ObjectClass> {
                         format!("group {group:?}: degenerate convex hull (no volume)"),
                     )
                 })?;
-            parts.push((Isometry::identity(), simplify_hull(hull)));
+            parts.push((Isometry::identity(), FastHull::wrap(simplify_hull(hull))));
         }
     }
     let shape = match parts.len() {
@@ -392,6 +393,73 @@ mod tests {
             can.shape.mass_properties(1.0).mass(),
         );
         assert!((va - vb).abs() / va < 0.03, "volume {va} vs {vb}");
-        assert!(can.shape.as_convex_polyhedron().unwrap().points().len() <= MAX_HULL_VERTICES);
+        assert!(FastHull::polyhedron_of(&*can.shape).unwrap().points().len() <= MAX_HULL_VERTICES);
+    }
+
+    /// `shape` with parry's own polyhedra in place of the `FastHull`s.
+    fn with_parry_hulls(shape: &SharedShape) -> SharedShape {
+        if let Some(h) = shape.as_shape::<FastHull>() {
+            return SharedShape::new(h.polyhedron().clone());
+        }
+        match shape.as_compound() {
+            Some(c) => SharedShape::compound(
+                c.shapes()
+                    .iter()
+                    .map(|(pose, part)| (*pose, with_parry_hulls(part)))
+                    .collect(),
+            ),
+            None => shape.clone(),
+        }
+    }
+
+    #[test]
+    fn fast_hulls_make_parrys_piles_bit_for_bit() {
+        let Some(dir) = crate::objects::shared_ycb_dir() else {
+            eprintln!("SKIPPED: ../shared/ycb not found; FastHull piles not compared");
+            return;
+        };
+        let fast = MeshDir { dir, classes: None }.load().unwrap();
+        let parts = |s: &SharedShape| s.as_compound().map_or(1, |c| c.shapes().len());
+        assert!(fast.classes().iter().all(|c| {
+            c.shape
+                .as_compound()
+                .map_or(c.shape.as_shape::<FastHull>().is_some(), |k| {
+                    k.shapes()
+                        .iter()
+                        .all(|(_, p)| p.as_shape::<FastHull>().is_some())
+                })
+        }));
+        let plain = ObjectSet::new(
+            fast.name(),
+            fast.classes()
+                .iter()
+                .map(|c| {
+                    let mut c = c.clone();
+                    c.shape = with_parry_hulls(&c.shape);
+                    c
+                })
+                .collect(),
+        )
+        .unwrap();
+        for (a, b) in fast.classes().iter().zip(plain.classes()) {
+            assert_eq!(parts(&a.shape), parts(&b.shape));
+            assert!(b
+                .shape
+                .as_compound()
+                .map_or(b.shape.as_convex_polyhedron().is_some(), |k| {
+                    k.shapes()
+                        .iter()
+                        .all(|(_, p)| p.as_convex_polyhedron().is_some())
+                }));
+        }
+        assert_eq!(fast.fingerprint(), plain.fingerprint());
+        // Thousands of steps of drops onto the ground, contacts with the bin
+        // walls and between parts, and the visibility rays.
+        let cfg = crate::pile::PileConfig::default();
+        for seed in [0, 1] {
+            let a = crate::pile::generate_pile(&fast, seed, &cfg).unwrap();
+            let b = crate::pile::generate_pile(&plain, seed, &cfg).unwrap();
+            assert_eq!(a.encode(), b.encode(), "pile {seed}");
+        }
     }
 }

@@ -9,6 +9,7 @@
 //! * [`meshes::MeshDir`]: `NAME/model.urdf` plus convex-part OBJ files, the
 //!   layout of `../shared/ycb`.
 
+pub mod hull;
 pub mod meshes;
 pub mod primitives;
 
@@ -132,7 +133,7 @@ impl ObjectSet {
             };
             h.write(&(parts.len() as u32).to_le_bytes());
             for p in parts {
-                let vertices = p.as_convex_polyhedron().map_or(0, |p| p.points().len());
+                let vertices = hull::FastHull::polyhedron_of(p).map_or(0, |p| p.points().len());
                 h.write(&(vertices as u32).to_le_bytes());
                 // Volume in 0.1 cm^3, rounded for the same reason.
                 let volume = p.mass_properties(1.0).mass() * 1e7;
