@@ -287,7 +287,12 @@ fn the_documented_configs_parse_and_the_training_one_holds_the_defaults() {
     fleet::TrainConfig::load(&bad).unwrap().validate().unwrap();
     std::fs::write(&bad, "[actor]\npiles = 8010\n[eval]\nfirst_pile = 9000\n").unwrap();
     fleet::TrainConfig::load(&bad).unwrap().validate().unwrap();
-    for name in ["policy-fusion", "policy-fusion-lite", "policy-fusion-b128"] {
+    for name in [
+        "policy-fusion",
+        "policy-fusion-lite",
+        "policy-fusion-b128",
+        "policy-pose-b128",
+    ] {
         let c = fleet::TrainConfig::load(&root.join(format!("config/{name}.toml"))).unwrap();
         c.validate().unwrap();
         assert_eq!(c.eval.first_pile, 8000, "{name}");
