@@ -41,6 +41,9 @@ methods=naive,heuristic,rrt-connect,learned
 # piles: evaluation/validation-fusion-b128.json) beside the Pose+Raw policies shipped before.
 "$BIN" eval --method "$methods" --checkpoint policies/fusion-lite,policies/fusion-12k,policies/fusion-b128 \
     --valid 600 --piles-dir .cache/eval-piles --json evaluation/table1-fusion-b128.json
+# The same under Table II's pose noise.
+"$BIN" eval --method heuristic,rrt-connect,learned --checkpoint policies/fusion-lite,policies/fusion-b128 \
+    --valid 600 --noise --piles-dir .cache/eval-piles --json evaluation/table2-fusion-b128.json
 # Perception in the loop: every method on the wrist-camera map's observations and on the truth,
 # the same 100 piles (issue 17).
 "$BIN" eval --method "$methods" --checkpoint policies/fusion-lite,policies/fusion,policies/conv \
