@@ -1,6 +1,7 @@
 //! Mesh object sets: a directory of `NAME/model.urdf`, each naming an OBJ
 //! collision mesh already split into convex parts (one `o` group per part),
-//! as in `../shared/ycb`. Each group becomes one convex hull of a compound
+//! as in `../shared/ycb`. Each group becomes one convex hull (a
+//! [`FastHull`]: parry's polyhedron with vectorised scans) of a compound
 //! collider; mass and centre of mass come from the URDF's `<inertial>`, the
 //! inertia tensor from the hull volume (the URDFs carry placeholder tensors).
 
