@@ -44,6 +44,12 @@ methods=naive,heuristic,rrt-connect,learned
 # The same under Table II's pose noise.
 "$BIN" eval --method heuristic,rrt-connect,learned --checkpoint policies/fusion-lite,policies/fusion-b128 \
     --valid 600 --noise --piles-dir .cache/eval-piles --json evaluation/table2-fusion-b128.json
+# The three inputs at 12 000 iterations: Pose+Raw and Pose-only at batch 128 (policies/pose-b128,
+# chosen on the validation piles: evaluation/validation-pose-b128.json), Raw-only (conv, batch 32).
+"$BIN" eval --method heuristic,rrt-connect,learned --checkpoint policies/fusion-b128,policies/pose-b128,policies/conv \
+    --valid 600 --piles-dir .cache/eval-piles --json evaluation/table1-b128-networks.json
+"$BIN" eval --method heuristic,rrt-connect,learned --checkpoint policies/fusion-b128,policies/pose-b128 \
+    --valid 600 --noise --piles-dir .cache/eval-piles --json evaluation/table2-b128-networks.json
 # Perception in the loop: every method on the wrist-camera map's observations and on the truth,
 # the same 100 piles (issue 17).
 "$BIN" eval --method "$methods" --checkpoint policies/fusion-lite,policies/fusion,policies/conv \
