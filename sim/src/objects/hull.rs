@@ -299,7 +299,8 @@ impl FastHull {
     /// running minimum and maximum with parry's comparisons (`<=` keeps the
     /// earlier). Only where a bound comes out as zero can the order of the
     /// comparisons matter (+0 against -0); such an axis is folded again in
-    /// parry's order.
+    /// parry's order. (With NaN coordinates, a simulation already broken,
+    /// the box may differ from parry's.)
     fn posed_aabb(&self, pos: &Isometry<Real>) -> Aabb {
         self.posed_aabb_on(pos, has_avx2())
     }
