@@ -9,7 +9,8 @@
 //! pair of parts whose boxes may touch). parry runs them one vertex at a
 //! time over an array of points. `FastHull` keeps the same vertices and face
 //! normals as separate x, y and z arrays, padded to whole blocks of
-//! [`LANES`], and runs each scan over a block at a time with the same
+//! [`LANES`], and runs each scan over a block at a time (in AVX2 registers
+//! where the CPU has them, as plain per-lane Rust elsewhere) with the same
 //! arithmetic in the same order per element (no fused multiply-add, as in
 //! parry), so every scan returns the same bits: the same vertex or face (the
 //! first of equal ones, as parry's strict `>` gives), the same box. Piles and
@@ -41,7 +42,7 @@ fn has_avx2() -> bool {
     return false;
 }
 
-/// Elements per block of every scan (two SSE registers, one AVX register).
+/// Elements per block of every scan (one AVX register).
 pub const LANES: usize = 8;
 
 /// Points or normals as three coordinate arrays, padded with copies of the
@@ -134,13 +135,6 @@ impl Soa {
 
     /// Per lane, the largest dot product (starting from `d0`, replaced only
     /// by a strictly larger one) and the index of its first occurrence.
-    #[cfg(target_arch = "x86_64")]
-    #[inline]
-    fn lane_maxima(&self, d: &Vector<Real>, d0: f32) -> ([f32; LANES], [u32; LANES]) {
-        self.lane_maxima_sse2(d, d0)
-    }
-
-    #[cfg(not(target_arch = "x86_64"))]
     #[inline]
     fn lane_maxima(&self, d: &Vector<Real>, d0: f32) -> ([f32; LANES], [u32; LANES]) {
         let mut best = [d0; LANES];
@@ -196,45 +190,6 @@ impl Soa {
             at = _mm256_add_epi32(at, step);
         }
         (best, index)
-    }
-
-    /// [`Self::lane_maxima`] with two SSE registers per block.
-    #[cfg(target_arch = "x86_64")]
-    #[inline]
-    fn lane_maxima_sse2(&self, d: &Vector<Real>, d0: f32) -> ([f32; LANES], [u32; LANES]) {
-        use std::arch::x86_64::*;
-        // SAFETY: SSE2 is part of x86_64; every load reads LANES elements
-        // of a block that `Soa::new` allocated (the arrays are whole blocks).
-        unsafe {
-            let (dx, dy, dz) = (_mm_set1_ps(d.x), _mm_set1_ps(d.y), _mm_set1_ps(d.z));
-            let mut best = [_mm_set1_ps(d0); 2];
-            let mut index = [_mm_setzero_si128(); 2];
-            let mut at = [_mm_setr_epi32(0, 1, 2, 3), _mm_setr_epi32(4, 5, 6, 7)];
-            let step = _mm_set1_epi32(LANES as i32);
-            let (px, py, pz) = (self.x.as_ptr(), self.y.as_ptr(), self.z.as_ptr());
-            for b in 0..self.blocks() {
-                for h in 0..2 {
-                    let o = b * LANES + 4 * h;
-                    let x = _mm_mul_ps(_mm_loadu_ps(px.add(o)), dx);
-                    let y = _mm_mul_ps(_mm_loadu_ps(py.add(o)), dy);
-                    let z = _mm_mul_ps(_mm_loadu_ps(pz.add(o)), dz);
-                    let dot = _mm_add_ps(_mm_add_ps(x, y), z);
-                    let gt = _mm_cmpgt_ps(dot, best[h]);
-                    best[h] = _mm_or_ps(_mm_and_ps(gt, dot), _mm_andnot_ps(gt, best[h]));
-                    let gi = _mm_castps_si128(gt);
-                    index[h] =
-                        _mm_or_si128(_mm_and_si128(gi, at[h]), _mm_andnot_si128(gi, index[h]));
-                    at[h] = _mm_add_epi32(at[h], step);
-                }
-            }
-            let mut vb = [0.0f32; LANES];
-            let mut vi = [0u32; LANES];
-            _mm_storeu_ps(vb.as_mut_ptr(), best[0]);
-            _mm_storeu_ps(vb.as_mut_ptr().add(4), best[1]);
-            _mm_storeu_si128(vi.as_mut_ptr().cast(), index[0]);
-            _mm_storeu_si128(vi.as_mut_ptr().add(4).cast(), index[1]);
-            (vb, vi)
-        }
     }
 }
 
@@ -361,24 +316,6 @@ fn posed_point(pos: &Isometry<Real>, vx: f32, vy: f32, vz: f32) -> [f32; 3] {
 }
 
 impl FastHull {
-    /// Per lane and axis, the running minimum and maximum of the posed
-    /// vertices from `p0`, with parry's rule (the earlier value stays on a tie).
-    #[cfg(target_arch = "x86_64")]
-    #[inline]
-    fn lane_bounds(
-        &self,
-        pos: &Isometry<Real>,
-        p0: [f32; 3],
-        avx2: bool,
-    ) -> ([[f32; LANES]; 3], [[f32; LANES]; 3]) {
-        if avx2 {
-            // SAFETY: the caller checked that the CPU has AVX2.
-            unsafe { self.lane_bounds_avx2(pos, p0) }
-        } else {
-            self.lane_bounds_sse2(pos, p0)
-        }
-    }
-
     /// [`Self::lane_bounds`] with one AVX register per block.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
@@ -462,82 +399,23 @@ impl FastHull {
         (l, u)
     }
 
-    /// [`Self::lane_bounds`] with two SSE registers per block.
-    #[cfg(target_arch = "x86_64")]
-    #[inline]
-    fn lane_bounds_sse2(
-        &self,
-        pos: &Isometry<Real>,
-        p0: [f32; 3],
-    ) -> ([[f32; LANES]; 3], [[f32; LANES]; 3]) {
-        use std::arch::x86_64::*;
-        let q = pos.rotation.as_ref();
-        let t = pos.translation.vector;
-        let s = &self.points;
-        // SAFETY: SSE2 is part of x86_64; every load reads within a whole
-        // block of the padded arrays.
-        unsafe {
-            let (qx, qy, qz, w) = (
-                _mm_set1_ps(q.i),
-                _mm_set1_ps(q.j),
-                _mm_set1_ps(q.k),
-                _mm_set1_ps(q.w),
-            );
-            let (tx0, ty0, tz0) = (_mm_set1_ps(t.x), _mm_set1_ps(t.y), _mm_set1_ps(t.z));
-            let two = _mm_set1_ps(2.0);
-            let mut lo = [
-                [_mm_set1_ps(p0[0]); 2],
-                [_mm_set1_ps(p0[1]); 2],
-                [_mm_set1_ps(p0[2]); 2],
-            ];
-            let mut hi = lo;
-            let (px, py, pz) = (s.x.as_ptr(), s.y.as_ptr(), s.z.as_ptr());
-            for b in 0..s.blocks() {
-                for h in 0..2 {
-                    let o = b * LANES + 4 * h;
-                    let (vx, vy, vz) = (
-                        _mm_loadu_ps(px.add(o)),
-                        _mm_loadu_ps(py.add(o)),
-                        _mm_loadu_ps(pz.add(o)),
-                    );
-                    let tx = _mm_mul_ps(_mm_sub_ps(_mm_mul_ps(qy, vz), _mm_mul_ps(qz, vy)), two);
-                    let ty = _mm_mul_ps(_mm_sub_ps(_mm_mul_ps(qz, vx), _mm_mul_ps(qx, vz)), two);
-                    let tz = _mm_mul_ps(_mm_sub_ps(_mm_mul_ps(qx, vy), _mm_mul_ps(qy, vx)), two);
-                    let cx = _mm_sub_ps(_mm_mul_ps(qy, tz), _mm_mul_ps(qz, ty));
-                    let cy = _mm_sub_ps(_mm_mul_ps(qz, tx), _mm_mul_ps(qx, tz));
-                    let cz = _mm_sub_ps(_mm_mul_ps(qx, ty), _mm_mul_ps(qy, tx));
-                    let p = [
-                        _mm_add_ps(_mm_add_ps(_mm_add_ps(_mm_mul_ps(tx, w), cx), vx), tx0),
-                        _mm_add_ps(_mm_add_ps(_mm_add_ps(_mm_mul_ps(ty, w), cy), vy), ty0),
-                        _mm_add_ps(_mm_add_ps(_mm_add_ps(_mm_mul_ps(tz, w), cz), vz), tz0),
-                    ];
-                    for a in 0..3 {
-                        // minps/maxps return the second operand on a tie.
-                        lo[a][h] = _mm_min_ps(p[a], lo[a][h]);
-                        hi[a][h] = _mm_max_ps(p[a], hi[a][h]);
-                    }
-                }
-            }
-            let mut l = [[0.0f32; LANES]; 3];
-            let mut u = [[0.0f32; LANES]; 3];
-            for a in 0..3 {
-                for h in 0..2 {
-                    _mm_storeu_ps(l[a].as_mut_ptr().add(4 * h), lo[a][h]);
-                    _mm_storeu_ps(u[a].as_mut_ptr().add(4 * h), hi[a][h]);
-                }
-            }
-            (l, u)
-        }
-    }
-
-    #[cfg(not(target_arch = "x86_64"))]
+    /// Per lane and axis, the running minimum and maximum of the posed
+    /// vertices from `p0`, with parry's rule (the earlier value stays on a
+    /// tie), with AVX2 (which the caller checked the CPU has) or without.
     #[inline]
     fn lane_bounds(
         &self,
         pos: &Isometry<Real>,
         p0: [f32; 3],
-        _avx2: bool,
+        avx2: bool,
     ) -> ([[f32; LANES]; 3], [[f32; LANES]; 3]) {
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = avx2;
+        #[cfg(target_arch = "x86_64")]
+        if avx2 {
+            // SAFETY: the caller checked that the CPU has AVX2.
+            return unsafe { self.lane_bounds_avx2(pos, p0) };
+        }
         let s = &self.points;
         let mut lo = [[p0[0]; LANES], [p0[1]; LANES], [p0[2]; LANES]];
         let mut hi = lo;
