@@ -44,11 +44,13 @@ methods=naive,heuristic,rrt-connect,learned
 # The same under Table II's pose noise.
 "$BIN" eval --method heuristic,rrt-connect,learned --checkpoint policies/fusion-lite,policies/fusion-b128 \
     --valid 600 --noise --piles-dir .cache/eval-piles --json evaluation/table2-fusion-b128.json
-# The three inputs at 12 000 iterations: Pose+Raw and Pose-only at batch 128 (policies/pose-b128,
-# chosen on the validation piles: evaluation/validation-pose-b128.json), Raw-only (conv, batch 32).
-"$BIN" eval --method heuristic,rrt-connect,learned --checkpoint policies/fusion-b128,policies/pose-b128,policies/conv \
+# The three inputs at batch 128 and 12 000 iterations: Pose+Raw, Pose-only and Raw-only
+# (policies/pose-b128 and policies/conv-b128 chosen on the validation piles:
+# evaluation/validation-{pose,conv}-b128.json), and the batch-32 Raw-only (conv) beside them.
+"$BIN" eval --method heuristic,rrt-connect,learned \
+    --checkpoint policies/fusion-b128,policies/pose-b128,policies/conv-b128,policies/conv \
     --valid 600 --piles-dir .cache/eval-piles --json evaluation/table1-b128-networks.json
-"$BIN" eval --method heuristic,rrt-connect,learned --checkpoint policies/fusion-b128,policies/pose-b128 \
+"$BIN" eval --method heuristic,rrt-connect,learned --checkpoint policies/fusion-b128,policies/pose-b128,policies/conv-b128 \
     --valid 600 --noise --piles-dir .cache/eval-piles --json evaluation/table2-b128-networks.json
 # Perception in the loop: every method on the wrist-camera map's observations and on the truth,
 # the same 100 piles (issue 17).
@@ -59,4 +61,9 @@ methods=naive,heuristic,rrt-connect,learned
 if [ -d ../shared/ycb ]; then
     "$BIN" eval --method "$methods" --checkpoint policies/fusion-lite --objects ../shared/ycb --valid 600 \
         --piles-dir .cache/eval-piles-ycb --json evaluation/ycb-table1.json --png evaluation/ycb-table1.png
+    # The same piles with the three batch-128 networks (all trained on ycb7) beside fusion-lite.
+    "$BIN" eval --method "$methods" \
+        --checkpoint policies/fusion-lite,policies/fusion-b128,policies/pose-b128,policies/conv-b128 \
+        --objects ../shared/ycb --valid 600 --piles-dir .cache/eval-piles-ycb \
+        --json evaluation/ycb-table1-b128.json --png evaluation/ycb-table1-b128.png
 fi
