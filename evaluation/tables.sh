@@ -45,18 +45,14 @@ methods=naive,heuristic,rrt-connect,learned
 "$BIN" eval --method heuristic,rrt-connect,learned --checkpoint policies/fusion-lite,policies/fusion-b128 \
     --valid 600 --noise --piles-dir .cache/eval-piles --json evaluation/table2-fusion-b128.json
 # The three inputs at batch 128 and 12 000 iterations: Pose+Raw, Pose-only and Raw-only
-# (policies/pose-b128 and policies/conv-b128 chosen on the validation piles:
-# evaluation/validation-{pose,conv}-b128.json), and the batch-32 Raw-only (conv) beside them.
+# (policies/pose-b128, policies/conv-b128 and its second seed policies/conv-b128-seed1 chosen on
+# the validation piles: evaluation/validation-{pose,conv}-b128*.json), and the batch-32 Raw-only
+# (conv) beside them.
 "$BIN" eval --method heuristic,rrt-connect,learned \
-    --checkpoint policies/fusion-b128,policies/pose-b128,policies/conv-b128,policies/conv \
+    --checkpoint policies/fusion-b128,policies/pose-b128,policies/conv-b128,policies/conv-b128-seed1,policies/conv \
     --valid 600 --piles-dir .cache/eval-piles --json evaluation/table1-b128-networks.json
 "$BIN" eval --method heuristic,rrt-connect,learned --checkpoint policies/fusion-b128,policies/pose-b128,policies/conv-b128 \
     --valid 600 --noise --piles-dir .cache/eval-piles --json evaluation/table2-b128-networks.json
-# Raw-only at batch 128 with a second training seed (policies/conv-b128-seed1, chosen on
-# evaluation/validation-conv-b128-seed1.json) beside the batch-128 networks.
-"$BIN" eval --method heuristic,learned \
-    --checkpoint policies/fusion-b128,policies/pose-b128,policies/conv-b128,policies/conv-b128-seed1 \
-    --valid 600 --piles-dir .cache/eval-piles --json evaluation/table1-conv-b128-seeds.json
 # Perception in the loop: every method on the wrist-camera map's observations and on the truth,
 # the same 100 piles (issue 17).
 "$BIN" eval --method "$methods" --checkpoint policies/fusion-lite,policies/fusion,policies/conv \
