@@ -141,6 +141,47 @@ pub struct EpisodeInfo {
     /// not in the second scan. Zero until the episode is done.
     pub heightmap_change_area: f32,
     pub heightmap_change_volume: f32,
+    /// Where in the episode the other objects moved (see [`MotionShares`]).
+    pub by_phase: MotionShares,
+}
+
+/// The translation and velocity of an episode split by the part of it
+/// during which they happened: each part's translation (the three add up to
+/// [`EpisodeInfo::translation`]), and the peak speeds of the objects whose
+/// peak fell in that part (they add up to [`EpisodeInfo::velocity`]).
+/// Motion is counted from the grasp on, as the metrics are.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct MotionShares {
+    /// The extraction actions of a policy ([`Phase::Extraction`]); the
+    /// baselines have none.
+    pub extraction: PhaseShare,
+    /// The raises ([`Phase::Lift`]): the end motion's lift loop after a
+    /// policy, Heuristic's five straight moves, RRT-Connect's path.
+    pub lift: PhaseShare,
+    /// The motion to the reset configuration ([`Phase::Home`]; all of
+    /// Naive's).
+    pub home: PhaseShare,
+}
+
+/// One part of [`MotionShares`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct PhaseShare {
+    /// Non-target path length during the part (m).
+    pub translation: f32,
+    /// Sum of the non-target peak speeds reached during the part (m/s).
+    pub velocity: f32,
+}
+
+impl Phase {
+    /// Index of the [`MotionShares`] part this phase's motion counts in
+    /// (the approach is before the grasp, so nothing is counted in it).
+    fn share(self) -> usize {
+        match self {
+            Phase::PreGrasp | Phase::Grasp | Phase::Extraction => 0,
+            Phase::Lift => 1,
+            Phase::Home => 2,
+        }
+    }
 }
 
 /// How [`EpisodeInfo::heightmap_change_area`] is measured: scans of
@@ -355,6 +396,10 @@ struct Episode {
     history: VecDeque<[f32; 7]>,
     path: Vec<f32>,
     max_speed: Vec<f32>,
+    /// Per object: path length in each [`MotionShares`] part, and the part
+    /// in which its peak speed was reached.
+    path_by_share: Vec<[f32; 3]>,
+    peak_share: Vec<usize>,
     prev: Vec<Vector<f32>>,
     t: usize,
     invalid: usize,
@@ -705,6 +750,8 @@ impl PickingEnv {
             history: VecDeque::with_capacity(EE_HISTORY),
             path: vec![0.0; pile_objects.len()],
             max_speed: vec![0.0; pile_objects.len()],
+            path_by_share: vec![[0.0; 3]; pile_objects.len()],
+            peak_share: vec![0; pile_objects.len()],
             prev: Vec::new(),
             t: 0,
             invalid: 0,
@@ -971,17 +1018,42 @@ impl Episode {
             planner_fallback: false,
             heightmap_change_area: self.change.area as f32,
             heightmap_change_volume: self.change.volume as f32,
+            by_phase: self.motion_shares(),
+        }
+    }
+
+    /// [`EpisodeInfo::by_phase`] so far.
+    fn motion_shares(&self) -> MotionShares {
+        let mut parts = [PhaseShare::default(); 3];
+        for i in (0..self.objects.len()).filter(|i| *i != self.target) {
+            for (k, part) in parts.iter_mut().enumerate() {
+                part.translation += self.path_by_share[i][k];
+            }
+            parts[self.peak_share[i]].velocity += self.max_speed[i];
+        }
+        let [extraction, lift, home] = parts;
+        MotionShares {
+            extraction,
+            lift,
+            home,
         }
     }
 
     /// One physics step of bookkeeping: path lengths, peak speeds, suction force.
     fn track(&mut self, cfg: &EnvConfig) {
+        let share = self.phase.share();
         for (i, o) in self.objects.iter().enumerate() {
             let b = &self.world.bodies[o.body];
             let p = *b.translation();
-            self.path[i] += (p - self.prev[i]).norm();
+            let d = (p - self.prev[i]).norm();
+            self.path[i] += d;
+            self.path_by_share[i][share] += d;
             self.prev[i] = p;
-            self.max_speed[i] = self.max_speed[i].max(b.linvel().norm());
+            let speed = b.linvel().norm();
+            if speed > self.max_speed[i] {
+                self.max_speed[i] = speed;
+                self.peak_share[i] = share;
+            }
         }
         if let (Some(j), Some(limit)) = (self.suction, cfg.suction_max_force) {
             let force = self
@@ -1285,6 +1357,65 @@ mod tests {
         let q = env.joints().unwrap();
         let five = lift_waypoints(&env.panda, &env.ik, &q, &cfg, HEURISTIC_RAISES, false);
         assert_eq!(five.len(), 5);
+    }
+
+    #[test]
+    fn the_motion_shares_add_up_to_the_episode_metrics() {
+        use crate::baselines::Baseline;
+        let set = ObjectSetSpec::Ycb7.load().unwrap();
+        let source = PileSource::Generate(set, PileConfig::default());
+        let mut env = PickingEnv::new(source, EnvConfig::default()).unwrap();
+        let close = |parts: f32, total: f32| (parts - total).abs() <= 1e-5 + 1e-4 * total;
+        let (mut checked, mut moved) = (0, 0);
+        for seed in 9000..9008 {
+            for method in ["naive", "heuristic", "policy"] {
+                let info = match method {
+                    "naive" => Baseline::Naive.run(&mut env, seed),
+                    "heuristic" => Baseline::Heuristic.run(&mut env, seed),
+                    _ => env.reset(seed).and_then(|_| {
+                        // Two feasible actions, then the reference's end motion.
+                        let mut taken = 0;
+                        for a in 0..env.num_actions() {
+                            if taken == 2 {
+                                break;
+                            }
+                            if env.action_valid(a)? {
+                                taken += 1;
+                                if env.step(a)?.done {
+                                    return Ok(env.episode_info().expect("episode"));
+                                }
+                            }
+                        }
+                        env.finish(Finish::LiftThenHome)
+                    }),
+                };
+                let Ok(info) = info else { continue };
+                checked += 1;
+                let p = info.by_phase;
+                let tr = p.extraction.translation + p.lift.translation + p.home.translation;
+                let ve = p.extraction.velocity + p.lift.velocity + p.home.velocity;
+                assert!(
+                    close(tr, info.translation),
+                    "{method} {seed}: {tr} vs {}",
+                    info.translation
+                );
+                assert!(
+                    close(ve, info.velocity),
+                    "{method} {seed}: {ve} vs {}",
+                    info.velocity
+                );
+                match method {
+                    // Naive only goes home; Heuristic's raises are lifts.
+                    "naive" => assert_eq!((p.extraction, p.lift), Default::default()),
+                    "heuristic" => assert_eq!(p.extraction, PhaseShare::default()),
+                    _ => moved += usize::from(p.extraction.translation > 0.0),
+                }
+            }
+        }
+        assert!(
+            checked >= 9 && moved >= 3,
+            "{checked} episodes, {moved} moved during actions"
+        );
     }
 
     #[test]

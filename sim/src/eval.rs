@@ -5,7 +5,7 @@ use std::collections::{BTreeMap, BTreeSet};
 
 use rayon::prelude::*;
 
-use crate::env::{EnvConfig, EpisodeInfo, PickingEnv, PileSource};
+use crate::env::{EnvConfig, EpisodeInfo, PhaseShare, PickingEnv, PileSource};
 use crate::error::{Result, SimError};
 use crate::Environment;
 
@@ -41,6 +41,41 @@ impl std::fmt::Display for Stat {
     }
 }
 
+/// Means of one part of [`EpisodeInfo::by_phase`] over the episodes.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct ShareStat {
+    pub translation: Stat,
+    pub velocity: Stat,
+}
+
+/// Where the means of a summary came from: [`EpisodeInfo::by_phase`]
+/// averaged over the same episodes (the parts' means add up to the
+/// summary's translation and velocity).
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct PhaseStats {
+    pub extraction: ShareStat,
+    pub lift: ShareStat,
+    pub home: ShareStat,
+}
+
+impl PhaseStats {
+    fn of(results: &[EpisodeInfo]) -> Self {
+        let part = |f: fn(&EpisodeInfo) -> PhaseShare| {
+            let tr: Vec<f64> = results.iter().map(|r| f(r).translation as f64).collect();
+            let ve: Vec<f64> = results.iter().map(|r| f(r).velocity as f64).collect();
+            ShareStat {
+                translation: Stat::of(&tr),
+                velocity: Stat::of(&ve),
+            }
+        };
+        Self {
+            extraction: part(|r| r.by_phase.extraction),
+            lift: part(|r| r.by_phase.lift),
+            home: part(|r| r.by_phase.home),
+        }
+    }
+}
+
 /// The outcome of one evaluation run.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct EvalSummary {
@@ -58,6 +93,8 @@ pub struct EvalSummary {
     /// target's region ([`EpisodeInfo::heightmap_change_area`]).
     pub heightmap_change_area: Stat,
     pub heightmap_change_volume: Stat,
+    /// The translation and velocity by part of the episode.
+    pub by_phase: PhaseStats,
     /// Pearson correlation of the changed area with the translation over
     /// the episodes (0 for fewer than 3 or no spread).
     pub change_translation_correlation: f64,
@@ -190,6 +227,7 @@ impl EvalSummary {
             velocity: Stat::of(&ve),
             heightmap_change_area: Stat::of(&area),
             heightmap_change_volume: Stat::of(&volume),
+            by_phase: PhaseStats::of(&results),
             change_translation_correlation: correlation(&area, &tr),
             target_out_rate: rate(|r| r.target_out),
             suction_lost_rate: rate(|r| r.suction_lost),
@@ -391,6 +429,29 @@ pub fn markdown_table(summaries: &[EvalSummary]) -> String {
     s
 }
 
+/// A markdown table of where each summary's translation and velocity came
+/// from ([`EvalSummary::by_phase`]), one row per summary.
+pub fn phase_table(summaries: &[EvalSummary]) -> String {
+    let mut s = String::from(
+        "| method | translation: extraction | lift | home | velocity: extraction | lift | home |\n\
+         |---|---|---|---|---|---|---|\n",
+    );
+    for e in summaries {
+        let p = &e.by_phase;
+        s.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {} | {} |\n",
+            e.method,
+            p.extraction.translation,
+            p.lift.translation,
+            p.home.translation,
+            p.extraction.velocity,
+            p.lift.velocity,
+            p.home.velocity,
+        ));
+    }
+    s
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -421,6 +482,20 @@ mod tests {
             planner_fallback: false,
             heightmap_change_area: translation / 10.0,
             heightmap_change_volume: translation / 100.0,
+            by_phase: crate::env::MotionShares {
+                extraction: PhaseShare {
+                    translation: 0.25 * translation,
+                    velocity: 0.0,
+                },
+                lift: PhaseShare {
+                    translation: 0.5 * translation,
+                    velocity: 2.0 * translation,
+                },
+                home: PhaseShare {
+                    translation: 0.25 * translation,
+                    velocity: 0.0,
+                },
+            },
         }
     }
 
@@ -434,6 +509,29 @@ mod tests {
             method,
             eps.iter().map(|&(s, t, o)| episode(s, t, o)).collect(),
         )
+    }
+
+    #[test]
+    fn the_phase_means_are_over_the_same_episodes_as_the_totals() {
+        let s = summary_of("heuristic", &[(1, 0.4, true), (2, 0.8, true)]);
+        let p = &s.by_phase;
+        assert!((p.lift.translation.mean - 0.3).abs() < 1e-6);
+        assert!(
+            (p.extraction.translation.mean + p.lift.translation.mean + p.home.translation.mean
+                - s.translation.mean)
+                .abs()
+                < 1e-6
+        );
+        assert!((p.lift.velocity.mean - s.velocity.mean).abs() < 1e-6);
+        let table = phase_table(&[s]);
+        assert!(
+            table
+                .lines()
+                .nth(2)
+                .unwrap()
+                .starts_with("| heuristic | 0.150 ± "),
+            "{table}"
+        );
     }
 
     #[test]

@@ -7,7 +7,7 @@ use clap::Args;
 use fleet::compare::{compare, Comparison, Method, Piles};
 use sim::actions::ActionSetKind;
 use sim::baselines::Baseline;
-use sim::eval::{markdown_table, EvalSummary};
+use sim::eval::{markdown_table, phase_table, EvalSummary};
 use sim::observation::NoiseConfig;
 use sim::perception::Perception;
 use sim::pile::{PileCache, PileConfig};
@@ -201,6 +201,11 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
         perceptions.join(", ")
     );
     print!("{}", markdown_table(&summaries));
+    print!(
+        "\nWhere the other objects moved (per-episode means over the same piles; \
+         velocity: the peak speeds reached in each part):\n\n{}",
+        phase_table(&summaries)
+    );
     let quality = mapped.map(|m| {
         let mut q = m.qualities();
         q.retain(|seed, _| seeds.binary_search(seed).is_ok());
