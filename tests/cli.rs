@@ -364,6 +364,25 @@ fn every_method_evaluates_on_the_same_valid_piles_and_table_and_json_agree() {
         assert_eq!(below, line.contains("(below Heuristic)"), "{line}");
     }
     testkit::assert_contains(&stdout, &["| extracted | suction lost |"]);
+    // The split by part of the episode: a second table, and in the JSON
+    // parts whose means add up to the method's.
+    testkit::assert_contains(
+        &stdout,
+        &["| method | translation: extraction | lift | home | velocity: extraction |"],
+    );
+    for r in rows {
+        for k in ["translation", "velocity"] {
+            let parts: f64 = ["extraction", "lift", "home"]
+                .iter()
+                .map(|p| r["by_phase"][p][k]["mean"].as_f64().unwrap())
+                .sum();
+            let total = r[k]["mean"].as_f64().unwrap();
+            assert!(
+                (parts - total).abs() < 1e-4 * (1.0 + total),
+                "{k}: {parts} vs {total} in {r}"
+            );
+        }
+    }
     assert!(rows[3]["method"]
         .as_str()
         .unwrap()
