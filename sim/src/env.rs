@@ -251,6 +251,12 @@ pub struct EnvConfig {
     pub suction_max_force: Option<f32>,
     /// Subtracted from the reward of the step in which the target dropped.
     pub drop_penalty: f32,
+    /// Weight of a velocity term in the reward: the step that ends an
+    /// episode also gets minus this times the episode's velocity
+    /// ([`EpisodeInfo::velocity`]), as the reference's
+    /// `--use-reward-max-velocity` (weight 1). 0, the default (and the
+    /// reference's): the reward is the translation only.
+    pub velocity_reward: f32,
     /// Pre-grasp distance along the surface normal (m).
     pub approach_distance: f32,
     /// One raise of the end-of-episode lift and of the Heuristic (m).
@@ -284,6 +290,7 @@ impl Default for EnvConfig {
             motion_timeout_steps: 4000,
             suction_max_force: None,
             drop_penalty: 1.0,
+            velocity_reward: 0.0,
             approach_distance: 0.02,
             lift_step: 0.05,
             lift_moves: 10,
@@ -342,6 +349,12 @@ impl EnvConfig {
         }
         if !self.drop_penalty.is_finite() || !self.terminate_bonus.is_finite() {
             return bad("drop_penalty and terminate_bonus must be finite".into());
+        }
+        if !(self.velocity_reward.is_finite() && self.velocity_reward >= 0.0) {
+            return bad(format!(
+                "velocity_reward {} must be finite and >= 0",
+                self.velocity_reward
+            ));
         }
         Ok(())
     }
@@ -591,6 +604,7 @@ impl PickingEnv {
         if ep.suction_lost {
             ep.episode_return -= cfg.drop_penalty;
         }
+        ep.episode_return -= ep.velocity_term(&cfg);
         ep.refresh_observation();
         Ok(ep.info())
     }
@@ -964,6 +978,9 @@ impl Environment for PickingEnv {
         } else if ep.done && cfg.action_set == ActionSetKind::Reference {
             bonus = cfg.terminate_bonus;
         }
+        if ep.done {
+            bonus -= ep.velocity_term(&cfg);
+        }
         let reward = -(ep.non_target_path() - before) + bonus;
         ep.episode_return += reward;
         ep.refresh_observation();
@@ -1020,6 +1037,19 @@ impl Episode {
             heightmap_change_volume: self.change.volume as f32,
             by_phase: self.motion_shares(),
         }
+    }
+
+    /// The velocity term of the last step's reward
+    /// ([`EnvConfig::velocity_reward`]; 0 when off).
+    fn velocity_term(&self, cfg: &EnvConfig) -> f32 {
+        if cfg.velocity_reward == 0.0 {
+            return 0.0;
+        }
+        let velocity: f32 = (0..self.objects.len())
+            .filter(|i| *i != self.target)
+            .map(|i| self.max_speed[i])
+            .sum();
+        cfg.velocity_reward * velocity
     }
 
     /// [`EpisodeInfo::by_phase`] so far.
@@ -1416,6 +1446,62 @@ mod tests {
             checked >= 9 && moved >= 3,
             "{checked} episodes, {moved} moved during actions"
         );
+    }
+
+    #[test]
+    fn the_velocity_reward_charges_the_episode_velocity_on_the_last_step() {
+        let set = ObjectSetSpec::Ycb7.load().unwrap();
+        let run = |weight: f32| {
+            let source = PileSource::Generate(set.clone(), PileConfig::default());
+            let cfg = EnvConfig {
+                velocity_reward: weight,
+                ..EnvConfig::default()
+            };
+            let mut env = PickingEnv::new(source, cfg).unwrap();
+            for seed in 9000..9020 {
+                if env.reset(seed).is_err() {
+                    continue;
+                }
+                let mut rewards = Vec::new();
+                'episode: loop {
+                    for a in 0..env.num_actions() {
+                        if env.action_valid(a).unwrap() {
+                            let out = env.step(a).unwrap();
+                            rewards.push(out.reward);
+                            if out.done {
+                                break 'episode;
+                            }
+                            continue 'episode;
+                        }
+                    }
+                    panic!("seed {seed}: no feasible action");
+                }
+                return (rewards, env.episode_info().unwrap());
+            }
+            panic!("no pile with an episode");
+        };
+        let (plain, info) = run(0.0);
+        let (charged, info2) = run(1.0);
+        assert_eq!(info.velocity, info2.velocity, "the same episode");
+        assert!(plain.len() >= 2 && plain.len() == charged.len());
+        let last = plain.len() - 1;
+        assert_eq!(
+            plain[..last],
+            charged[..last],
+            "only the last step is charged"
+        );
+        assert!(info.velocity > 0.0);
+        assert!((plain[last] - charged[last] - info.velocity).abs() < 1e-5);
+        assert!((info.episode_return - info2.episode_return - info.velocity).abs() < 1e-4);
+        let bad = EnvConfig {
+            velocity_reward: -1.0,
+            ..EnvConfig::default()
+        };
+        assert!(bad
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("velocity_reward"));
     }
 
     #[test]
