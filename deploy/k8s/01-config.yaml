@@ -100,6 +100,8 @@ data:
     episode_steps = 5               # actions per episode (N)
     # suction_max_force = 300.0     # a breaking suction (N); absent: the grasp holds, as
     #                               # in the reference; a drop ends the episode with -1
+    # velocity_reward = 1.0         # the last step also gets minus the episode's velocity
+    #                               # (the reference's --use-reward-max-velocity); 0: off
 
     [eval]                          # the evaluation actor: the greedy policy on piles the actors never train on
     every = 1000                    # iterations between evaluations (0: never) -> RUN/eval.csv
