@@ -1011,14 +1011,19 @@ impl Episode {
             .sum()
     }
 
-    fn info(&self) -> EpisodeInfo {
-        let velocity = self
-            .max_speed
+    /// Sum over non-target objects of their peak speed so far
+    /// ([`EpisodeInfo::velocity`]).
+    fn non_target_velocity(&self) -> f32 {
+        self.max_speed
             .iter()
             .enumerate()
             .filter(|(i, _)| *i != self.target)
             .map(|(_, v)| *v)
-            .sum();
+            .sum()
+    }
+
+    fn info(&self) -> EpisodeInfo {
+        let velocity = self.non_target_velocity();
         EpisodeInfo {
             seed: self.seed,
             target: self.target,
@@ -1045,11 +1050,7 @@ impl Episode {
         if cfg.velocity_reward == 0.0 {
             return 0.0;
         }
-        let velocity: f32 = (0..self.objects.len())
-            .filter(|i| *i != self.target)
-            .map(|i| self.max_speed[i])
-            .sum();
-        cfg.velocity_reward * velocity
+        cfg.velocity_reward * self.non_target_velocity()
     }
 
     /// [`EpisodeInfo::by_phase`] so far.
