@@ -53,6 +53,13 @@ methods=naive,heuristic,rrt-connect,learned
     --valid 600 --piles-dir .cache/eval-piles --json evaluation/table1-b128-networks.json
 "$BIN" eval --method heuristic,rrt-connect,learned --checkpoint policies/fusion-b128,policies/pose-b128,policies/conv-b128 \
     --valid 600 --noise --piles-dir .cache/eval-piles --json evaluation/table2-b128-networks.json
+# The exact fusion at the 3 000-iteration batch-32 budget trained with the velocity term in the
+# reward (config/policy-fusion-vel.toml, weight 1, and policy-fusion-vel3.toml, weight 3; two
+# seeds each, chosen on the validation piles: evaluation/validation-3k-fusion-vel*.json) beside
+# policies/fusion's two seeds trained without it.
+"$BIN" eval --method heuristic,rrt-connect,learned \
+    --checkpoint policies/fusion,policies/fusion-seed1,policies/fusion-vel,policies/fusion-vel-seed1 \
+    --valid 600 --piles-dir .cache/eval-piles --json evaluation/budget3k-vel-table1.json --png evaluation/budget3k-vel-table1.png
 # Perception in the loop: every method on the wrist-camera map's observations and on the truth,
 # the same 100 piles (issue 17).
 "$BIN" eval --method "$methods" --checkpoint policies/fusion-lite,policies/fusion,policies/conv \

@@ -295,6 +295,7 @@ fn the_documented_configs_parse_and_the_training_one_holds_the_defaults() {
         "policy-conv-b128",
         "policy-fusion-vel",
         "policy-fusion-vel3",
+        "policy-fusion-vel-12k",
     ] {
         let c = fleet::TrainConfig::load(&root.join(format!("config/{name}.toml"))).unwrap();
         c.validate().unwrap();
