@@ -58,7 +58,7 @@ methods=naive,heuristic,rrt-connect,learned
 # seeds each, chosen on the validation piles: evaluation/validation-3k-fusion-vel*.json) beside
 # policies/fusion's two seeds trained without it.
 "$BIN" eval --method heuristic,rrt-connect,learned \
-    --checkpoint policies/fusion,policies/fusion-seed1,policies/fusion-vel,policies/fusion-vel-seed1 \
+    --checkpoint policies/fusion,policies/fusion-seed1,policies/fusion-vel,policies/fusion-vel-seed1,policies/fusion-vel3,policies/fusion-vel3-seed1 \
     --valid 600 --piles-dir .cache/eval-piles --json evaluation/budget3k-vel-table1.json --png evaluation/budget3k-vel-table1.png
 # Perception in the loop: every method on the wrist-camera map's observations and on the truth,
 # the same 100 piles (issue 17).
