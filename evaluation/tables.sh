@@ -62,7 +62,7 @@ methods=naive,heuristic,rrt-connect,learned
     --valid 600 --piles-dir .cache/eval-piles --json evaluation/budget3k-vel-table1.json --png evaluation/budget3k-vel-table1.png
 # The same at fusion-12k's budget (12 000 iterations, batch 32; config/policy-fusion-vel-12k.toml,
 # chosen on the validation piles: evaluation/validation-fusion-vel-12k.json) beside fusion-12k.
-"$BIN" eval --method heuristic,rrt-connect,learned --checkpoint policies/fusion-12k,policies/fusion-vel-12k \
+"$BIN" eval --method heuristic,rrt-connect,learned --checkpoint policies/fusion-12k,policies/fusion-vel-12k,policies/fusion-vel-12k-seed1 \
     --valid 600 --piles-dir .cache/eval-piles --json evaluation/table1-fusion-vel-12k.json
 # Perception in the loop: every method on the wrist-camera map's observations and on the truth,
 # the same 100 piles (issue 17).
