@@ -1002,19 +1002,9 @@ impl Environment for PickingEnv {
 }
 
 impl Episode {
-    fn non_target_path(&self) -> f32 {
-        self.path
-            .iter()
-            .enumerate()
-            .filter(|(i, _)| *i != self.target)
-            .map(|(_, p)| *p)
-            .sum()
-    }
-
-    /// Sum over non-target objects of their peak speed so far
-    /// ([`EpisodeInfo::velocity`]).
-    fn non_target_velocity(&self) -> f32 {
-        self.max_speed
+    /// Sum of a per-object quantity over the non-target objects, in object order.
+    fn non_target_sum(&self, per_object: &[f32]) -> f32 {
+        per_object
             .iter()
             .enumerate()
             .filter(|(i, _)| *i != self.target)
@@ -1022,8 +1012,18 @@ impl Episode {
             .sum()
     }
 
+    /// Path length of the non-target objects so far ([`EpisodeInfo::translation`]).
+    fn non_target_path(&self) -> f32 {
+        self.non_target_sum(&self.path)
+    }
+
+    /// Sum over non-target objects of their peak speed so far
+    /// ([`EpisodeInfo::velocity`]).
+    fn non_target_velocity(&self) -> f32 {
+        self.non_target_sum(&self.max_speed)
+    }
+
     fn info(&self) -> EpisodeInfo {
-        let velocity = self.non_target_velocity();
         EpisodeInfo {
             seed: self.seed,
             target: self.target,
@@ -1032,7 +1032,7 @@ impl Episode {
             invalid_actions: self.invalid,
             done: self.done,
             translation: self.non_target_path(),
-            velocity,
+            velocity: self.non_target_velocity(),
             target_out: self.target_out,
             suction_lost: self.suction_lost,
             episode_return: self.episode_return,
