@@ -9,73 +9,90 @@ BIN=${BIN:-target/debug/safepicking}
 LEARNED=${LEARNED:-policies/fusion-lite,policies/conv}
 SAME_BUDGET=${SAME_BUDGET:-policies/fusion,policies/fusion-lite-3k,policies/conv-3k,policies/pose}
 methods=naive,heuristic,rrt-connect,learned
+# Every table down to the YCB-mesh ones was made with the arm-speed law the project had until
+# 2026-12-18 (the largest joint at 0.005 rad per physics step), and its policies were trained
+# with it; the reference's law (0.005 rad per step in the joint vector's Euclidean norm) is the
+# default since, and the tables at the end of this file use it (EVALUATION.md "The reference's
+# arm speed").
+MAX=(--joint-speed-norm max)
 
 # Table I and II on ycb7 (600 common valid piles from 9000).
-"$BIN" eval --method "$methods" --checkpoint "$LEARNED" --valid 600 \
+"$BIN" eval "${MAX[@]}" --method "$methods" --checkpoint "$LEARNED" --valid 600 \
     --piles-dir .cache/eval-piles --json evaluation/table1.json --png evaluation/table1.png
-"$BIN" eval --method "$methods" --checkpoint "$LEARNED" --valid 600 --noise \
+"$BIN" eval "${MAX[@]}" --method "$methods" --checkpoint "$LEARNED" --valid 600 --noise \
     --piles-dir .cache/eval-piles --json evaluation/table2.json --png evaluation/table2.png
 # Table II's methods again with the fusion-lite trained with pose noise
 # (2026-12-17: run on freshly generated piles, see EVALUATION.md).
-"$BIN" eval --method "$methods" --checkpoint "$LEARNED,policies/fusion-lite-noise" --valid 600 --noise \
+"$BIN" eval "${MAX[@]}" --method "$methods" --checkpoint "$LEARNED,policies/fusion-lite-noise" --valid 600 --noise \
     --piles-dir .cache/eval-piles --json evaluation/table2-noise-trained.json --png evaluation/table2-noise-trained.png
 # The same-budget comparison (3 000 iterations).
-"$BIN" eval --method heuristic,rrt-connect,learned --checkpoint "$SAME_BUDGET" --valid 600 \
+"$BIN" eval "${MAX[@]}" --method heuristic,rrt-connect,learned --checkpoint "$SAME_BUDGET" --valid 600 \
     --piles-dir .cache/eval-piles --json evaluation/budget3k-table1.json --png evaluation/budget3k-table1.png
-"$BIN" eval --method heuristic,rrt-connect,learned --checkpoint "$SAME_BUDGET,policies/fusion-noise,policies/pose-noise" --valid 600 --noise \
+"$BIN" eval "${MAX[@]}" --method heuristic,rrt-connect,learned --checkpoint "$SAME_BUDGET,policies/fusion-noise,policies/pose-noise" --valid 600 --noise \
     --piles-dir .cache/eval-piles --json evaluation/budget3k-table2.json --png evaluation/budget3k-table2.png
 # The same budget with a second training seed of each network (policies/NAME-seed1:
 # `safepicking train --config config/policy-NAME.toml --seed 1`).
-"$BIN" eval --method heuristic,rrt-connect,learned \
+"$BIN" eval "${MAX[@]}" --method heuristic,rrt-connect,learned \
     --checkpoint policies/fusion,policies/fusion-seed1,policies/fusion-lite-3k,policies/fusion-lite-3k-seed1,policies/conv-3k,policies/conv-3k-seed1,policies/pose,policies/pose-seed1 \
     --valid 600 --piles-dir .cache/eval-piles --json evaluation/budget3k-seeds-table1.json --png evaluation/budget3k-seeds-table1.png
-"$BIN" eval --method heuristic,rrt-connect,learned \
+"$BIN" eval "${MAX[@]}" --method heuristic,rrt-connect,learned \
     --checkpoint policies/fusion,policies/fusion-seed1,policies/fusion-lite-3k,policies/fusion-lite-3k-seed1,policies/conv-3k,policies/conv-3k-seed1,policies/pose,policies/pose-seed1 \
     --valid 600 --noise --piles-dir .cache/eval-piles --json evaluation/budget3k-seeds-table2.json --png evaluation/budget3k-seeds-table2.png
 # The exact fusion at the 12 000-iteration budget (policies/fusion-12k, ckpt 11000, chosen on
 # the validation piles: evaluation/validation-fusion-12k.json) beside fusion-lite and the
 # 3 000-iteration fusion, on the same 600 piles.
-"$BIN" eval --method "$methods" --checkpoint policies/fusion-lite,policies/fusion,policies/fusion-12k \
+"$BIN" eval "${MAX[@]}" --method "$methods" --checkpoint policies/fusion-lite,policies/fusion,policies/fusion-12k \
     --valid 600 --piles-dir .cache/eval-piles --json evaluation/table1-fusion-12k.json
 # The exact fusion at the reference batch of 128 (policies/fusion-b128, chosen on the validation
 # piles: evaluation/validation-fusion-b128.json) beside the Pose+Raw policies shipped before.
-"$BIN" eval --method "$methods" --checkpoint policies/fusion-lite,policies/fusion-12k,policies/fusion-b128 \
+"$BIN" eval "${MAX[@]}" --method "$methods" --checkpoint policies/fusion-lite,policies/fusion-12k,policies/fusion-b128 \
     --valid 600 --piles-dir .cache/eval-piles --json evaluation/table1-fusion-b128.json
 # The same under Table II's pose noise.
-"$BIN" eval --method heuristic,rrt-connect,learned --checkpoint policies/fusion-lite,policies/fusion-b128 \
+"$BIN" eval "${MAX[@]}" --method heuristic,rrt-connect,learned --checkpoint policies/fusion-lite,policies/fusion-b128 \
     --valid 600 --noise --piles-dir .cache/eval-piles --json evaluation/table2-fusion-b128.json
 # The three inputs at batch 128 and 12 000 iterations: Pose+Raw, Pose-only and Raw-only
 # (policies/pose-b128, policies/conv-b128 and its second seed policies/conv-b128-seed1 chosen on
 # the validation piles: evaluation/validation-{pose,conv}-b128*.json), and the batch-32 Raw-only
 # (conv) beside them.
-"$BIN" eval --method heuristic,rrt-connect,learned \
+"$BIN" eval "${MAX[@]}" --method heuristic,rrt-connect,learned \
     --checkpoint policies/fusion-b128,policies/pose-b128,policies/conv-b128,policies/conv-b128-seed1,policies/conv \
     --valid 600 --piles-dir .cache/eval-piles --json evaluation/table1-b128-networks.json
-"$BIN" eval --method heuristic,rrt-connect,learned --checkpoint policies/fusion-b128,policies/pose-b128,policies/conv-b128 \
+"$BIN" eval "${MAX[@]}" --method heuristic,rrt-connect,learned --checkpoint policies/fusion-b128,policies/pose-b128,policies/conv-b128 \
     --valid 600 --noise --piles-dir .cache/eval-piles --json evaluation/table2-b128-networks.json
 # The exact fusion at the 3 000-iteration batch-32 budget trained with the velocity term in the
 # reward (config/policy-fusion-vel.toml, weight 1, and policy-fusion-vel3.toml, weight 3; two
 # seeds each, chosen on the validation piles: evaluation/validation-3k-fusion-vel*.json) beside
 # policies/fusion's two seeds trained without it.
-"$BIN" eval --method heuristic,rrt-connect,learned \
+"$BIN" eval "${MAX[@]}" --method heuristic,rrt-connect,learned \
     --checkpoint policies/fusion,policies/fusion-seed1,policies/fusion-vel,policies/fusion-vel-seed1,policies/fusion-vel3,policies/fusion-vel3-seed1 \
     --valid 600 --piles-dir .cache/eval-piles --json evaluation/budget3k-vel-table1.json --png evaluation/budget3k-vel-table1.png
 # The same at fusion-12k's budget (12 000 iterations, batch 32; config/policy-fusion-vel-12k.toml,
 # chosen on the validation piles: evaluation/validation-fusion-vel-12k.json) beside fusion-12k.
-"$BIN" eval --method heuristic,rrt-connect,learned --checkpoint policies/fusion-12k,policies/fusion-vel-12k,policies/fusion-vel-12k-seed1 \
+"$BIN" eval "${MAX[@]}" --method heuristic,rrt-connect,learned --checkpoint policies/fusion-12k,policies/fusion-vel-12k,policies/fusion-vel-12k-seed1 \
     --valid 600 --piles-dir .cache/eval-piles --json evaluation/table1-fusion-vel-12k.json
 # Perception in the loop: every method on the wrist-camera map's observations and on the truth,
 # the same 100 piles (issue 17).
-"$BIN" eval --method "$methods" --checkpoint policies/fusion-lite,policies/fusion,policies/conv \
+"$BIN" eval "${MAX[@]}" --method "$methods" --checkpoint policies/fusion-lite,policies/fusion,policies/conv \
     --perception mapped,truth --valid 100 --piles-dir .cache/eval-piles \
     --json evaluation/perception.json --png evaluation/perception.png
 # Table I on the paper's seven YCB meshes (policies trained on ycb7).
 if [ -d ../shared/ycb ]; then
-    "$BIN" eval --method "$methods" --checkpoint policies/fusion-lite --objects ../shared/ycb --valid 600 \
+    "$BIN" eval "${MAX[@]}" --method "$methods" --checkpoint policies/fusion-lite --objects ../shared/ycb --valid 600 \
         --piles-dir .cache/eval-piles-ycb --json evaluation/ycb-table1.json --png evaluation/ycb-table1.png
     # The same piles with the three batch-128 networks (all trained on ycb7) beside fusion-lite.
-    "$BIN" eval --method "$methods" \
+    "$BIN" eval "${MAX[@]}" --method "$methods" \
         --checkpoint policies/fusion-lite,policies/fusion-b128,policies/pose-b128,policies/conv-b128 \
         --objects ../shared/ycb --valid 600 --piles-dir .cache/eval-piles-ycb \
         --json evaluation/ycb-table1-b128.json --png evaluation/ycb-table1-b128.png
+fi
+# The reference's arm speed (the default law): the three inputs at batch 128 with the baselines,
+# without and with pose noise, and on the seven YCB meshes (every policy trained with the old law).
+"$BIN" eval --method "$methods" \
+    --checkpoint policies/fusion-b128,policies/pose-b128,policies/conv-b128,policies/conv-b128-seed1 \
+    --valid 600 --piles-dir .cache/eval-piles --json evaluation/table1-l2.json --png evaluation/table1-l2.png
+"$BIN" eval --method heuristic,rrt-connect,learned --checkpoint policies/fusion-b128,policies/pose-b128,policies/conv-b128 \
+    --valid 600 --noise --piles-dir .cache/eval-piles --json evaluation/table2-l2.json
+if [ -d ../shared/ycb ]; then
+    "$BIN" eval --method "$methods" --checkpoint policies/fusion-b128,policies/pose-b128,policies/conv-b128 \
+        --objects ../shared/ycb --valid 600 --piles-dir .cache/eval-piles-ycb --json evaluation/ycb-table1-l2.json
 fi

@@ -221,6 +221,38 @@ pub enum Finish {
     StraightUpThenHome,
 }
 
+/// Which norm of the joint-space step [`EnvConfig::joint_step`] bounds:
+/// how fast the arm moves along a joint interpolation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum JointSpeedNorm {
+    /// The joint vector moves `joint_step` rad per physics step in the
+    /// Euclidean norm, as the reference's `movej` (`v = diffj / |diffj|`,
+    /// `stepj = currj + v * speed`; PyBullet's Panda follows it at 0.00500
+    /// rad per step in that norm, measured). The default.
+    #[default]
+    L2,
+    /// The joint that moves most moves `joint_step` rad per step: up to
+    /// sqrt(7) times faster than `l2` when several joints move. This
+    /// project's law until 2026-12-18; the policies and tables made before
+    /// then name it (`joint_speed_norm = "max"`, `--joint-speed-norm max`).
+    Max,
+}
+
+named!(JointSpeedNorm, "joint speed norm", L2 = "l2", Max = "max");
+
+impl JointSpeedNorm {
+    /// Physics steps of a joint interpolation by `delta` at `step` rad per
+    /// physics step in this norm.
+    pub fn steps(self, delta: &[f64], step: f64) -> usize {
+        let size = match self {
+            Self::L2 => delta.iter().map(|d| d * d).sum::<f64>().sqrt(),
+            Self::Max => delta.iter().fold(0.0f64, |m, d| m.max(d.abs())),
+        };
+        (size / step).ceil() as usize
+    }
+}
+
 /// Raises of the Heuristic baseline ([`Finish::StraightUpThenHome`]).
 pub const HEURISTIC_RAISES: usize = 5;
 
@@ -238,8 +270,11 @@ pub struct EnvConfig {
     pub target_visibility: [f32; 2],
     /// Grasp points tried (the visible point nearest the centroid, then random ones).
     pub grasp_candidates: usize,
-    /// Joint interpolation speed (rad per physics step).
+    /// Joint interpolation speed (rad per physics step), in the norm
+    /// [`EnvConfig::joint_speed_norm`].
     pub joint_step: f64,
+    /// Which norm of a physics step's joint motion `joint_step` bounds.
+    pub joint_speed_norm: JointSpeedNorm,
     /// Most physics steps one joint motion may take.
     pub motion_timeout_steps: usize,
     /// A breaking suction for robustness studies: the grasp lets go above
@@ -287,6 +322,7 @@ impl Default for EnvConfig {
             target_visibility: [0.2, 0.9],
             grasp_candidates: 10,
             joint_step: 0.005,
+            joint_speed_norm: JointSpeedNorm::default(),
             motion_timeout_steps: 4000,
             suction_max_force: None,
             drop_penalty: 1.0,
@@ -1100,14 +1136,14 @@ impl Episode {
         }
     }
 
-    /// Joint interpolation to `q` at `cfg.joint_step` rad per physics step.
+    /// Joint interpolation to `q` at `cfg.joint_step` rad per physics step
+    /// (in the norm `cfg.joint_speed_norm`).
     /// Returns false when the (breaking) suction let go on the way: the
     /// motion stops at that physics step. Errors: the motion needs more
     /// than `cfg.motion_timeout_steps` physics steps (nothing moved).
     fn move_joints(&mut self, panda: &Panda, q: &Joints, cfg: &EnvConfig) -> Result<bool> {
         let delta: Vec<f64> = q.iter().zip(&self.q).map(|(a, b)| a - b).collect();
-        let max = delta.iter().fold(0.0f64, |m, d| m.max(d.abs()));
-        let n = (max / cfg.joint_step).ceil() as usize;
+        let n = cfg.joint_speed_norm.steps(&delta, cfg.joint_step);
         if n > cfg.motion_timeout_steps {
             return Err(SimError::MotionTimeout {
                 needed: n,
@@ -1503,6 +1539,57 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("velocity_reward"));
+    }
+
+    #[test]
+    fn the_joint_speed_norm_sets_how_many_physics_steps_a_motion_takes() {
+        // Away from whole numbers of steps: 0.3012 / 0.005 = 60.24, and
+        // sqrt(7) x 0.3012 / 0.005 = 159.4.
+        let seven = [0.3012; 7];
+        assert_eq!(JointSpeedNorm::Max.steps(&seven, 0.005), 61);
+        assert_eq!(JointSpeedNorm::L2.steps(&seven, 0.005), 160);
+        let one = [0.0, 0.0, 0.0, -0.5012, 0.0, 0.0, 0.0];
+        assert_eq!(JointSpeedNorm::Max.steps(&one, 0.005), 101);
+        assert_eq!(JointSpeedNorm::L2.steps(&one, 0.005), 101);
+        assert_eq!("l2".parse::<JointSpeedNorm>().unwrap(), JointSpeedNorm::L2);
+        assert!("euclid".parse::<JointSpeedNorm>().is_err());
+
+        // Naive's motion home from the grasp takes the norm's step count, and
+        // what the objects do meanwhile is measured over those steps.
+        let set = ObjectSetSpec::Ycb7.load().unwrap();
+        let mut checked = 0;
+        for seed in 9000..9012 {
+            let mut steps = Vec::new();
+            for norm in [JointSpeedNorm::Max, JointSpeedNorm::L2] {
+                let source = PileSource::Generate(set.clone(), PileConfig::default());
+                let cfg = EnvConfig {
+                    joint_speed_norm: norm,
+                    ..EnvConfig::default()
+                };
+                let mut env = PickingEnv::new(source, cfg).unwrap();
+                if env.reset(seed).is_err() {
+                    break;
+                }
+                let q = env.joints().unwrap();
+                let delta: Vec<f64> = HOME.iter().zip(&q).map(|(h, q)| h - q).collect();
+                let info = env.finish(Finish::DirectHome).unwrap();
+                assert_eq!(
+                    info.physics_steps as usize,
+                    norm.steps(&delta, 0.005),
+                    "seed {seed}"
+                );
+                steps.push(info.physics_steps);
+            }
+            if let [max, l2] = steps[..] {
+                checked += 1;
+                // Several joints move on the way home: the reference's law is slower.
+                assert!(
+                    l2 > max && (l2 as f64) <= (max as f64) * 7f64.sqrt() + 1.0,
+                    "seed {seed}"
+                );
+            }
+        }
+        assert!(checked >= 6, "{checked} piles with an episode");
     }
 
     #[test]

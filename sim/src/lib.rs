@@ -52,6 +52,9 @@ pub mod raycast;
 pub mod rrt;
 pub mod world;
 
-pub use env::{EnvConfig, Environment, EpisodeInfo, Finish, PickingEnv, PileSource, StepOutcome};
+pub use env::{
+    EnvConfig, Environment, EpisodeInfo, Finish, JointSpeedNorm, PickingEnv, PileSource,
+    StepOutcome,
+};
 pub use error::{Result, SimError};
 pub use observation::Observation;

@@ -46,6 +46,11 @@ pub(crate) struct EvalArgs {
     /// Evaluate with the reference pose noise (scale 0.3, miss thresholds 0.2-0.5).
     #[arg(long)]
     noise: bool,
+    /// How fast the arm moves: `l2` (the reference's `movej`, 0.005 rad per
+    /// physics step in the joint vector's Euclidean norm) or `max` (the
+    /// joint that moves most moves 0.005 rad per step).
+    #[arg(long, default_value_t = sim::JointSpeedNorm::default())]
+    joint_speed_norm: sim::JointSpeedNorm,
     /// Where the observations come from: `truth` (the simulator's poses and
     /// heightmap, with `--noise` if given) or `mapped` (each pile scanned
     /// by the simulated wrist camera and mapped: the map's heightmap, pose
@@ -136,6 +141,7 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
     let cfg_for = |p: &str| EnvConfig {
         action_set: a.actions,
         noise: a.noise.then_some(NoiseConfig::EVALUATION),
+        joint_speed_norm: a.joint_speed_norm,
         perception: if p == "mapped" {
             Perception(
                 mapped
