@@ -197,6 +197,10 @@ fn bench_sim_writes_the_documented_keys() {
         ],
     );
     assert!(v["pybullet"].is_null(), "no anchor asked for: {v}");
+    assert_eq!(
+        v["joint_speed_norm"], "l2",
+        "the reference's arm speed by default: {v}"
+    );
 }
 
 #[test]

@@ -30,6 +30,8 @@ pub struct BenchParams {
     pub sweeps: usize,
     /// Episodes (Heuristic, cached piles from seed 9000) for `episode_s`.
     pub episodes: usize,
+    /// The arm-speed law of those episodes.
+    pub joint_speed_norm: sim::JointSpeedNorm,
 }
 
 impl Default for BenchParams {
@@ -38,6 +40,7 @@ impl Default for BenchParams {
             piles: 10,
             sweeps: 4,
             episodes: 20,
+            joint_speed_norm: sim::JointSpeedNorm::default(),
         }
     }
 }
@@ -46,6 +49,8 @@ impl Default for BenchParams {
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct SimBench {
     pub object_set: String,
+    /// The arm-speed law of the episodes (`l2` or `max`).
+    pub joint_speed_norm: String,
     /// Mean wall time to generate one pile (s, one core).
     pub pile_s: f64,
     /// Physics steps per second during pile generation.
@@ -110,7 +115,11 @@ pub fn run(set: &ObjectSet, cache_dir: &std::path::Path, params: BenchParams) ->
     // Episodes from cached piles.
     let cache = PileCache::new(cache_dir, set.clone(), cfg)?;
     let source = PileSource::Cache(cache.clone());
-    let mut env = PickingEnv::new(source, EnvConfig::default())?;
+    let env_cfg = EnvConfig {
+        joint_speed_norm: params.joint_speed_norm,
+        ..EnvConfig::default()
+    };
+    let mut env = PickingEnv::new(source, env_cfg)?;
     let mut times = Vec::new();
     let mut resets = Vec::new();
     let mut seed = FIRST_EVAL_SEED;
@@ -160,6 +169,7 @@ pub fn run(set: &ObjectSet, cache_dir: &std::path::Path, params: BenchParams) ->
     let n = rest_piles.len().max(1) as f64;
     Ok(SimBench {
         object_set: set.name().to_string(),
+        joint_speed_norm: params.joint_speed_norm.to_string(),
         pile_s: gen / params.piles as f64,
         pile_steps_per_s: steps as f64 / gen,
         pile_steps: steps as f64 / params.piles as f64,

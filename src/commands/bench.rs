@@ -130,6 +130,10 @@ pub(crate) struct BenchSimArgs {
     /// Pile cache directory for the episode timing (default as for eval).
     #[arg(long)]
     piles_dir: Option<PathBuf>,
+    /// The arm-speed law of the timed episodes: `l2` (the reference's, the
+    /// default) or `max` (see `safepicking eval --help`).
+    #[arg(long, default_value_t = sim::JointSpeedNorm::default())]
+    joint_speed_norm: sim::JointSpeedNorm,
     /// Write the results as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -150,6 +154,7 @@ pub(crate) fn bench_sim(a: BenchSimArgs) -> Result<()> {
     let params = crate::bench::sim::BenchParams {
         piles: a.piles.max(1),
         episodes: a.episodes.max(1),
+        joint_speed_norm: a.joint_speed_norm,
         ..Default::default()
     };
     // Checked before the long run: the anchor needs meshes and the script.
@@ -231,13 +236,8 @@ pub(crate) fn bench_sim(a: BenchSimArgs) -> Result<()> {
         2,
         None,
     );
-    row(
-        "episode from cached pile (s)",
-        r.episode_s,
-        None,
-        4,
-        time_ratio,
-    );
+    let episode_label = format!("episode from cached pile (s, {})", r.joint_speed_norm);
+    row(&episode_label, r.episode_s, None, 4, time_ratio);
     row("reset from cached pile (s)", r.reset_s, None, 4, time_ratio);
     // The rapier keys stay at the top level; the anchor's under "pybullet".
     let mut r = serde_json::to_value(&r)?;
