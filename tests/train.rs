@@ -296,11 +296,37 @@ fn the_documented_configs_parse_and_the_training_one_holds_the_defaults() {
         "policy-fusion-vel",
         "policy-fusion-vel3",
         "policy-fusion-vel-12k",
+        "policy-fusion-l2",
     ] {
         let c = fleet::TrainConfig::load(&root.join(format!("config/{name}.toml"))).unwrap();
         c.validate().unwrap();
         assert_eq!(c.eval.first_pile, 8000, "{name}");
     }
+    // Every policy config names the arm-speed law its policy was trained
+    // with: the old one for those shipped before the reference's became
+    // the default, the default for the `-l2` ones.
+    let mut policies = 0;
+    for entry in std::fs::read_dir(root.join("config")).unwrap() {
+        let path = entry.unwrap().path();
+        let name = path.file_stem().unwrap().to_string_lossy().into_owned();
+        if !name.starts_with("policy-") {
+            continue;
+        }
+        policies += 1;
+        let c = fleet::TrainConfig::load(&path).unwrap();
+        let want = if name.ends_with("-l2") {
+            sim::JointSpeedNorm::L2
+        } else {
+            sim::JointSpeedNorm::Max
+        };
+        assert_eq!(c.actor.env.joint_speed_norm, want, "{name}");
+    }
+    assert!(policies >= 17, "{policies} policy configs");
+    let documented = fleet::TrainConfig::load(&root.join("config/train.toml")).unwrap();
+    assert_eq!(
+        documented.actor.env.joint_speed_norm,
+        sim::JointSpeedNorm::L2
+    );
 }
 
 #[test]
