@@ -96,3 +96,10 @@ if [ -d ../shared/ycb ]; then
     "$BIN" eval --method "$methods" --checkpoint policies/fusion-b128,policies/pose-b128,policies/conv-b128 \
         --objects ../shared/ycb --valid 600 --piles-dir .cache/eval-piles-ycb --json evaluation/ycb-table1-l2.json
 fi
+# The exact fusion at the 3 000-iteration batch-32 budget trained with the reference's arm speed
+# (config/policy-fusion-l2.toml, two seeds, chosen on the validation piles:
+# evaluation/validation-3k-fusion-l2*.json) beside policies/fusion's two seeds trained with the
+# old law, all evaluated with the reference's.
+"$BIN" eval --method heuristic,rrt-connect,learned \
+    --checkpoint policies/fusion,policies/fusion-seed1,policies/fusion-l2,policies/fusion-l2-seed1 \
+    --valid 600 --piles-dir .cache/eval-piles --json evaluation/budget3k-l2-table1.json --png evaluation/budget3k-l2-table1.png
