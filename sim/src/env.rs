@@ -1554,8 +1554,8 @@ mod tests {
         assert_eq!("l2".parse::<JointSpeedNorm>().unwrap(), JointSpeedNorm::L2);
         assert!("euclid".parse::<JointSpeedNorm>().is_err());
 
-        // Naive's motion home from the grasp takes the norm's step count, and
-        // what the objects do meanwhile is measured over those steps.
+        // Naive's motion home from the grasp takes the norm's step count
+        // (every physics step of the episode after the grasp is that motion).
         let set = ObjectSetSpec::Ycb7.load().unwrap();
         let mut checked = 0;
         for seed in 9000..9012 {
