@@ -50,7 +50,7 @@ impl Default for BenchParams {
 pub struct SimBench {
     pub object_set: String,
     /// The arm-speed law of the episodes (`l2` or `max`).
-    pub joint_speed_norm: String,
+    pub joint_speed_norm: sim::JointSpeedNorm,
     /// Mean wall time to generate one pile (s, one core).
     pub pile_s: f64,
     /// Physics steps per second during pile generation.
@@ -169,7 +169,7 @@ pub fn run(set: &ObjectSet, cache_dir: &std::path::Path, params: BenchParams) ->
     let n = rest_piles.len().max(1) as f64;
     Ok(SimBench {
         object_set: set.name().to_string(),
-        joint_speed_norm: params.joint_speed_norm.to_string(),
+        joint_speed_norm: params.joint_speed_norm,
         pile_s: gen / params.piles as f64,
         pile_steps_per_s: steps as f64 / gen,
         pile_steps: steps as f64 / params.piles as f64,
@@ -183,6 +183,8 @@ pub fn run(set: &ObjectSet, cache_dir: &std::path::Path, params: BenchParams) ->
     })
 }
 
+/// Joint interpolation from `a` to `b`, the largest joint at `step` rad per
+/// physics step, as the PyBullet anchor's sweep; returns the steps taken.
 fn interpolate(
     world: &mut PhysicsWorld,
     arm: &ArmBodies,
@@ -191,16 +193,13 @@ fn interpolate(
     b: &Joints,
     step: f64,
 ) -> u64 {
-    let max = a
-        .iter()
-        .zip(b)
-        .fold(0.0f64, |m, (x, y)| m.max((x - y).abs()));
-    let n = (max / step).ceil() as usize;
+    let delta: Vec<f64> = b.iter().zip(a).map(|(y, x)| y - x).collect();
+    let n = sim::JointSpeedNorm::Max.steps(&delta, step);
     for k in 1..=n {
         let f = k as f64 / n as f64;
         let mut q = *a;
         for i in 0..q.len() {
-            q[i] += (b[i] - a[i]) * f;
+            q[i] += delta[i] * f;
         }
         arm.set_joints(world, panda, &q, false);
         world.step();
