@@ -180,6 +180,10 @@ fn the_bf16_option_stays_within_its_measured_error() {
 /// `q_best` is the max and first argmax of `q_values` on every path.
 #[test]
 fn the_best_action_is_the_max_and_first_argmax_of_the_q_values() {
+    // The libtorch path is compared bit for bit with itself over different
+    // batch shapes, which libtorch's intra-op threads may split differently
+    // (one ulp apart seen with two threads): one thread, as `make test` sets.
+    tch::set_num_threads(1);
     let obs = observations(5, 10);
     let b = batch(&obs);
     for kind in ModelKind::ALL {
