@@ -103,3 +103,15 @@ fi
 "$BIN" eval --method heuristic,rrt-connect,learned \
     --checkpoint policies/fusion,policies/fusion-seed1,policies/fusion-l2,policies/fusion-l2-seed1 \
     --valid 600 --piles-dir .cache/eval-piles --json evaluation/budget3k-l2-table1.json --png evaluation/budget3k-l2-table1.png
+# The exact fusion at batch 128 and 12 000 iterations trained with the reference's arm speed
+# (config/policy-fusion-b128-l2.toml, one seed, chosen on the validation piles:
+# evaluation/validation-fusion-b128-l2.json) beside fusion-b128 trained with the old law, all
+# evaluated with the reference's; without and with pose noise, and on the seven YCB meshes.
+"$BIN" eval --method "$methods" --checkpoint policies/fusion-b128,policies/fusion-b128-l2 \
+    --valid 600 --piles-dir .cache/eval-piles --json evaluation/table1-b128-l2.json --png evaluation/table1-b128-l2.png
+"$BIN" eval --method heuristic,rrt-connect,learned --checkpoint policies/fusion-b128,policies/fusion-b128-l2 \
+    --valid 600 --noise --piles-dir .cache/eval-piles --json evaluation/table2-b128-l2.json
+if [ -d ../shared/ycb ]; then
+    "$BIN" eval --method "$methods" --checkpoint policies/fusion-b128,policies/fusion-b128-l2 \
+        --objects ../shared/ycb --valid 600 --piles-dir .cache/eval-piles-ycb --json evaluation/ycb-table1-b128-l2.json
+fi
