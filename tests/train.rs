@@ -298,6 +298,7 @@ fn the_documented_configs_parse_and_the_training_one_holds_the_defaults() {
         "policy-fusion-vel-12k",
         "policy-fusion-l2",
         "policy-fusion-b128-l2",
+        "policy-fusion-12k-l2",
     ] {
         let c = fleet::TrainConfig::load(&root.join(format!("config/{name}.toml"))).unwrap();
         c.validate().unwrap();
