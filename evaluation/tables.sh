@@ -115,3 +115,8 @@ if [ -d ../shared/ycb ]; then
     "$BIN" eval --method "$methods" --checkpoint policies/fusion-b128,policies/fusion-b128-l2 \
         --objects ../shared/ycb --valid 600 --piles-dir .cache/eval-piles-ycb --json evaluation/ycb-table1-b128-l2.json
 fi
+# The exact fusion at batch 32 and 12 000 iterations trained with the reference's arm speed
+# (config/policy-fusion-12k-l2.toml, one seed, chosen on the validation piles:
+# evaluation/validation-fusion-12k-l2.json) beside fusion-12k trained with the old law.
+"$BIN" eval --method heuristic,rrt-connect,learned --checkpoint policies/fusion-12k,policies/fusion-12k-l2 \
+    --valid 600 --piles-dir .cache/eval-piles --json evaluation/table1-12k-l2.json
