@@ -287,26 +287,21 @@ fn the_documented_configs_parse_and_the_training_one_holds_the_defaults() {
     fleet::TrainConfig::load(&bad).unwrap().validate().unwrap();
     std::fs::write(&bad, "[actor]\npiles = 8010\n[eval]\nfirst_pile = 9000\n").unwrap();
     fleet::TrainConfig::load(&bad).unwrap().validate().unwrap();
-    for name in [
-        "policy-fusion",
-        "policy-fusion-lite",
-        "policy-fusion-b128",
-        "policy-pose-b128",
-        "policy-conv-b128",
-        "policy-fusion-vel",
-        "policy-fusion-vel3",
-        "policy-fusion-vel-12k",
-        "policy-fusion-l2",
-        "policy-fusion-b128-l2",
-        "policy-fusion-12k-l2",
-    ] {
-        let c = fleet::TrainConfig::load(&root.join(format!("config/{name}.toml"))).unwrap();
-        c.validate().unwrap();
-        assert_eq!(c.eval.first_pile, 8000, "{name}");
+    // Every shipped policy (its `-seed1` twin too) has the config that
+    // reproduces it, and every policy config is valid, evaluates on the
+    // validation piles and names the arm-speed law its policy was trained
+    // with: the old one for those shipped before the reference's became the
+    // default, the default for the `-l2` ones.
+    for entry in std::fs::read_dir(root.join("policies")).unwrap() {
+        let name = entry.unwrap().file_name().to_string_lossy().into_owned();
+        let base = name.strip_suffix("-seed1").unwrap_or(&name);
+        let config = root.join(format!("config/policy-{base}.toml"));
+        assert!(
+            config.is_file(),
+            "policies/{name} has no {}",
+            config.display()
+        );
     }
-    // Every policy config names the arm-speed law its policy was trained
-    // with: the old one for those shipped before the reference's became
-    // the default, the default for the `-l2` ones.
     let mut policies = 0;
     for entry in std::fs::read_dir(root.join("config")).unwrap() {
         let path = entry.unwrap().path();
@@ -316,6 +311,8 @@ fn the_documented_configs_parse_and_the_training_one_holds_the_defaults() {
         }
         policies += 1;
         let c = fleet::TrainConfig::load(&path).unwrap();
+        c.validate().unwrap_or_else(|e| panic!("{name}: {e}"));
+        assert_eq!(c.eval.first_pile, 8000, "{name}");
         let want = if name.ends_with("-l2") {
             sim::JointSpeedNorm::L2
         } else {
