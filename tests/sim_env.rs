@@ -521,3 +521,27 @@ fn heuristic_is_five_raises_then_home_and_extracts() {
     assert_eq!(info.steps, 0, "no policy steps: the end motion only");
     assert!((info.episode_return + info.translation).abs() < 1e-5);
 }
+
+/// The held target stays with the tool through slow motions: on pile 9006
+/// Heuristic's raises were slow enough for rapier to put the target to sleep
+/// (2 s below 0.4 m/s; the joint to the kinematic arm does not wake it), and
+/// it stayed behind in mid-air, 0.52 m from the tool at the end.
+#[test]
+fn the_held_target_stays_with_the_tool_through_slow_motions() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut env = env_in(dir.path(), EnvConfig::default());
+    let offset = |env: &PickingEnv| {
+        let (poses, t) = env.object_poses().expect("an episode");
+        let tool = env.tool_pose().expect("an episode");
+        (poses[t].translation.vector.cast::<f64>() - tool.translation.vector).norm()
+    };
+    env.reset(9006).unwrap();
+    let at_grasp = offset(&env);
+    let info = Baseline::Heuristic.run(&mut env, 9006).unwrap();
+    let at_end = offset(&env);
+    assert!(
+        (at_end - at_grasp).abs() < 0.01,
+        "target {at_grasp:.3} m from the tool at the grasp, {at_end:.3} m at the end: {info:?}"
+    );
+    assert!(info.target_out, "{info:?}");
+}

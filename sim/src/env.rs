@@ -928,6 +928,11 @@ impl PickingEnv {
             .local_frame2(Isometry::identity())
             .contacts_enabled(false);
         ep.suction = Some(ep.world.impulse_joints.insert(link7, tb, joint, true));
+        // A held target never sleeps. rapier puts a body to sleep after 2 s
+        // below 0.4 m/s, and a joint to a kinematic link does not wake it:
+        // slow arm motions used to leave the target behind, asleep in
+        // mid-air (96 of Heuristic's 600 test episodes until 2026-12-23).
+        *ep.world.bodies[tb].activation_mut() = RigidBodyActivation::cannot_sleep();
         ep.world.bodies[tb].wake_up(true);
 
         ep.prev = ep
