@@ -3,6 +3,8 @@
 # the repository root after `make build`; the piles are generated into
 # .cache on the first run). Each table is one `safepicking eval` command, so
 # every method of a table is averaged over the same piles.
+# Every table was made again with these commands on 2026-12-23, after the fix that keeps a held
+# target awake (EVALUATION.md "A held target that fell asleep, and thrown objects").
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-target/debug/safepicking}
