@@ -525,7 +525,8 @@ fn heuristic_is_five_raises_then_home_and_extracts() {
 /// The held target stays with the tool through slow motions: on pile 9006
 /// Heuristic's raises were slow enough for rapier to put the target to sleep
 /// (2 s below 0.4 m/s; the joint to the kinematic arm does not wake it), and
-/// it stayed behind in mid-air, 0.52 m from the tool at the end.
+/// it stayed behind in mid-air: its centre 0.545 m from the tool tip at the
+/// end, against 0.040 m at the grasp (measured with the fix taken out).
 #[test]
 fn the_held_target_stays_with_the_tool_through_slow_motions() {
     let dir = tempfile::tempdir().unwrap();
