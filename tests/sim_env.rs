@@ -10,7 +10,7 @@ use sim::objects::{ObjectSet, ObjectSetSpec};
 use sim::pile::{
     generate_into, generate_pile, spawn_pile, Pile, PileCache, PileConfig, PileObject, Spawn,
 };
-use sim::{EnvConfig, Environment, PickingEnv, PileSource};
+use sim::{EnvConfig, Environment, PickingEnv, PileSource, SuctionStiffness};
 
 fn ycb7() -> ObjectSet {
     ObjectSetSpec::Ycb7.load().unwrap()
@@ -545,4 +545,54 @@ fn the_held_target_stays_with_the_tool_through_slow_motions() {
         "target {at_grasp:.3} m from the tool at the grasp, {at_end:.3} m at the end: {info:?}"
     );
     assert!(info.target_out, "{info:?}");
+}
+
+/// The reference's suction softness still holds the target with the tool,
+/// and carries along what rests on it. On pile 9005 an object lies on the
+/// target: with the rigid suction it tips off during Heuristic's swing
+/// home (the rigid joint fights the contacts and the target jitters
+/// against the tool), with the contact-soft one it stays on the target and
+/// comes out with it, so the target does not count as extracted
+/// (EVALUATION.md, "The suction's stiffness and the objects it carries").
+#[test]
+fn a_contact_soft_suction_holds_the_target_and_carries_what_rests_on_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |stiffness: SuctionStiffness| {
+        let mut env = env_in(
+            dir.path(),
+            EnvConfig {
+                suction_stiffness: stiffness,
+                ..EnvConfig::default()
+            },
+        );
+        let offset = |env: &PickingEnv| {
+            let (poses, t) = env.object_poses().expect("an episode");
+            let tool = env.tool_pose().expect("an episode");
+            (poses[t].translation.vector.cast::<f64>() - tool.translation.vector).norm()
+        };
+        env.reset(9005).unwrap();
+        let at_grasp = offset(&env);
+        let info = Baseline::Heuristic.run(&mut env, 9005).unwrap();
+        let held = (offset(&env) - at_grasp).abs();
+        let (poses, t) = env.object_poses().unwrap();
+        let highest_other = poses
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| *i != t)
+            .map(|(_, p)| p.translation.z)
+            .fold(f32::MIN, f32::max);
+        (info, held, highest_other)
+    };
+    let (rigid, rigid_held, rigid_high) = run(SuctionStiffness::Rigid);
+    let (soft, soft_held, soft_high) = run(SuctionStiffness::Contact);
+    assert!(
+        rigid_held < 0.01 && soft_held < 0.01,
+        "{rigid_held} {soft_held}"
+    );
+    assert!(!rigid.suction_lost && !soft.suction_lost);
+    assert!(
+        rigid.target_out && rigid_high < 0.3,
+        "{rigid:?} {rigid_high}"
+    );
+    assert!(!soft.target_out && soft_high > 0.5, "{soft:?} {soft_high}");
 }

@@ -319,12 +319,22 @@ fn the_documented_configs_parse_and_the_training_one_holds_the_defaults() {
             sim::JointSpeedNorm::Max
         };
         assert_eq!(c.actor.env.joint_speed_norm, want, "{name}");
+        let stiffness = if name.contains("-contact") {
+            sim::SuctionStiffness::Contact
+        } else {
+            sim::SuctionStiffness::Rigid
+        };
+        assert_eq!(c.actor.env.suction_stiffness, stiffness, "{name}");
     }
     assert!(policies >= 17, "{policies} policy configs");
     let documented = fleet::TrainConfig::load(&root.join("config/train.toml")).unwrap();
     assert_eq!(
         documented.actor.env.joint_speed_norm,
         sim::JointSpeedNorm::L2
+    );
+    assert_eq!(
+        documented.actor.env.suction_stiffness,
+        sim::SuctionStiffness::Rigid
     );
 }
 

@@ -253,6 +253,32 @@ impl JointSpeedNorm {
     }
 }
 
+/// How stiffly the suction joint holds the target to the tool.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SuctionStiffness {
+    /// rapier's joint defaults (natural frequency 10^6 Hz, damping ratio
+    /// 1): an error is corrected within one substep, far stiffer than the
+    /// contacts, so the arm can drive the held target through the ground
+    /// and rattle it there. The default; every shipped policy was trained
+    /// with it.
+    #[default]
+    Rigid,
+    /// The contacts' softness ([`crate::world::PhysicsWorld::new`]: 90 Hz,
+    /// damping ratio 5), as in the reference, whose PyBullet constraint and
+    /// contacts have the same error reduction (Bullet's `m_erp` and
+    /// `m_erp2`, both 0.2). The target can then lag or tilt against the
+    /// tool by a few millimetres under load.
+    Contact,
+}
+
+named!(
+    SuctionStiffness,
+    "suction stiffness",
+    Rigid = "rigid",
+    Contact = "contact"
+);
+
 /// Raises of the Heuristic baseline ([`Finish::StraightUpThenHome`]).
 pub const HEURISTIC_RAISES: usize = 5;
 
@@ -284,6 +310,8 @@ pub struct EnvConfig {
     /// the episode ends with [`EnvConfig::drop_penalty`] and counts as a
     /// failed extraction.
     pub suction_max_force: Option<f32>,
+    /// How stiffly the suction holds (see [`SuctionStiffness`]).
+    pub suction_stiffness: SuctionStiffness,
     /// Subtracted from the reward of the step in which the target dropped.
     pub drop_penalty: f32,
     /// Weight of a velocity term in the reward: the step that ends an
@@ -325,6 +353,7 @@ impl Default for EnvConfig {
             joint_speed_norm: JointSpeedNorm::default(),
             motion_timeout_steps: 4000,
             suction_max_force: None,
+            suction_stiffness: SuctionStiffness::default(),
             drop_penalty: 1.0,
             velocity_reward: 0.0,
             approach_distance: 0.02,
@@ -928,6 +957,13 @@ impl PickingEnv {
             .local_frame2(Isometry::identity())
             .contacts_enabled(false);
         ep.suction = Some(ep.world.impulse_joints.insert(link7, tb, joint, true));
+        // The suction is the episode's only impulse joint (the arm is
+        // kinematic), so the world's joint softness is the suction's.
+        if self.cfg.suction_stiffness == SuctionStiffness::Contact {
+            let p = &mut ep.world.params;
+            p.joint_natural_frequency = p.contact_natural_frequency;
+            p.joint_damping_ratio = p.contact_damping_ratio;
+        }
         // A held target never sleeps. rapier puts a body to sleep after 2 s
         // below 0.4 m/s, and a joint to a kinematic link does not wake it:
         // slow arm motions used to leave the target behind, asleep in

@@ -54,7 +54,7 @@ pub mod world;
 
 pub use env::{
     EnvConfig, Environment, EpisodeInfo, Finish, JointSpeedNorm, PickingEnv, PileSource,
-    StepOutcome,
+    StepOutcome, SuctionStiffness,
 };
 pub use error::{Result, SimError};
 pub use observation::Observation;

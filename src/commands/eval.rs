@@ -51,6 +51,11 @@ pub(crate) struct EvalArgs {
     /// joint that moves most moves 0.005 rad per step).
     #[arg(long, default_value_t = sim::JointSpeedNorm::default())]
     joint_speed_norm: sim::JointSpeedNorm,
+    /// How stiffly the suction holds the target: `rigid` (rapier's joint,
+    /// what every shipped policy was trained with) or `contact` (as soft as
+    /// the contacts, as the reference's PyBullet constraint).
+    #[arg(long, default_value_t = sim::SuctionStiffness::default())]
+    suction_stiffness: sim::SuctionStiffness,
     /// Where the observations come from: `truth` (the simulator's poses and
     /// heightmap, with `--noise` if given) or `mapped` (each pile scanned
     /// by the simulated wrist camera and mapped: the map's heightmap, pose
@@ -142,6 +147,7 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
         action_set: a.actions,
         noise: a.noise.then_some(NoiseConfig::EVALUATION),
         joint_speed_norm: a.joint_speed_norm,
+        suction_stiffness: a.suction_stiffness,
         perception: if p == "mapped" {
             Perception(
                 mapped
