@@ -122,3 +122,12 @@ fi
 # evaluation/validation-fusion-12k-l2.json) beside fusion-12k trained with the old law.
 "$BIN" eval --method heuristic,rrt-connect,learned --checkpoint policies/fusion-12k,policies/fusion-12k-l2 \
     --valid 600 --piles-dir .cache/eval-piles --json evaluation/table1-12k-l2.json
+# The suction joint as soft as the contacts, as the reference's constraint (2026-12-24):
+# the baselines, fusion-l2 (two seeds, trained with the rigid joint), fusion-contact-l2 (two
+# seeds, config/policy-fusion-contact-l2.toml, trained and chosen with the soft joint:
+# evaluation/validation-3k-fusion-contact-l2*.json) and fusion-b128-l2, with each joint.
+SOFT=policies/fusion-l2,policies/fusion-l2-seed1,policies/fusion-contact-l2,policies/fusion-contact-l2-seed1,policies/fusion-b128-l2
+for stiffness in contact rigid; do
+    "$BIN" eval --suction-stiffness "$stiffness" --method "$methods" --checkpoint "$SOFT" --valid 600 \
+        --piles-dir .cache/eval-piles --json "evaluation/table1-suction-$stiffness.json" --png "evaluation/table1-suction-$stiffness.png"
+done
