@@ -8,7 +8,9 @@ use sim::pile::{generate_pile, PileConfig};
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
-    let set = ObjectSetSpec::parse(&args[1]).and_then(|s| s.load()).expect("objects");
+    let set = ObjectSetSpec::parse(&args[1])
+        .and_then(|s| s.load())
+        .expect("objects");
     let n: u64 = args[2].parse().expect("count");
     let first: u64 = args.get(3).map_or(0, |s| s.parse().expect("first"));
     let cfg = PileConfig::default();
