@@ -101,6 +101,8 @@ data:
     joint_speed_norm = "l2"         # arm speed: 0.005 rad per physics step in the joint vector's
     #                               # Euclidean norm, as the reference's movej; "max": in the
     #                               # largest joint's (the law of the policies shipped before 2026-12-18)
+    suction_stiffness = "rigid"     # the suction joint: rapier's (errors corrected within a substep);
+    #                               # "contact": as soft as the contacts, as the reference's constraint
     # suction_max_force = 300.0     # a breaking suction (N); absent: the grasp holds, as
     #                               # in the reference; a drop ends the episode with -1
     # velocity_reward = 1.0         # the last step also gets minus the episode's velocity
