@@ -131,3 +131,7 @@ for stiffness in contact rigid; do
     "$BIN" eval --suction-stiffness "$stiffness" --method "$methods" --checkpoint "$SOFT" --valid 600 \
         --piles-dir .cache/eval-piles --json "evaluation/table1-suction-$stiffness.json" --png "evaluation/table1-suction-$stiffness.png"
 done
+if [ -d ../shared/ycb ]; then
+    "$BIN" eval --suction-stiffness contact --method "$methods" --checkpoint policies/fusion-b128-l2 \
+        --objects ../shared/ycb --valid 600 --piles-dir .cache/eval-piles-ycb --json evaluation/ycb-table1-suction-contact.json
+fi
