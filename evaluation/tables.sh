@@ -135,3 +135,5 @@ if [ -d ../shared/ycb ]; then
     "$BIN" eval --suction-stiffness contact --method "$methods" --checkpoint policies/fusion-b128-l2 \
         --objects ../shared/ycb --valid 600 --piles-dir .cache/eval-piles-ycb --json evaluation/ycb-table1-suction-contact.json
 fi
+"$BIN" eval --suction-stiffness contact --noise --method heuristic,rrt-connect,learned --checkpoint policies/fusion-b128-l2 \
+    --valid 600 --piles-dir .cache/eval-piles --json evaluation/table2-suction-contact.json
