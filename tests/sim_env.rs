@@ -522,6 +522,14 @@ fn heuristic_is_five_raises_then_home_and_extracts() {
     assert!((info.episode_return + info.translation).abs() < 1e-5);
 }
 
+/// Distance (m) from the tool tip to the held target's centre, in the
+/// episode in progress or just finished.
+fn target_offset(env: &PickingEnv) -> f64 {
+    let (poses, t) = env.object_poses().expect("an episode");
+    let tool = env.tool_pose().expect("an episode");
+    (poses[t].translation.vector.cast::<f64>() - tool.translation.vector).norm()
+}
+
 /// The held target stays with the tool through slow motions: on pile 9006
 /// Heuristic's raises were slow enough for rapier to put the target to sleep
 /// (2 s below 0.4 m/s; the joint to the kinematic arm does not wake it), and
@@ -531,15 +539,10 @@ fn heuristic_is_five_raises_then_home_and_extracts() {
 fn the_held_target_stays_with_the_tool_through_slow_motions() {
     let dir = tempfile::tempdir().unwrap();
     let mut env = env_in(dir.path(), EnvConfig::default());
-    let offset = |env: &PickingEnv| {
-        let (poses, t) = env.object_poses().expect("an episode");
-        let tool = env.tool_pose().expect("an episode");
-        (poses[t].translation.vector.cast::<f64>() - tool.translation.vector).norm()
-    };
     env.reset(9006).unwrap();
-    let at_grasp = offset(&env);
+    let at_grasp = target_offset(&env);
     let info = Baseline::Heuristic.run(&mut env, 9006).unwrap();
-    let at_end = offset(&env);
+    let at_end = target_offset(&env);
     assert!(
         (at_end - at_grasp).abs() < 0.01,
         "target {at_grasp:.3} m from the tool at the grasp, {at_end:.3} m at the end: {info:?}"
@@ -565,15 +568,10 @@ fn a_contact_soft_suction_holds_the_target_and_carries_what_rests_on_it() {
                 ..EnvConfig::default()
             },
         );
-        let offset = |env: &PickingEnv| {
-            let (poses, t) = env.object_poses().expect("an episode");
-            let tool = env.tool_pose().expect("an episode");
-            (poses[t].translation.vector.cast::<f64>() - tool.translation.vector).norm()
-        };
         env.reset(9005).unwrap();
-        let at_grasp = offset(&env);
+        let at_grasp = target_offset(&env);
         let info = Baseline::Heuristic.run(&mut env, 9005).unwrap();
-        let held = (offset(&env) - at_grasp).abs();
+        let held = (target_offset(&env) - at_grasp).abs();
         let (poses, t) = env.object_poses().unwrap();
         let highest_other = poses
             .iter()
