@@ -387,6 +387,35 @@ fn every_method_evaluates_on_the_same_valid_piles_and_table_and_json_agree() {
             );
         }
     }
+    // Every method against Heuristic pile by pile: on the same piles the
+    // mean of the differences is the difference of the means.
+    let h = rows.iter().find(|r| r["method"] == "heuristic").unwrap();
+    testkit::assert_contains(
+        &stdout,
+        &["| method | translation minus Heuristic (m) | change |"],
+    );
+    for r in rows {
+        let p = &r["vs_heuristic"];
+        assert_eq!(p["piles"].as_u64(), Some(4), "{r}");
+        let d = |k: &str| r[k]["mean"].as_f64().unwrap() - h[k]["mean"].as_f64().unwrap();
+        for k in ["translation", "velocity"] {
+            let paired = p[k]["mean"].as_f64().unwrap();
+            assert!(
+                (paired - d(k)).abs() < 1e-5,
+                "{k}: {paired} vs {} in {r}",
+                d(k)
+            );
+        }
+        if r["method"] != "heuristic" {
+            let method = r["method"].as_str().unwrap();
+            let row = format!(
+                "| {method} | {:+.3} ± {:.3} |",
+                p["translation"]["mean"].as_f64().unwrap(),
+                p["translation"]["ci95"].as_f64().unwrap()
+            );
+            testkit::assert_contains(&stdout, &[&row]);
+        }
+    }
     assert!(rows[3]["method"]
         .as_str()
         .unwrap()

@@ -76,6 +76,53 @@ impl PhaseStats {
     }
 }
 
+/// One method against another on the piles both finished: the per-pile
+/// differences (this method minus the other; a negative mean moved the
+/// other objects less) and the relative change of the means.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct Paired {
+    /// Piles in the comparison.
+    pub piles: usize,
+    pub translation: Stat,
+    pub velocity: Stat,
+    /// (mean - other's mean) / other's mean over those piles (0 when the
+    /// other's mean is 0).
+    pub translation_change: f64,
+    pub velocity_change: f64,
+}
+
+impl Paired {
+    /// `a` against `b`, pile by pile over the seeds both have an episode
+    /// on; `None` when they share none.
+    pub fn of(a: &EvalSummary, b: &EvalSummary) -> Option<Self> {
+        let theirs: BTreeMap<u64, &EpisodeInfo> = b.results.iter().map(|r| (r.seed, r)).collect();
+        let pairs: Vec<(&EpisodeInfo, &EpisodeInfo)> = a
+            .results
+            .iter()
+            .filter_map(|r| theirs.get(&r.seed).map(|o| (r, *o)))
+            .collect();
+        if pairs.is_empty() {
+            return None;
+        }
+        let side = |f: fn(&EpisodeInfo) -> f32| {
+            let d: Vec<f64> = pairs.iter().map(|(x, y)| (f(x) - f(y)) as f64).collect();
+            let base = pairs.iter().map(|(_, y)| f(y) as f64).sum::<f64>() / pairs.len() as f64;
+            let diff = Stat::of(&d);
+            let change = if base == 0.0 { 0.0 } else { diff.mean / base };
+            (diff, change)
+        };
+        let (translation, translation_change) = side(|r| r.translation);
+        let (velocity, velocity_change) = side(|r| r.velocity);
+        Some(Self {
+            piles: pairs.len(),
+            translation,
+            velocity,
+            translation_change,
+            velocity_change,
+        })
+    }
+}
+
 /// The outcome of one evaluation run.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct EvalSummary {
@@ -107,6 +154,9 @@ pub struct EvalSummary {
     /// the same piles (set by [`restrict_to_common`] when Heuristic is among
     /// the methods): its lower disturbance is then not evidence of safety.
     pub extracts_less_than_heuristic: Option<bool>,
+    /// This method against Heuristic, pile by pile (set with
+    /// `extracts_less_than_heuristic`).
+    pub vs_heuristic: Option<Paired>,
     /// Fraction of episodes where a planner found no path (RRT-Connect).
     pub fallback_rate: f64,
     /// Wall time of the run (s) and per episode (s).
@@ -232,6 +282,7 @@ impl EvalSummary {
             target_out_rate: rate(|r| r.target_out),
             suction_lost_rate: rate(|r| r.suction_lost),
             extracts_less_than_heuristic: None,
+            vs_heuristic: None,
             fallback_rate: rate(|r| r.planner_fallback),
             seconds,
             seconds_per_episode: seconds / piles_requested.max(1) as f64,
@@ -324,13 +375,10 @@ pub fn restrict_to_common(summaries: &mut [EvalSummary], count: Option<usize>) -
             s.seconds,
         );
     }
-    if let Some(h) = summaries
-        .iter()
-        .find(|s| s.method == "heuristic")
-        .map(|s| s.target_out_rate)
-    {
+    if let Some(h) = summaries.iter().find(|s| s.method == "heuristic").cloned() {
         for s in summaries.iter_mut() {
-            s.extracts_less_than_heuristic = Some(s.target_out_rate < h);
+            s.extracts_less_than_heuristic = Some(s.target_out_rate < h.target_out_rate);
+            s.vs_heuristic = Paired::of(s, &h);
         }
     }
     common
@@ -427,6 +475,37 @@ pub fn markdown_table(summaries: &[EvalSummary]) -> String {
         ));
     }
     s
+}
+
+/// A markdown table of every method against Heuristic on the same piles
+/// ([`EvalSummary::vs_heuristic`]), or `None` when Heuristic was not run.
+pub fn heuristic_table(summaries: &[EvalSummary]) -> Option<String> {
+    let h = summaries.iter().find(|s| s.method == "heuristic")?;
+    let mut s = format!(
+        "| method | translation minus Heuristic (m) | change | velocity minus Heuristic (m/s) | change | extracted (Heuristic {:.1} %) |\n\
+         |---|---|---|---|---|---|\n",
+        100.0 * h.target_out_rate
+    );
+    for e in summaries.iter().filter(|e| e.method != "heuristic") {
+        let Some(p) = &e.vs_heuristic else { continue };
+        s.push_str(&format!(
+            "| {} | {:+.3} ± {:.3} | {:+.1} % | {:+.3} ± {:.3} | {:+.1} % | {:.1} %{} |\n",
+            e.method,
+            p.translation.mean,
+            p.translation.ci95,
+            100.0 * p.translation_change,
+            p.velocity.mean,
+            p.velocity.ci95,
+            100.0 * p.velocity_change,
+            100.0 * e.target_out_rate,
+            if e.extracts_less_than_heuristic == Some(true) {
+                " (below Heuristic)"
+            } else {
+                ""
+            },
+        ));
+    }
+    Some(s)
 }
 
 /// A markdown table of where each summary's translation and velocity came
@@ -575,6 +654,31 @@ mod tests {
         assert_eq!(json["target_out_rate"], 0.5);
         assert_eq!(json["suction_lost_rate"], 0.5);
         assert_eq!(json["extracts_less_than_heuristic"], true);
+        // Paired over piles 1 and 3: 0.1 - 0.5 each, velocity twice that.
+        let p = s[1].vs_heuristic.unwrap();
+        assert_eq!(p.piles, 2);
+        assert!((p.translation.mean + 0.4).abs() < 1e-6, "{p:?}");
+        assert!(p.translation.ci95.abs() < 1e-6);
+        assert!((p.velocity.mean + 0.8).abs() < 1e-6);
+        assert!((p.translation_change + 0.8).abs() < 1e-6);
+        assert!((p.velocity_change + 0.8).abs() < 1e-6);
+        assert_eq!(s[0].vs_heuristic.unwrap().translation, Stat::default());
+        assert!(
+            (json["vs_heuristic"]["translation"]["mean"]
+                .as_f64()
+                .unwrap()
+                + 0.4)
+                .abs()
+                < 1e-6
+        );
+        let vs = heuristic_table(&s).unwrap();
+        assert!(vs.contains("extracted (Heuristic 100.0 %)"), "{vs}");
+        assert!(
+            vs.contains("| learned:x@1 | -0.400 ± 0.000 | -80.0 % | -0.800 ± 0.000 | -80.0 % | 50.0 % (below Heuristic) |"),
+            "{vs}"
+        );
+        assert!(!vs.contains("| heuristic |"), "{vs}");
+        assert_eq!(heuristic_table(&s[1..]), None);
     }
 
     #[test]

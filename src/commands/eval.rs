@@ -7,7 +7,7 @@ use clap::Args;
 use fleet::compare::{compare, Comparison, Method, Piles};
 use sim::actions::ActionSetKind;
 use sim::baselines::Baseline;
-use sim::eval::{markdown_table, phase_table, EvalSummary};
+use sim::eval::{heuristic_table, markdown_table, phase_table, EvalSummary};
 use sim::observation::NoiseConfig;
 use sim::perception::Perception;
 use sim::pile::{PileCache, PileConfig};
@@ -213,6 +213,12 @@ pub(crate) fn eval(a: EvalArgs) -> Result<()> {
         perceptions.join(", ")
     );
     print!("{}", markdown_table(&summaries));
+    if let Some(vs) = heuristic_table(&summaries) {
+        print!(
+            "\nAgainst Heuristic, pile by pile on the same piles (method minus Heuristic, \
+             mean ± 95 %; change relative to Heuristic's mean):\n\n{vs}"
+        );
+    }
     print!(
         "\nWhere the other objects moved (per-episode means over the same piles; \
          velocity: the peak speeds reached in each part):\n\n{}",
