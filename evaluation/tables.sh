@@ -117,6 +117,17 @@ if [ -d ../shared/ycb ]; then
     "$BIN" eval --method "$methods" --checkpoint policies/fusion-b128,policies/fusion-b128-l2 \
         --objects ../shared/ycb --valid 600 --piles-dir .cache/eval-piles-ycb --json evaluation/ycb-table1-b128-l2.json
 fi
+# Its second seed (2026-12-24, second session: --seed 1, chosen on the validation piles:
+# evaluation/validation-fusion-b128-l2-seed1.json) beside seed 0 and fusion-b128.
+B128L2=policies/fusion-b128,policies/fusion-b128-l2,policies/fusion-b128-l2-seed1
+"$BIN" eval --method "$methods" --checkpoint "$B128L2" \
+    --valid 600 --piles-dir .cache/eval-piles --json evaluation/table1-b128-l2-seeds.json --png evaluation/table1-b128-l2-seeds.png
+"$BIN" eval --method heuristic,rrt-connect,learned --checkpoint "$B128L2" \
+    --valid 600 --noise --piles-dir .cache/eval-piles --json evaluation/table2-b128-l2-seeds.json
+if [ -d ../shared/ycb ]; then
+    "$BIN" eval --method "$methods" --checkpoint "$B128L2" \
+        --objects ../shared/ycb --valid 600 --piles-dir .cache/eval-piles-ycb --json evaluation/ycb-table1-b128-l2-seeds.json
+fi
 # The exact fusion at batch 32 and 12 000 iterations trained with the reference's arm speed
 # (config/policy-fusion-12k-l2.toml, one seed, chosen on the validation piles:
 # evaluation/validation-fusion-12k-l2.json) beside fusion-12k trained with the old law.
