@@ -148,3 +148,19 @@ if [ -d ../shared/ycb ]; then
 fi
 "$BIN" eval --suction-stiffness contact --noise --method heuristic,rrt-connect,learned --checkpoint policies/fusion-b128-l2 \
     --valid 600 --piles-dir .cache/eval-piles --json evaluation/table2-suction-contact.json
+# The exact fusion at batch 128 and 12 000 iterations trained with the contact-soft suction
+# (config/policy-fusion-b128-contact-l2.toml, one seed, chosen on the validation piles with that
+# joint: evaluation/validation-fusion-b128-contact-l2.json) beside fusion-b128-l2's two seeds
+# (trained with the rigid joint), evaluated with the soft joint: without and with pose noise,
+# on the YCB meshes; and with the rigid joint (its baselines and seeds are table1-b128-l2-seeds).
+B128C=policies/fusion-b128-l2,policies/fusion-b128-l2-seed1,policies/fusion-b128-contact-l2
+"$BIN" eval --suction-stiffness contact --method "$methods" --checkpoint "$B128C" --valid 600 \
+    --piles-dir .cache/eval-piles --json evaluation/table1-b128-contact.json --png evaluation/table1-b128-contact.png
+"$BIN" eval --suction-stiffness contact --noise --method heuristic,rrt-connect,learned --checkpoint "$B128C" --valid 600 \
+    --piles-dir .cache/eval-piles --json evaluation/table2-b128-contact.json
+if [ -d ../shared/ycb ]; then
+    "$BIN" eval --suction-stiffness contact --method "$methods" --checkpoint "$B128C" \
+        --objects ../shared/ycb --valid 600 --piles-dir .cache/eval-piles-ycb --json evaluation/ycb-table1-b128-contact.json
+fi
+"$BIN" eval --method heuristic,learned --checkpoint policies/fusion-b128-contact-l2 --valid 600 \
+    --piles-dir .cache/eval-piles --json evaluation/table1-b128-contact-rigid.json
