@@ -420,6 +420,39 @@ fn every_method_evaluates_on_the_same_valid_piles_and_table_and_json_agree() {
         .as_str()
         .unwrap()
         .starts_with("learned:fusion-lite@"));
+    // evaluation/paired.py (the seeds' means in EVALUATION.md) gives the
+    // JSON's paired numbers for one row against Heuristic.
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/evaluation/paired.py");
+    let out = std::process::Command::new("python3")
+        .args([script, json.to_str().unwrap(), "fusion-lite", "heuristic"])
+        .output()
+        .expect("python3 runs");
+    let printed = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{printed}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for k in ["translation", "velocity"] {
+        let line = printed
+            .lines()
+            .find(|l| l.starts_with(&format!("{k}: ")))
+            .unwrap_or_else(|| panic!("no {k} in {printed}"));
+        let nums: Vec<f64> = line[k.len() + 2..]
+            .split([' ', '±'])
+            .filter_map(|w| w.parse().ok())
+            .take(2)
+            .collect();
+        let p = &rows[3]["vs_heuristic"][k];
+        for (got, want) in nums.iter().zip([&p["mean"], &p["ci95"]]) {
+            assert!(
+                (got - want.as_f64().unwrap()).abs() < 1.5e-3,
+                "{line} against {p}"
+            );
+        }
+        assert_eq!(nums.len(), 2, "{line}");
+        testkit::assert_contains(line, &["over 4 piles"]);
+    }
     let fallback = rows[2]["fallback_rate"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&fallback));
     let bytes = std::fs::read(&png).unwrap();
