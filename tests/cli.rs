@@ -443,6 +443,7 @@ fn every_method_evaluates_on_the_same_valid_piles_and_table_and_json_agree() {
             .filter_map(|w| w.parse().ok())
             .take(2)
             .collect();
+        assert_eq!(nums.len(), 2, "{line}");
         let p = &rows[3]["vs_heuristic"][k];
         for (got, want) in nums.iter().zip([&p["mean"], &p["ci95"]]) {
             assert!(
@@ -450,7 +451,6 @@ fn every_method_evaluates_on_the_same_valid_piles_and_table_and_json_agree() {
                 "{line} against {p}"
             );
         }
-        assert_eq!(nums.len(), 2, "{line}");
         testkit::assert_contains(line, &["over 4 piles"]);
     }
     let fallback = rows[2]["fallback_rate"].as_f64().unwrap();

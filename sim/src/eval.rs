@@ -375,10 +375,17 @@ pub fn restrict_to_common(summaries: &mut [EvalSummary], count: Option<usize>) -
             s.seconds,
         );
     }
-    if let Some(h) = summaries.iter().find(|s| s.method == "heuristic").cloned() {
-        for s in summaries.iter_mut() {
-            s.extracts_less_than_heuristic = Some(s.target_out_rate < h.target_out_rate);
-            s.vs_heuristic = Paired::of(s, &h);
+    if let Some(h) = summaries.iter().position(|s| s.method == "heuristic") {
+        let against: Vec<(bool, Option<Paired>)> = summaries
+            .iter()
+            .map(|s| {
+                let h = &summaries[h];
+                (s.target_out_rate < h.target_out_rate, Paired::of(s, h))
+            })
+            .collect();
+        for (s, (below, paired)) in summaries.iter_mut().zip(against) {
+            s.extracts_less_than_heuristic = Some(below);
+            s.vs_heuristic = paired;
         }
     }
     common
