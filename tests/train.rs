@@ -255,6 +255,63 @@ fn a_learner_and_an_actor_process_train_and_resume() {
         .cloned()
         .fold(0.0, f64::max);
     assert!(inserts[first_of_second] >= before, "{inserts:?}");
+
+    // A new run started from that run's last checkpoint goes on from its
+    // iteration with an empty replay buffer.
+    let from = run.join("checkpoints/ckpt-0000000250");
+    let other = dir.path().join("other");
+    let init = |run_dir: &Path, iterations: &str| {
+        let (mut child, err) = spawn_train(
+            &cfg,
+            &[
+                "--init-from",
+                from.to_str().unwrap(),
+                "--run-dir",
+                run_dir.to_str().unwrap(),
+                "--iterations",
+                iterations,
+            ],
+            Stdio::piped(),
+        );
+        let log: Vec<String> = err.map(|l| l.unwrap()).collect();
+        let ok = child.wait().unwrap().success();
+        (ok, child, log)
+    };
+    let (ok, _, log) = init(&other, "250");
+    assert!(!ok, "{}", log.join("\n"));
+    testkit::assert_contains(&log.join("\n"), &["iteration 250", "nothing to train"]);
+    assert!(!other.join("checkpoints/ckpt-0000000250").exists());
+    let (ok, _, log) = init(&run, "300");
+    assert!(!ok, "{}", log.join("\n"));
+    testkit::assert_contains(&log.join("\n"), &["already holds checkpoint", "resumes"]);
+    let (ok, mut child, log) = init(&other, "300");
+    let mut out = String::new();
+    child
+        .stdout
+        .take()
+        .unwrap()
+        .read_to_string(&mut out)
+        .unwrap();
+    assert!(ok, "{}", log.join("\n"));
+    testkit::assert_contains(
+        &log.join("\n"),
+        &["(iteration 250) with an empty replay buffer"],
+    );
+    testkit::assert_contains(&out, &["it 300 "]);
+    let rows = fleet::read_metrics(&other).unwrap();
+    let started = column(&rows, "started_at");
+    assert_eq!(*started.last().unwrap(), 250.0, "{started:?}");
+    // Rows written before the learner first reported carry no iteration yet.
+    assert!(
+        started.iter().all(|s| [0.0, 250.0].contains(s)),
+        "{started:?}"
+    );
+    assert!(other.join("checkpoints/ckpt-0000000300/DONE").is_file());
+    let inserts = column(&rows, "replay_inserts");
+    assert!(
+        inserts[0] < before,
+        "{inserts:?} (the first run had {before})"
+    );
 }
 
 #[test]

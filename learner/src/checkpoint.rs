@@ -150,3 +150,47 @@ pub fn load(path: &Path, device: Device) -> Result<Dqn> {
     dqn.iteration = state.iteration;
     Ok(dqn)
 }
+
+/// Starts the run whose checkpoints go to `dir` from the checkpoint `from`
+/// (a shipped policy, say): `from` is loaded and checked (complete, readable,
+/// holding the network `net`) and written into `dir` as its first
+/// checkpoint, networks, optimizer state and iteration unchanged, so the
+/// learner resumes from it. Refuses a `dir` that already holds a complete
+/// checkpoint, since the run would resume from that one instead, and a
+/// `from` at or past `iterations` (the run's last; 0: no last), which would
+/// leave nothing to train. Returns the iteration of `from`. Blocking.
+pub fn start_from(
+    dir: &Path,
+    from: &Path,
+    net: NetConfig,
+    iterations: u64,
+    keep: usize,
+) -> Result<u64> {
+    if let Some(p) = latest(dir)? {
+        return Err(LearnerError::Config(format!(
+            "{} already holds checkpoint {}: the run resumes from it; \
+             start from {} in another run directory",
+            dir.display(),
+            p.display(),
+            from.display()
+        )));
+    }
+    let dqn = load(from, Device::Cpu)?;
+    if *dqn.online.config() != net {
+        return Err(LearnerError::Config(format!(
+            "checkpoint {} holds another network ({:?}) than the config ({net:?})",
+            from.display(),
+            dqn.online.config()
+        )));
+    }
+    if iterations != 0 && dqn.iteration >= iterations {
+        return Err(LearnerError::Config(format!(
+            "checkpoint {} is at iteration {}, not below the run's last ({iterations}): \
+             nothing to train",
+            from.display(),
+            dqn.iteration
+        )));
+    }
+    save(dir, &dqn, keep)?;
+    Ok(dqn.iteration)
+}

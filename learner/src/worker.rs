@@ -240,6 +240,9 @@ pub fn run(
         qnet::blob::encode(&dqn.online, dqn.iteration),
     );
     st.published_at_unix_s = unix_now();
+    // Reported before the first batch, which waits for the replay buffer to
+    // fill: a resumed run shows its iteration from the start.
+    on_status(&st);
     let save = |dqn: &Dqn| crate::checkpoint::save(checkpoint_dir, dqn, cfg.keep_checkpoints);
     let mut c = BlockingClient::connect(replay, client)?;
     let timeout = Duration::from_secs_f64(cfg.sample_timeout_s);

@@ -350,3 +350,40 @@ fn the_target_precision_is_fp32_unless_bf16_is_asked_and_possible() {
     assert_eq!(cfg("bf16").unwrap().target_precision, TargetPrecision::Bf16);
     assert!(cfg("fp16").is_err());
 }
+
+#[test]
+fn a_run_starts_from_another_runs_checkpoint_only_where_that_is_meant() {
+    let mut rng = seeded(13);
+    let net = NetConfig::new(ModelKind::Pose, ActionSetKind::Paper);
+    let mut dqn = cpu_dqn(net, DqnConfig::default());
+    let (obs, next, ar) = transitions(&mut rng, 8, 729);
+    for _ in 0..2 {
+        dqn.update(&batch(&obs, &next, &ar, &dqn)).unwrap();
+    }
+    let shipped = tempfile::tempdir().unwrap();
+    let from = checkpoint::save(shipped.path(), &dqn, 1).unwrap();
+
+    // Into an empty run: the same networks, optimizer state and iteration.
+    let run = tempfile::tempdir().unwrap();
+    let dir = run.path().join("checkpoints");
+    assert_eq!(checkpoint::start_from(&dir, &from, net, 10, 3).unwrap(), 2);
+    let back = checkpoint::load(&checkpoint::latest(&dir).unwrap().unwrap(), Device::Cpu).unwrap();
+    assert_eq!((back.iteration, back.adam.step), (2, 2));
+    assert_eq!(blob::encode(&back.online, 0), blob::encode(&dqn.online, 0));
+    assert_eq!(blob::encode(&back.target, 0), blob::encode(&dqn.target, 0));
+
+    // Refused: a run that has checkpoints of its own, another network,
+    // nothing left to train, an incomplete checkpoint; none writes anything.
+    let e = checkpoint::start_from(&dir, &from, net, 10, 3).unwrap_err();
+    testkit::assert_contains(&e.to_string(), &["already holds checkpoint", "resumes"]);
+    let fresh = run.path().join("fresh");
+    let fusion = NetConfig::new(ModelKind::Fusion, ActionSetKind::Paper);
+    let e = checkpoint::start_from(&fresh, &from, fusion, 10, 3).unwrap_err();
+    testkit::assert_contains(&e.to_string(), &["another network"]);
+    let e = checkpoint::start_from(&fresh, &from, net, 2, 3).unwrap_err();
+    testkit::assert_contains(&e.to_string(), &["iteration 2", "nothing to train"]);
+    std::fs::remove_file(from.join("DONE")).unwrap();
+    let e = checkpoint::start_from(&fresh, &from, net, 10, 3).unwrap_err();
+    testkit::assert_contains(&e.to_string(), &["DONE"]);
+    assert!(checkpoint::list(&fresh).unwrap().is_empty());
+}

@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use clap::Args;
 
 use crate::commands::common::*;
@@ -14,6 +14,12 @@ pub(crate) struct TrainArgs {
     /// Override `actors`.
     #[arg(long, env = "SAFEPICKING_ACTORS")]
     actors: Option<usize>,
+    /// Start a new run from this learner checkpoint (`ckpt-N` directory,
+    /// a shipped policy's for one): its networks, optimizer state and
+    /// iteration, with an empty replay buffer, up to `--iterations`. The run
+    /// directory must hold no checkpoint yet.
+    #[arg(long, value_name = "CKPT_DIR")]
+    init_from: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -123,12 +129,28 @@ pub(crate) fn soak(a: SoakArgs) -> Result<()> {
     Ok(())
 }
 
+/// Writes the checkpoint `from` into the run directory as its first one.
+fn start_from(cfg: &fleet::TrainConfig, from: &std::path::Path) -> Result<()> {
+    let l = &cfg.learner;
+    let dir = cfg.run_dir.join("checkpoints");
+    let it = learner::checkpoint::start_from(&dir, from, l.net(), l.iterations, l.keep_checkpoints)
+        .with_context(|| format!("--init-from {}", from.display()))?;
+    eprintln!(
+        "starting from {} (iteration {it}) with an empty replay buffer",
+        from.display()
+    );
+    Ok(())
+}
+
 pub(crate) fn train(a: TrainArgs) -> Result<()> {
     let mut cfg = a.experiment.load()?;
     if let Some(n) = a.actors {
         cfg.actors = n;
     }
     cfg.validate()?;
+    if let Some(from) = &a.init_from {
+        start_from(&cfg, from)?;
+    }
     install_stop_handlers()?;
     let exe = std::env::current_exe()?;
     eprintln!(
