@@ -152,7 +152,8 @@ pub fn load(path: &Path, device: Device) -> Result<Dqn> {
 }
 
 /// Starts the run whose checkpoints go to `dir` from the checkpoint `from`
-/// (a shipped policy, say): `from` is loaded and checked (complete, readable,
+/// (a `ckpt-N` directory, or a directory of them such as a shipped policy's,
+/// whose newest is taken): it is loaded and checked (complete, readable,
 /// holding the network `net`) and written into `dir` as its first
 /// checkpoint, networks, optimizer state and iteration unchanged, so the
 /// learner resumes from it. Refuses a `dir` that already holds a complete
@@ -175,6 +176,12 @@ pub fn start_from(
             from.display()
         )));
     }
+    let newest = if ckptdir::is_complete(from) {
+        None
+    } else {
+        latest(from)?
+    };
+    let from = newest.as_deref().unwrap_or(from);
     let dqn = load(from, Device::Cpu)?;
     if *dqn.online.config() != net {
         return Err(LearnerError::Config(format!(

@@ -367,6 +367,12 @@ fn a_run_starts_from_another_runs_checkpoint_only_where_that_is_meant() {
     let run = tempfile::tempdir().unwrap();
     let dir = run.path().join("checkpoints");
     assert_eq!(checkpoint::start_from(&dir, &from, net, 10, 3).unwrap(), 2);
+    // A directory of checkpoints stands for its newest.
+    let other = run.path().join("other");
+    assert_eq!(
+        checkpoint::start_from(&other, shipped.path(), net, 10, 3).unwrap(),
+        2
+    );
     let back = checkpoint::load(&checkpoint::latest(&dir).unwrap().unwrap(), Device::Cpu).unwrap();
     assert_eq!((back.iteration, back.adam.step), (2, 2));
     assert_eq!(blob::encode(&back.online, 0), blob::encode(&dqn.online, 0));
