@@ -164,3 +164,13 @@ if [ -d ../shared/ycb ]; then
 fi
 "$BIN" eval --method heuristic,learned --checkpoint policies/fusion-b128-contact-l2 --valid 600 \
     --piles-dir .cache/eval-piles --json evaluation/table1-b128-contact-rigid.json
+# The exact fusion at batch 128 taken on from fusion-b128-l2's 12 000 iterations to 18 000
+# (2026-12-24, third session: config/policy-fusion-b128-18k-l2.toml with --init-from
+# policies/fusion-b128-l2, chosen on the validation piles:
+# evaluation/validation-fusion-b128-18k-l2.json) beside the two 12 000-iteration seeds;
+# without and with pose noise.
+B128X=policies/fusion-b128-l2,policies/fusion-b128-l2-seed1,policies/fusion-b128-18k-l2
+"$BIN" eval --method "$methods" --checkpoint "$B128X" --valid 600 \
+    --piles-dir .cache/eval-piles --json evaluation/table1-b128-18k-l2.json --png evaluation/table1-b128-18k-l2.png
+"$BIN" eval --method heuristic,rrt-connect,learned --checkpoint "$B128X" --valid 600 --noise \
+    --piles-dir .cache/eval-piles --json evaluation/table2-b128-18k-l2.json
