@@ -16,9 +16,9 @@ pub(crate) struct TrainArgs {
     actors: Option<usize>,
     /// Start a new run from this learner checkpoint (a `ckpt-N` directory,
     /// or a directory of them such as `policies/NAME`, whose newest is
-    /// taken): its networks, optimizer state and
-    /// iteration, with an empty replay buffer, up to `--iterations`. The run
-    /// directory must hold no checkpoint yet.
+    /// taken): its networks, optimizer state and iteration, with an empty
+    /// replay buffer, up to `--iterations`. The run directory must hold no
+    /// checkpoint yet.
     #[arg(long, value_name = "CKPT_DIR")]
     init_from: Option<PathBuf>,
 }
