@@ -168,9 +168,13 @@ fi
 # (2026-12-24, third session: config/policy-fusion-b128-18k-l2.toml with --init-from
 # policies/fusion-b128-l2, chosen on the validation piles:
 # evaluation/validation-fusion-b128-18k-l2.json) beside the two 12 000-iteration seeds;
-# without and with pose noise.
+# without and with pose noise, and on the seven YCB meshes.
 B128X=policies/fusion-b128-l2,policies/fusion-b128-l2-seed1,policies/fusion-b128-18k-l2
 "$BIN" eval --method "$methods" --checkpoint "$B128X" --valid 600 \
     --piles-dir .cache/eval-piles --json evaluation/table1-b128-18k-l2.json --png evaluation/table1-b128-18k-l2.png
 "$BIN" eval --method heuristic,rrt-connect,learned --checkpoint "$B128X" --valid 600 --noise \
     --piles-dir .cache/eval-piles --json evaluation/table2-b128-18k-l2.json
+if [ -d ../shared/ycb ]; then
+    "$BIN" eval --method "$methods" --checkpoint "$B128X" \
+        --objects ../shared/ycb --valid 600 --piles-dir .cache/eval-piles-ycb --json evaluation/ycb-table1-b128-18k-l2.json
+fi
