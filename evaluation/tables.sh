@@ -174,6 +174,13 @@ B128X=policies/fusion-b128-l2,policies/fusion-b128-l2-seed1,policies/fusion-b128
     --piles-dir .cache/eval-piles --json evaluation/table1-b128-18k-l2.json --png evaluation/table1-b128-18k-l2.png
 "$BIN" eval --method heuristic,rrt-connect,learned --checkpoint "$B128X" --valid 600 --noise \
     --piles-dir .cache/eval-piles --json evaluation/table2-b128-18k-l2.json
+# Its two unchosen checkpoints on the test piles, for the record (runs/... is not shipped: the
+# run directory of `safepicking train --config config/policy-fusion-b128-18k-l2.toml --init-from ...`).
+if [ -d runs/policy-fusion-b128-18k-l2/checkpoints ]; then
+    C=runs/policy-fusion-b128-18k-l2/checkpoints
+    "$BIN" eval --method heuristic,learned --checkpoint "$C/ckpt-0000017000,$C/ckpt-0000018000" --valid 600 \
+        --piles-dir .cache/eval-piles --json evaluation/table1-b128-18k-l2-unchosen.json
+fi
 if [ -d ../shared/ycb ]; then
     "$BIN" eval --method "$methods" --checkpoint "$B128X" \
         --objects ../shared/ycb --valid 600 --piles-dir .cache/eval-piles-ycb --json evaluation/ycb-table1-b128-18k-l2.json
