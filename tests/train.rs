@@ -261,7 +261,7 @@ fn a_learner_and_an_actor_process_train_and_resume() {
     let from = run.join("checkpoints/ckpt-0000000250");
     let other = dir.path().join("other");
     let init = |run_dir: &Path, iterations: &str| {
-        let (mut child, err) = spawn_train(
+        let (child, err) = spawn_train(
             &cfg,
             &[
                 "--init-from",
@@ -274,25 +274,19 @@ fn a_learner_and_an_actor_process_train_and_resume() {
             Stdio::piped(),
         );
         let log: Vec<String> = err.map(|l| l.unwrap()).collect();
-        let ok = child.wait().unwrap().success();
-        (ok, child, log)
+        (child, log)
     };
-    let (ok, _, log) = init(&other, "250");
-    assert!(!ok, "{}", log.join("\n"));
-    testkit::assert_contains(&log.join("\n"), &["iteration 250", "nothing to train"]);
+    // Refused: nothing left to train, and a run directory with checkpoints.
+    let refused = |run_dir: &Path, iterations: &str, want: &[&str]| {
+        let (mut child, log) = init(run_dir, iterations);
+        assert!(!child.wait().unwrap().success(), "{}", log.join("\n"));
+        testkit::assert_contains(&log.join("\n"), want);
+    };
+    refused(&other, "250", &["iteration 250", "nothing to train"]);
     assert!(!other.join("checkpoints/ckpt-0000000250").exists());
-    let (ok, _, log) = init(&run, "300");
-    assert!(!ok, "{}", log.join("\n"));
-    testkit::assert_contains(&log.join("\n"), &["already holds checkpoint", "resumes"]);
-    let (ok, mut child, log) = init(&other, "300");
-    let mut out = String::new();
-    child
-        .stdout
-        .take()
-        .unwrap()
-        .read_to_string(&mut out)
-        .unwrap();
-    assert!(ok, "{}", log.join("\n"));
+    refused(&run, "300", &["already holds checkpoint", "resumes"]);
+    let (mut child, log) = init(&other, "300");
+    let out = finish(&mut child, &log);
     testkit::assert_contains(
         &log.join("\n"),
         &["(iteration 250) with an empty replay buffer"],
