@@ -198,3 +198,8 @@ if [ -d ../shared/ycb ]; then
     "$BIN" eval --method "$methods" --checkpoint "$B128N" \
         --objects ../shared/ycb --valid 600 --piles-dir .cache/eval-piles-ycb --json evaluation/ycb-table1-b128-networks-l2.json
 fi
+# The Raw-only network at batch 32 and 12 000 iterations trained with the reference's arm speed
+# (config/policy-conv-l2.toml, chosen on validation: evaluation/validation-conv-l2.json) beside
+# the old-law policies/conv.
+"$BIN" eval --method heuristic,learned --checkpoint policies/conv,policies/conv-l2 --valid 600 \
+    --piles-dir .cache/eval-piles --json evaluation/table1-conv-l2.json
