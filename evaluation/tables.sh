@@ -203,5 +203,7 @@ fi
 # the old-law policies/conv.
 "$BIN" eval --method heuristic,learned --checkpoint policies/conv,policies/conv-l2 --valid 600 \
     --piles-dir .cache/eval-piles --json evaluation/table1-conv-l2.json
+# fusion-lite the same way (config/policy-fusion-lite-l2.toml, evaluation/validation-fusion-lite-l2.json)
+# beside the old-law policies/fusion-lite.
 "$BIN" eval --method heuristic,learned --checkpoint policies/fusion-lite,policies/fusion-lite-l2 --valid 600 \
     --piles-dir .cache/eval-piles --json evaluation/table1-fusion-lite-l2.json
