@@ -1,8 +1,9 @@
 //! Times pile generation alone (seeds FIRST..FIRST+COUNT, one thread) and
 //! prints a checksum of the piles, so that two builds of the simulator
 //! (profiles, codegen settings) can be compared on speed and checked to
-//! compute the same piles.
-//! `cargo run -p sim --example pile_time -- OBJECTS COUNT [FIRST]`
+//! compute the same piles. With OUT_DIR it also writes each pile there
+//! (`SEED.bin`), for `rest_steps` to measure their stability.
+//! `cargo run -p sim --example pile_time -- OBJECTS COUNT [FIRST [OUT_DIR]]`
 use sim::objects::ObjectSetSpec;
 use sim::pile::{generate_pile, PileConfig};
 
@@ -15,11 +16,17 @@ fn main() {
     let first: u64 = args.get(3).map_or(0, |s| s.parse().expect("first"));
     let cfg = PileConfig::default();
     let t = std::time::Instant::now();
-    let mut sum = 0u32;
+    // One CRC over every pile's bytes without its own trailing CRC (a CRC of
+    // data followed by its CRC is the same constant for any data).
+    let mut sum = crc32fast::Hasher::new();
     let mut steps = 0u64;
     for seed in first..first + n {
         let p = generate_pile(&set, seed, &cfg).expect("pile");
-        sum = sum.wrapping_add(crc32fast::hash(&p.encode()));
+        let bytes = p.encode();
+        if let Some(d) = args.get(4) {
+            std::fs::write(format!("{d}/{seed:05}.bin"), &bytes).expect("write the pile");
+        }
+        sum.update(&bytes[..bytes.len() - 4]);
         steps += p.physics_steps as u64;
     }
     let s = t.elapsed().as_secs_f64();
@@ -27,6 +34,7 @@ fn main() {
         "{:.3} s/pile, {} steps/pile, {:.0} steps/s, checksum {sum:08x}",
         s / n as f64,
         steps / n,
-        steps as f64 / s
+        steps as f64 / s,
+        sum = sum.finalize()
     );
 }
