@@ -187,9 +187,10 @@ if [ -d ../shared/ycb ]; then
 fi
 # The three inputs at batch 128 and 12 000 iterations, all trained with the reference's arm speed
 # (2026-12-24, fourth session: config/policy-pose-b128-l2.toml, config/policy-conv-b128-l2.toml and
-# conv's --seed 1, each chosen on the validation piles: evaluation/validation-{pose,conv}-b128-l2*.json)
+# conv's --seed 1; fifth session: pose's --seed 1; each chosen on the validation piles:
+# evaluation/validation-{pose,conv}-b128-l2*.json)
 # beside fusion-b128-l2's two seeds: without and with pose noise, and on the seven YCB meshes.
-B128N=policies/fusion-b128-l2,policies/fusion-b128-l2-seed1,policies/pose-b128-l2,policies/conv-b128-l2,policies/conv-b128-l2-seed1
+B128N=policies/fusion-b128-l2,policies/fusion-b128-l2-seed1,policies/pose-b128-l2,policies/pose-b128-l2-seed1,policies/conv-b128-l2,policies/conv-b128-l2-seed1
 "$BIN" eval --method "$methods" --checkpoint "$B128N" --valid 600 \
     --piles-dir .cache/eval-piles --json evaluation/table1-b128-networks-l2.json --png evaluation/table1-b128-networks-l2.png
 "$BIN" eval --method heuristic,rrt-connect,learned --checkpoint "$B128N" --valid 600 --noise \
