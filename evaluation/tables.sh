@@ -208,3 +208,9 @@ fi
 # beside the old-law policies/fusion-lite.
 "$BIN" eval --method heuristic,learned --checkpoint policies/fusion-lite,policies/fusion-lite-l2 --valid 600 \
     --piles-dir .cache/eval-piles --json evaluation/table1-fusion-lite-l2.json
+# The exact fusion at batch 128 with the reference's arm speed and the velocity term in the reward
+# (2026-12-24, fifth session: config/policy-fusion-b128-vel-l2.toml, chosen on validation:
+# evaluation/validation-fusion-b128-vel-l2.json) beside fusion-b128-l2's two seeds without the term.
+"$BIN" eval --method heuristic,rrt-connect,learned \
+    --checkpoint policies/fusion-b128-l2,policies/fusion-b128-l2-seed1,policies/fusion-b128-vel-l2 --valid 600 \
+    --piles-dir .cache/eval-piles --json evaluation/table1-fusion-b128-vel-l2.json
