@@ -1,11 +1,12 @@
 //! Times pile generation alone (seeds FIRST..FIRST+COUNT, one thread) and
 //! prints a checksum of the piles, so that two builds of the simulator
 //! (profiles, codegen settings) can be compared on speed and checked to
-//! compute the same piles. With OUT_DIR it also writes each pile there
-//! (`SEED.bin`), for `rest_steps` to measure their stability.
+//! compute the same piles. With OUT_DIR it then stores the piles there as a
+//! pile cache (`sim::pile::PileCache`), outside the timing, for `rest_steps`
+//! to measure their stability.
 //! `cargo run -p sim --example pile_time -- OBJECTS COUNT [FIRST [OUT_DIR]]`
 use sim::objects::ObjectSetSpec;
-use sim::pile::{generate_pile, PileConfig};
+use sim::pile::{generate_pile, PileCache, PileConfig};
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
@@ -16,20 +17,18 @@ fn main() {
     let first: u64 = args.get(3).map_or(0, |s| s.parse().expect("first"));
     let cfg = PileConfig::default();
     let t = std::time::Instant::now();
+    let piles: Vec<_> = (first..first + n)
+        .map(|seed| generate_pile(&set, seed, &cfg).expect("pile"))
+        .collect();
+    let s = t.elapsed().as_secs_f64();
     // One CRC over every pile's bytes without its own trailing CRC (a CRC of
     // data followed by its CRC is the same constant for any data).
     let mut sum = crc32fast::Hasher::new();
-    let mut steps = 0u64;
-    for seed in first..first + n {
-        let p = generate_pile(&set, seed, &cfg).expect("pile");
+    for p in &piles {
         let bytes = p.encode();
-        if let Some(d) = args.get(4) {
-            std::fs::write(format!("{d}/{seed:05}.bin"), &bytes).expect("write the pile");
-        }
         sum.update(&bytes[..bytes.len() - 4]);
-        steps += p.physics_steps as u64;
     }
-    let s = t.elapsed().as_secs_f64();
+    let steps: u64 = piles.iter().map(|p| p.physics_steps as u64).sum();
     println!(
         "{:.3} s/pile, {} steps/pile, {:.0} steps/s, checksum {sum:08x}",
         s / n as f64,
@@ -37,4 +36,10 @@ fn main() {
         steps as f64 / s,
         sum = sum.finalize()
     );
+    if let Some(dir) = args.get(4) {
+        let cache = PileCache::new(dir, set, cfg).expect("the output pile directory");
+        for p in &piles {
+            cache.store(p).expect("store the pile");
+        }
+    }
 }
