@@ -2,15 +2,32 @@
 //! workload: settled piles (cached pile files) stepped for one second each,
 //! every body awake, the simulator's settings (1/240 s, 3 solver iterations,
 //! 90 Hz contacts), the same convex parts (dumped by `sim`'s `dump_classes`
-//! example). Alternates the two engines ROUNDS times and prints steps/s and
-//! how far the piles drift, for each.
+//! example, with `sim`'s mass properties: uniform density and the URDF's
+//! centre of mass, since 2026-12-24; before, the uniform centre). Alternates
+//! the two engines ROUNDS times and prints steps/s and how far the piles
+//! drift, for each. Piles settled by 0.22 are not at rest in 0.36's contact
+//! model, so the drift here is the distance between the two equilibria, not
+//! 0.36's stability (the `piles` mode measures that).
 //! `rapier-probe CLASSES.json PILE_DIR [PILES] [ROUNDS]`
+//!
+//! With `piles` as second argument it instead generates piles with each
+//! release from the same seeds by `sim::pile`'s procedure ([`pile`]) and
+//! measures the time, the steps, and how well each release's own piles rest:
+//! `rapier-probe CLASSES.json piles FIRST_SEED COUNT VARIANT...`, each
+//! VARIANT `0.22` or `0.36` with optional `:key=value,...` settings
+//! ([`engines`]); the variants alternate pile by pile.
 use std::time::Instant;
 
+mod engines;
+mod pile;
+
 #[derive(serde::Deserialize)]
-struct Class {
+pub struct Class {
     mass: f32,
     friction: f32,
+    /// The URDF's centre of mass, which `sim` puts in place of the
+    /// uniform-density one (the inertia stays the uniform one).
+    com: [f32; 3],
     parts: Vec<Vec<[f32; 3]>>,
 }
 
@@ -36,9 +53,11 @@ fn read_pile(path: &std::path::Path) -> Vec<Obj> {
         .collect()
 }
 
-/// Inserts class `c` at `pose` as a dynamic body of its convex parts and
+/// Inserts class `c` at `pose` as a dynamic body of its convex parts, with
+/// `sim`'s mass properties (uniform density, the URDF's centre of mass), and
 /// returns its handle: the same code for both releases, whose point type
 /// (`$point`), identity pose and pose setter differ.
+#[macro_export]
 macro_rules! insert_body {
     ($bodies:expr, $colliders:expr, $c:expr, $pose:expr, $point:ty, $identity:expr, $set_pose:ident) => {{
         let parts: Vec<_> = $c
@@ -55,16 +74,19 @@ macro_rules! insert_body {
             SharedShape::compound(parts)
         };
         let volume = shape.mass_properties(1.0).mass();
+        let mut mass = shape.mass_properties($c.mass / volume);
+        mass.local_com = <$point>::new($c.com[0], $c.com[1], $c.com[2]);
         let b = $bodies.insert(
             RigidBodyBuilder::dynamic()
                 .$set_pose($pose)
+                .additional_mass_properties(mass)
                 .linear_damping(0.04)
                 .angular_damping(0.04)
                 .can_sleep(false),
         );
         $colliders.insert_with_parent(
             ColliderBuilder::new(shape)
-                .density($c.mass / volume)
+                .density(0.0)
                 .friction($c.friction),
             b,
             &mut $bodies,
@@ -189,6 +211,9 @@ fn main() {
     let a: Vec<String> = std::env::args().collect();
     let classes: Vec<Class> =
         serde_json::from_slice(&std::fs::read(&a[1]).expect("classes")).expect("json");
+    if a[2] == "piles" {
+        return engines::compare(&classes, &a[3..]);
+    }
     let mut files: Vec<_> = std::fs::read_dir(&a[2])
         .expect("dir")
         .map(|e| e.unwrap().path())
