@@ -14,7 +14,10 @@
 //! default 0.05),
 //! `coulomb` (1: one friction constraint per contact point instead of the
 //! simplified per-manifold model), `bias` (1: friction also in the biased
-//! pass).
+//! pass, as 0.22 does); both: `sleep` (m/s: bodies may sleep while piles
+//! are generated, below this speed and ten times it in rad/s for 0.1 s,
+//! as in BENCHMARKS.md "Sleeping bodies during pile generation"; never in
+//! the one-second rest test).
 use std::collections::HashMap;
 use std::time::Instant;
 
@@ -56,6 +59,8 @@ pub struct E22<'a> {
     center: [f32; 2],
     handles: Vec<(r22::prelude::RigidBodyHandle, r22::prelude::ColliderHandle)>,
     classes: &'a [Class],
+    /// Sleep thresholds while piles are generated (`sleep`), if any.
+    sleep: Option<f32>,
     steps: u64,
 }
 
@@ -77,7 +82,8 @@ impl<'a> Engine<'a> for E22<'a> {
         };
         for k in s.keys() {
             assert!(
-                ["freq", "damp", "iters", "stab", "slop", "corr", "pred"].contains(&k.as_str()),
+                ["freq", "damp", "iters", "stab", "slop", "corr", "pred", "sleep"]
+                    .contains(&k.as_str()),
                 "0.22 has no setting {k}"
             );
         }
@@ -118,11 +124,12 @@ impl<'a> Engine<'a> for E22<'a> {
             center,
             handles: Vec::new(),
             classes,
+            sleep: s.get("sleep").copied(),
             steps: 0,
         }
     }
 
-    fn spawn(&mut self, class: usize, pos: [f32; 3], quat: [f32; 4]) -> usize {
+    fn spawn(&mut self, class: usize, pos: [f32; 3], quat: [f32; 4], may_sleep: bool) -> usize {
         use r22::prelude::*;
         let c = &self.classes[class];
         let q = r22::na::UnitQuaternion::new_normalize(r22::na::Quaternion::new(
@@ -138,6 +145,12 @@ impl<'a> Engine<'a> for E22<'a> {
             Isometry::identity(),
             position
         );
+        if let (true, Some(v)) = (may_sleep, self.sleep) {
+            let a = self.bodies[b].activation_mut();
+            a.normalized_linear_threshold = v;
+            a.angular_threshold = 10.0 * v;
+            a.time_until_sleep = 0.1;
+        }
         let co = self.bodies[b].colliders()[0];
         self.handles.push((b, co));
         self.handles.len() - 1
@@ -241,6 +254,8 @@ pub struct E36<'a> {
     center: [f32; 2],
     handles: Vec<(r36::prelude::RigidBodyHandle, r36::prelude::ColliderHandle)>,
     classes: &'a [Class],
+    /// Sleep thresholds while piles are generated (`sleep`), if any.
+    sleep: Option<f32>,
     steps: u64,
 }
 
@@ -253,7 +268,7 @@ impl<'a> Engine<'a> for E36<'a> {
             assert!(
                 [
                     "freq", "damp", "iters", "stab", "slop", "corr", "pred", "sfreq", "sdamp",
-                    "recycle", "rdist", "cluster", "coulomb", "bias"
+                    "recycle", "rdist", "cluster", "coulomb", "bias", "sleep"
                 ]
                 .contains(&k.as_str()),
                 "0.36 has no setting {k}"
@@ -305,11 +320,12 @@ impl<'a> Engine<'a> for E36<'a> {
             center,
             handles: Vec::new(),
             classes,
+            sleep: s.get("sleep").copied(),
             steps: 0,
         }
     }
 
-    fn spawn(&mut self, class: usize, pos: [f32; 3], quat: [f32; 4]) -> usize {
+    fn spawn(&mut self, class: usize, pos: [f32; 3], quat: [f32; 4], may_sleep: bool) -> usize {
         use r36::prelude::*;
         let c = &self.classes[class];
         let pose = Pose::from_parts(
@@ -325,6 +341,12 @@ impl<'a> Engine<'a> for E36<'a> {
             Pose::IDENTITY,
             pose
         );
+        if let (true, Some(v)) = (may_sleep, self.sleep) {
+            let a = self.w.bodies[b].activation_mut();
+            a.normalized_linear_threshold = v;
+            a.angular_threshold = 10.0 * v;
+            a.time_until_sleep = 0.1;
+        }
         let co = self.w.bodies[b].colliders()[0];
         self.handles.push((b, co));
         self.handles.len() - 1

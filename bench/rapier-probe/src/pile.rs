@@ -16,8 +16,9 @@ pub trait Engine<'a>: Sized {
     /// A world with the ground (friction 0.5) and the bin's four walls on one
     /// kinematic body (friction 0.5), the simulator's step and contacts.
     fn new(classes: &'a [Class], variant: &str, center: [f32; 2], half: f32, wall_h: f32) -> Self;
-    /// Spawns `class` awake and never sleeping at `pos` / `quat` (x y z w).
-    fn spawn(&mut self, class: usize, pos: [f32; 3], quat: [f32; 4]) -> usize;
+    /// Spawns `class` awake at `pos` / `quat` (x y z w); it never sleeps
+    /// unless `may_sleep` and the variant sets `sleep`.
+    fn spawn(&mut self, class: usize, pos: [f32; 3], quat: [f32; 4], may_sleep: bool) -> usize;
     /// Removes the last spawned body.
     fn pop(&mut self);
     fn step(&mut self);
@@ -203,7 +204,7 @@ fn attempt<'a, E: Engine<'a>>(
             let x = cx + rng.gen_range(-half..half);
             let y = cy + rng.gen_range(-half..half);
             let rot = random_rotation(rng);
-            let b = e.spawn(class, [x, y, cfg.drop_z], rot);
+            let b = e.spawn(class, [x, y, cfg.drop_z], rot, true);
             settle(
                 &mut e,
                 k + 1,
@@ -287,7 +288,7 @@ pub fn rest<'a, E: Engine<'a>>(classes: &'a [Class], variant: &str, pile: &Pile)
     );
     e.remove_bin();
     for (c, p, q) in &pile.objects {
-        e.spawn(*c, *p, *q);
+        e.spawn(*c, *p, *q, false);
     }
     e.step();
     let depth = e.penetration(None);
