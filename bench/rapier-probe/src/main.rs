@@ -15,7 +15,9 @@
 //! measures the time, the steps, and how well each release's own piles rest:
 //! `rapier-probe CLASSES.json piles FIRST_SEED COUNT VARIANT...`, each
 //! VARIANT `0.22` or `0.36` with optional `:key=value,...` settings
-//! ([`engines`]); the variants alternate pile by pile.
+//! ([`engines`]); the variants alternate pile by pile. With `PROBE_DUMP`
+//! set it also prints each pile's objects and its steps per phase (drops,
+//! lowering, final settle), to compare with `sim`'s.
 use std::time::Instant;
 
 mod engines;
