@@ -214,3 +214,16 @@ fi
 "$BIN" eval --method heuristic,rrt-connect,learned \
     --checkpoint policies/fusion-b128-l2,policies/fusion-b128-l2-seed1,policies/fusion-b128-vel-l2 --valid 600 \
     --piles-dir .cache/eval-piles --json evaluation/table1-fusion-b128-vel-l2.json
+# The exact fusion at batch 128 with the reference's arm speed trained with the reference's pose
+# noise (`train.py --noise`; 2026-12-24, sixth session: config/policy-fusion-b128-noise-l2.toml,
+# chosen on validation without noise: evaluation/validation-fusion-b128-noise-l2.json) beside
+# fusion-b128-l2's two seeds trained without it: without and with pose noise, and on the YCB meshes.
+B128Z=policies/fusion-b128-l2,policies/fusion-b128-l2-seed1,policies/fusion-b128-noise-l2
+"$BIN" eval --method heuristic,rrt-connect,learned --checkpoint "$B128Z" --valid 600 \
+    --piles-dir .cache/eval-piles --json evaluation/table1-fusion-b128-noise-l2.json
+"$BIN" eval --method heuristic,rrt-connect,learned --checkpoint "$B128Z" --valid 600 --noise \
+    --piles-dir .cache/eval-piles --json evaluation/table2-fusion-b128-noise-l2.json
+if [ -d ../shared/ycb ]; then
+    "$BIN" eval --method heuristic,rrt-connect,learned --checkpoint "$B128Z" \
+        --objects ../shared/ycb --valid 600 --piles-dir .cache/eval-piles-ycb --json evaluation/ycb-table1-fusion-b128-noise-l2.json
+fi
