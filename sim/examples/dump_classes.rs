@@ -1,19 +1,34 @@
 //! Writes an object set's classes as loaded (name, mass, friction, centre of
-//! mass, each convex part's vertices) as JSON, for the rapier-upgrade probe
+//! mass, each convex part's vertices; the built-in set's boxes and cylinders
+//! as `prims` with their poses) as JSON, for the rapier-upgrade probe
 //! (`bench/rapier-probe`).
 //! `cargo run -p sim --example dump_classes -- OBJECTS FILE` (OBJECTS as for `--objects`)
-use rapier3d::prelude::SharedShape;
+use rapier3d::prelude::{Isometry, SharedShape};
+use serde_json::{json, Value};
 use sim::objects::ObjectSetSpec;
 
-fn parts(s: &SharedShape) -> Vec<Vec<[f32; 3]>> {
-    match s.as_compound() {
-        Some(c) => c.shapes().iter().flat_map(|(_, p)| parts(p)).collect(),
-        None => vec![sim::objects::hull::FastHull::polyhedron_of(&**s)
-            .expect("convex parts (a mesh set)")
-            .points()
-            .iter()
-            .map(|q| [q.x, q.y, q.z])
-            .collect()],
+/// Appends `s`'s convex parts (mesh sets: at the class frame) to `hulls`
+/// and its boxes and cylinders (at `pose`) to `prims`.
+fn parts(s: &SharedShape, pose: &Isometry<f32>, hulls: &mut Vec<Value>, prims: &mut Vec<Value>) {
+    let (t, q) = (pose.translation.vector, pose.rotation.quaternion());
+    let pose7 = [t.x, t.y, t.z, q.i, q.j, q.k, q.w];
+    if let Some(c) = s.as_compound() {
+        for (p, part) in c.shapes() {
+            parts(part, &(pose * p), hulls, prims);
+        }
+    } else if let Some(b) = s.as_cuboid() {
+        prims.push(json!({"cuboid": b.half_extents.as_slice(), "pose": pose7}));
+    } else if let Some(c) = s.as_cylinder() {
+        prims.push(json!({"cylinder": [c.half_height, c.radius], "pose": pose7}));
+    } else {
+        assert_eq!(
+            *pose,
+            Isometry::identity(),
+            "convex parts at the class frame"
+        );
+        let poly = sim::objects::hull::FastHull::polyhedron_of(&**s).expect("a convex part");
+        let points: Vec<_> = poly.points().iter().map(|q| [q.x, q.y, q.z]).collect();
+        hulls.push(json!(points));
     }
 }
 
@@ -25,12 +40,15 @@ fn main() {
         .classes()
         .iter()
         .map(|c| {
-            serde_json::json!({
+            let (mut hulls, mut prims) = (Vec::new(), Vec::new());
+            parts(&c.shape, &Isometry::identity(), &mut hulls, &mut prims);
+            json!({
                 "name": c.name,
                 "mass": c.mass,
                 "friction": c.friction,
                 "com": c.mass_properties.local_com.coords.as_slice(),
-                "parts": parts(&c.shape),
+                "parts": hulls,
+                "prims": prims,
             })
         })
         .collect();

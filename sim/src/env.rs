@@ -626,6 +626,14 @@ impl PickingEnv {
         ))
     }
 
+    /// The running episode's physics world (`None` before the first reset),
+    /// for diagnostics and benchmarks such as `examples/episode_trace.rs`,
+    /// which sets a [`crate::world::StepObserver`] on it. Changing bodies or
+    /// settings here changes the episode.
+    pub fn world_mut(&mut self) -> Option<&mut PhysicsWorld> {
+        self.episode.as_mut().map(|e| &mut e.world)
+    }
+
     /// Current tool-tip pose.
     pub fn tool_pose(&self) -> Option<Isometry3<f64>> {
         self.episode.as_ref().map(|e| self.panda.tool_pose(&e.q))

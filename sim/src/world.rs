@@ -6,6 +6,12 @@ use rapier3d::prelude::*;
 /// Physics time step of every simulation in this crate (s).
 pub const DT: f32 = 1.0 / 240.0;
 
+/// Called by [`PhysicsWorld::step`] with the world as it is about to be
+/// stepped (kinematic bodies' next poses set). For traces and benchmarks:
+/// `examples/episode_trace.rs` records the arm's motion through an episode
+/// with one.
+pub type StepObserver = Box<dyn FnMut(&PhysicsWorld) + Send + Sync>;
+
 /// All rapier state for one scene. Single-threaded and deterministic: the same
 /// sequence of calls gives bit-identical results on the same machine.
 pub struct PhysicsWorld {
@@ -25,6 +31,8 @@ pub struct PhysicsWorld {
     /// Colliders of objects with their parts prepared for exact ray casts
     /// ([`crate::raycast::RayScene`]); others are cast by parry.
     pub ray_hulls: std::collections::HashMap<ColliderHandle, crate::raycast::SharedRayHull>,
+    /// Sees the world before every step; none by default.
+    pub observer: Option<StepObserver>,
 }
 
 impl Default for PhysicsWorld {
@@ -61,6 +69,7 @@ impl PhysicsWorld {
             gravity: vector![0.0, 0.0, -9.81],
             steps: 0,
             ray_hulls: Default::default(),
+            observer: None,
         }
     }
 
@@ -74,6 +83,10 @@ impl PhysicsWorld {
 
     /// Advances one time step.
     pub fn step(&mut self) {
+        if let Some(mut observe) = self.observer.take() {
+            observe(self);
+            self.observer = Some(observe);
+        }
         self.pipeline.step(
             &self.gravity,
             &self.params,

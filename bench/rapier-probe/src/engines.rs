@@ -21,6 +21,7 @@
 use std::collections::HashMap;
 use std::time::Instant;
 
+use crate::episode::{ArmBody, Object, Pose7, Replay, Suction};
 use crate::pile::{self, Engine};
 use crate::Class;
 
@@ -58,6 +59,8 @@ pub struct E22<'a> {
     bin: Option<r22::prelude::RigidBodyHandle>,
     center: [f32; 2],
     handles: Vec<(r22::prelude::RigidBodyHandle, r22::prelude::ColliderHandle)>,
+    /// The arm's kinematic links ([`Replay`]), in the order added.
+    arm: Vec<r22::prelude::RigidBodyHandle>,
     classes: &'a [Class],
     /// Sleep thresholds while piles are generated (`sleep`), if any.
     sleep: Option<f32>,
@@ -123,6 +126,7 @@ impl<'a> Engine<'a> for E22<'a> {
             bin: Some(bin),
             center,
             handles: Vec::new(),
+            arm: Vec::new(),
             classes,
             sleep: s.get("sleep").copied(),
             steps: 0,
@@ -143,7 +147,8 @@ impl<'a> Engine<'a> for E22<'a> {
             pose,
             Point<f32>,
             Isometry::identity(),
-            position
+            position,
+            iso22
         );
         if let (true, Some(v)) = (may_sleep, self.sleep) {
             let a = self.bodies[b].activation_mut();
@@ -239,6 +244,77 @@ impl<'a> Engine<'a> for E22<'a> {
     }
 }
 
+pub fn iso22(p: &Pose7) -> r22::prelude::Isometry<f32> {
+    let q =
+        r22::na::UnitQuaternion::new_normalize(r22::na::Quaternion::new(p[6], p[3], p[4], p[5]));
+    r22::prelude::Isometry::from_parts(r22::na::Translation3::new(p[0], p[1], p[2]), q)
+}
+
+impl<'a> Replay<'a> for E22<'a> {
+    fn spawn_state(&mut self, o: &Object) -> usize {
+        use r22::prelude::*;
+        let p = &o.pose;
+        let b = self.spawn(o.class, [p[0], p[1], p[2]], [p[3], p[4], p[5], p[6]], false);
+        let rb = &mut self.bodies[self.handles[b].0];
+        *rb.activation_mut() = RigidBodyActivation::active();
+        rb.set_linvel(vector![o.linvel[0], o.linvel[1], o.linvel[2]], false);
+        rb.set_angvel(vector![o.angvel[0], o.angvel[1], o.angvel[2]], false);
+        if o.sleeping {
+            rb.sleep();
+        }
+        b
+    }
+
+    fn add_arm(&mut self, b: &ArmBody) {
+        use r22::prelude::*;
+        let body = if b.kinematic {
+            RigidBodyBuilder::kinematic_position_based()
+        } else {
+            RigidBodyBuilder::fixed()
+        };
+        let h = self.bodies.insert(body.position(iso22(&b.pose)));
+        for c in &b.colliders {
+            let co = match (c.ball, c.capsule) {
+                (Some(r), _) => ColliderBuilder::ball(r),
+                (None, Some([a, e])) => ColliderBuilder::capsule_from_endpoints(
+                    point![a[0], a[1], a[2]],
+                    point![e[0], e[1], e[2]],
+                    c.radius.expect("a capsule's radius"),
+                ),
+                _ => panic!("an arm collider that is neither a ball nor a capsule"),
+            };
+            let co = co
+                .position(iso22(&c.local))
+                .density(0.0)
+                .friction(c.friction);
+            self.colliders.insert_with_parent(co, h, &mut self.bodies);
+        }
+        if b.kinematic {
+            self.arm.push(h);
+        }
+    }
+
+    fn attach(&mut self, target: usize, s: &Suction) {
+        use r22::prelude::*;
+        let joint = FixedJointBuilder::new()
+            .local_frame1(iso22(&s.frame1))
+            .local_frame2(iso22(&s.frame2))
+            .contacts_enabled(false);
+        let tb = self.handles[target].0;
+        self.ij.insert(self.arm[s.link], tb, joint, true);
+        *self.bodies[tb].activation_mut() = RigidBodyActivation::cannot_sleep();
+        self.bodies[tb].wake_up(true);
+    }
+
+    fn drive(&mut self, link: usize, pose: &Pose7) {
+        self.bodies[self.arm[link]].set_next_kinematic_position(iso22(pose));
+    }
+
+    fn speed(&self, b: usize) -> f32 {
+        self.bodies[self.handles[b].0].linvel().norm()
+    }
+}
+
 fn walls(half: f32, t: f32) -> [(f32, f32, f32, f32); 4] {
     [
         (half + t, 0.0, t, half + 2.0 * t),
@@ -253,6 +329,8 @@ pub struct E36<'a> {
     bin: Option<r36::prelude::RigidBodyHandle>,
     center: [f32; 2],
     handles: Vec<(r36::prelude::RigidBodyHandle, r36::prelude::ColliderHandle)>,
+    /// The arm's kinematic links ([`Replay`]), in the order added.
+    arm: Vec<r36::prelude::RigidBodyHandle>,
     classes: &'a [Class],
     /// Sleep thresholds while piles are generated (`sleep`), if any.
     sleep: Option<f32>,
@@ -319,6 +397,7 @@ impl<'a> Engine<'a> for E36<'a> {
             bin: Some(bin),
             center,
             handles: Vec::new(),
+            arm: Vec::new(),
             classes,
             sleep: s.get("sleep").copied(),
             steps: 0,
@@ -339,7 +418,8 @@ impl<'a> Engine<'a> for E36<'a> {
             pose,
             Vector,
             Pose::IDENTITY,
-            pose
+            pose,
+            pose36
         );
         if let (true, Some(v)) = (may_sleep, self.sleep) {
             let a = self.w.bodies[b].activation_mut();
@@ -407,6 +487,83 @@ impl<'a> Engine<'a> for E36<'a> {
                 .map(depth)
                 .fold(0.0, f32::max),
         }
+    }
+}
+
+pub fn pose36(p: &Pose7) -> r36::prelude::Pose {
+    use r36::prelude::*;
+    Pose::from_parts(
+        Vector::new(p[0], p[1], p[2]),
+        Rotation::from_xyzw(p[3], p[4], p[5], p[6]).normalize(),
+    )
+}
+
+impl<'a> Replay<'a> for E36<'a> {
+    fn spawn_state(&mut self, o: &Object) -> usize {
+        use r36::prelude::*;
+        let p = &o.pose;
+        let b = self.spawn(o.class, [p[0], p[1], p[2]], [p[3], p[4], p[5], p[6]], false);
+        let rb = &mut self.w.bodies[self.handles[b].0];
+        *rb.activation_mut() = RigidBodyActivation::active();
+        rb.set_linvel(Vector::new(o.linvel[0], o.linvel[1], o.linvel[2]), false);
+        rb.set_angvel(Vector::new(o.angvel[0], o.angvel[1], o.angvel[2]), false);
+        if o.sleeping {
+            rb.sleep();
+        }
+        b
+    }
+
+    fn add_arm(&mut self, b: &ArmBody) {
+        use r36::prelude::*;
+        let body = if b.kinematic {
+            RigidBodyBuilder::kinematic_position_based()
+        } else {
+            RigidBodyBuilder::fixed()
+        };
+        let h = self.w.bodies.insert(body.pose(pose36(&b.pose)));
+        for c in &b.colliders {
+            let co = match (c.ball, c.capsule) {
+                (Some(r), _) => ColliderBuilder::ball(r),
+                (None, Some([a, e])) => ColliderBuilder::capsule_from_endpoints(
+                    Vector::new(a[0], a[1], a[2]),
+                    Vector::new(e[0], e[1], e[2]),
+                    c.radius.expect("a capsule's radius"),
+                ),
+                _ => panic!("an arm collider that is neither a ball nor a capsule"),
+            };
+            let co = co
+                .position(pose36(&c.local))
+                .density(0.0)
+                .friction(c.friction);
+            self.w
+                .colliders
+                .insert_with_parent(co, h, &mut self.w.bodies);
+        }
+        if b.kinematic {
+            self.arm.push(h);
+        }
+    }
+
+    fn attach(&mut self, target: usize, s: &Suction) {
+        use r36::prelude::*;
+        let joint = FixedJointBuilder::new()
+            .local_frame1(pose36(&s.frame1))
+            .local_frame2(pose36(&s.frame2))
+            .contacts_enabled(false);
+        let tb = self.handles[target].0;
+        self.w
+            .impulse_joints
+            .insert(self.arm[s.link], tb, joint, true);
+        *self.w.bodies[tb].activation_mut() = RigidBodyActivation::cannot_sleep();
+        self.w.bodies[tb].wake_up(true);
+    }
+
+    fn drive(&mut self, link: usize, pose: &Pose7) {
+        self.w.bodies[self.arm[link]].set_next_kinematic_position(pose36(pose));
+    }
+
+    fn speed(&self, b: usize) -> f32 {
+        self.w.bodies[self.handles[b].0].linvel().length()
     }
 }
 

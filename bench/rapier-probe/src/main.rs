@@ -18,9 +18,14 @@
 //! ([`engines`]); the variants alternate pile by pile. With `PROBE_DUMP`
 //! set it also prints each pile's objects and its steps per phase (drops,
 //! lowering, final settle), to compare with `sim`'s.
+//!
+//! With `episodes` it replays the Heuristic's end motion recorded by `sim`'s
+//! `episode_trace` example on each release ([`episode`]):
+//! `rapier-probe CLASSES.json episodes TRACE.json VARIANT...`.
 use std::time::Instant;
 
 mod engines;
+mod episode;
 mod pile;
 
 #[derive(serde::Deserialize)]
@@ -30,7 +35,20 @@ pub struct Class {
     /// The URDF's centre of mass, which `sim` puts in place of the
     /// uniform-density one (the inertia stays the uniform one).
     com: [f32; 3],
+    /// Convex parts (vertices in the class frame).
     parts: Vec<Vec<[f32; 3]>>,
+    /// Boxes and cylinders (the built-in `ycb7` set).
+    #[serde(default)]
+    prims: Vec<Prim>,
+}
+
+/// A box (`cuboid`: half extents) or a cylinder along its local y
+/// (`cylinder`: half height, radius) at `pose` (x y z, quaternion x y z w).
+#[derive(serde::Deserialize)]
+pub struct Prim {
+    cuboid: Option<[f32; 3]>,
+    cylinder: Option<[f32; 2]>,
+    pose: [f32; 7],
 }
 
 struct Obj {
@@ -55,14 +73,15 @@ fn read_pile(path: &std::path::Path) -> Vec<Obj> {
         .collect()
 }
 
-/// Inserts class `c` at `pose` as a dynamic body of its convex parts, with
-/// `sim`'s mass properties (uniform density, the URDF's centre of mass), and
-/// returns its handle: the same code for both releases, whose point type
-/// (`$point`), identity pose and pose setter differ.
+/// Inserts class `c` at `pose` as a dynamic body of its convex parts and
+/// primitives, with `sim`'s mass properties (uniform density, the URDF's
+/// centre of mass), and returns its handle: the same code for both
+/// releases, whose point type (`$point`), identity pose, pose setter and
+/// pose conversion (`$pose_of`, from `[f32; 7]`) differ.
 #[macro_export]
 macro_rules! insert_body {
-    ($bodies:expr, $colliders:expr, $c:expr, $pose:expr, $point:ty, $identity:expr, $set_pose:ident) => {{
-        let parts: Vec<_> = $c
+    ($bodies:expr, $colliders:expr, $c:expr, $pose:expr, $point:ty, $identity:expr, $set_pose:ident, $pose_of:expr) => {{
+        let mut parts: Vec<_> = $c
             .parts
             .iter()
             .map(|p| {
@@ -70,7 +89,20 @@ macro_rules! insert_body {
                 ($identity, SharedShape::convex_hull(&pts).expect("hull"))
             })
             .collect();
-        let shape = if parts.len() == 1 {
+        for p in &$c.prims {
+            let shape = match (p.cuboid, p.cylinder) {
+                (Some(h), _) => SharedShape::cuboid(h[0], h[1], h[2]),
+                (None, Some([hh, r])) => SharedShape::cylinder(hh, r),
+                _ => panic!("a primitive that is neither a box nor a cylinder"),
+            };
+            parts.push(($pose_of(&p.pose), shape));
+        }
+        // One part at the class frame is that shape itself, as in `sim`.
+        let at_frame = $c
+            .prims
+            .first()
+            .is_none_or(|p| p.pose == [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
+        let shape = if parts.len() == 1 && at_frame {
             parts[0].1.clone()
         } else {
             SharedShape::compound(parts)
@@ -122,7 +154,8 @@ fn run22(classes: &[Class], pile: &[Obj]) -> (f64, f32) {
             pose,
             Point<f32>,
             Isometry::identity(),
-            position
+            position,
+            engines::iso22
         );
         handles.push(b);
     }
@@ -191,7 +224,16 @@ fn run36(classes: &[Class], pile: &[Obj]) -> (f64, f32) {
             Vector::new(o.pos[0], o.pos[1], o.pos[2]),
             Rotation::from_xyzw(o.quat[0], o.quat[1], o.quat[2], o.quat[3]).normalize(),
         );
-        let b = insert_body!(w.bodies, w.colliders, c, pose, Vector, Pose::IDENTITY, pose);
+        let b = insert_body!(
+            w.bodies,
+            w.colliders,
+            c,
+            pose,
+            Vector,
+            Pose::IDENTITY,
+            pose,
+            engines::pose36
+        );
         handles.push(b);
     }
     let t = Instant::now();
@@ -215,6 +257,9 @@ fn main() {
         serde_json::from_slice(&std::fs::read(&a[1]).expect("classes")).expect("json");
     if a[2] == "piles" {
         return engines::compare(&classes, &a[3..]);
+    }
+    if a[2] == "episodes" {
+        return episode::compare(&classes, &a[3..]);
     }
     let mut files: Vec<_> = std::fs::read_dir(&a[2])
         .expect("dir")
