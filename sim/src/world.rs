@@ -167,3 +167,46 @@ impl PhysicsWorld {
             .fold(0.0f32, |w, c| w.max(-c.dist))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::{Arc, Mutex};
+
+    /// The observer sees the world once before every step, with the next
+    /// kinematic pose already set, and the step's results are unchanged.
+    #[test]
+    fn the_observer_sees_every_step_before_it_runs() {
+        let run = |observed: Option<Arc<Mutex<Vec<(u64, f32)>>>>| {
+            let mut world = PhysicsWorld::new();
+            world.add_ground(0.5);
+            let arm = world
+                .bodies
+                .insert(RigidBodyBuilder::kinematic_position_based());
+            let ball = world.bodies.insert(
+                RigidBodyBuilder::dynamic()
+                    .translation(vector![0.0, 0.0, 0.2])
+                    .build(),
+            );
+            let co = ColliderBuilder::ball(0.05);
+            world
+                .colliders
+                .insert_with_parent(co, ball, &mut world.bodies);
+            if let Some(seen) = observed {
+                world.observer = Some(Box::new(move |w| {
+                    let next = w.bodies[arm].next_position().translation.z;
+                    seen.lock().unwrap().push((w.steps, next));
+                }));
+            }
+            for k in 1..=3 {
+                world.bodies[arm].set_next_kinematic_translation(vector![0.0, 0.0, k as f32]);
+                world.step();
+            }
+            *world.bodies[ball].translation()
+        };
+        let seen = Arc::new(Mutex::new(Vec::new()));
+        let with = run(Some(seen.clone()));
+        assert_eq!(*seen.lock().unwrap(), vec![(0, 1.0), (1, 2.0), (2, 3.0)]);
+        assert_eq!(with, run(None), "observing changes nothing");
+    }
+}
