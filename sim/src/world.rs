@@ -173,11 +173,15 @@ mod tests {
     use super::*;
     use std::sync::{Arc, Mutex};
 
+    /// Each step the observer saw: the world's step count and the kinematic
+    /// body's next height.
+    type Seen = Arc<Mutex<Vec<(u64, f32)>>>;
+
     /// The observer sees the world once before every step, with the next
     /// kinematic pose already set, and the step's results are unchanged.
     #[test]
     fn the_observer_sees_every_step_before_it_runs() {
-        let run = |observed: Option<Arc<Mutex<Vec<(u64, f32)>>>>| {
+        let run = |observed: Option<Seen>| {
             let mut world = PhysicsWorld::new();
             world.add_ground(0.5);
             let arm = world
