@@ -244,9 +244,11 @@ impl<'a> Engine<'a> for E22<'a> {
     }
 }
 
+/// A pose as 0.22 takes it; the quaternion is used as given (it comes
+/// from `sim`, unit already: normalizing again would move its last bits).
 pub fn iso22(p: &Pose7) -> r22::prelude::Isometry<f32> {
     let q =
-        r22::na::UnitQuaternion::new_normalize(r22::na::Quaternion::new(p[6], p[3], p[4], p[5]));
+        r22::na::UnitQuaternion::new_unchecked(r22::na::Quaternion::new(p[6], p[3], p[4], p[5]));
     r22::prelude::Isometry::from_parts(r22::na::Translation3::new(p[0], p[1], p[2]), q)
 }
 
@@ -256,6 +258,7 @@ impl<'a> Replay<'a> for E22<'a> {
         let p = &o.pose;
         let b = self.spawn(o.class, [p[0], p[1], p[2]], [p[3], p[4], p[5], p[6]], false);
         let rb = &mut self.bodies[self.handles[b].0];
+        rb.set_position(iso22(p), false);
         *rb.activation_mut() = RigidBodyActivation::active();
         rb.set_linvel(vector![o.linvel[0], o.linvel[1], o.linvel[2]], false);
         rb.set_angvel(vector![o.angvel[0], o.angvel[1], o.angvel[2]], false);
@@ -490,11 +493,12 @@ impl<'a> Engine<'a> for E36<'a> {
     }
 }
 
+/// A pose as 0.36 takes it, the quaternion as given (see [`iso22`]).
 pub fn pose36(p: &Pose7) -> r36::prelude::Pose {
     use r36::prelude::*;
     Pose::from_parts(
         Vector::new(p[0], p[1], p[2]),
-        Rotation::from_xyzw(p[3], p[4], p[5], p[6]).normalize(),
+        Rotation::from_xyzw(p[3], p[4], p[5], p[6]),
     )
 }
 
@@ -504,6 +508,7 @@ impl<'a> Replay<'a> for E36<'a> {
         let p = &o.pose;
         let b = self.spawn(o.class, [p[0], p[1], p[2]], [p[3], p[4], p[5], p[6]], false);
         let rb = &mut self.w.bodies[self.handles[b].0];
+        rb.set_position(pose36(p), false);
         *rb.activation_mut() = RigidBodyActivation::active();
         rb.set_linvel(Vector::new(o.linvel[0], o.linvel[1], o.linvel[2]), false);
         rb.set_angvel(Vector::new(o.angvel[0], o.angvel[1], o.angvel[2]), false);
