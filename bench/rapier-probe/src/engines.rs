@@ -270,28 +270,8 @@ impl<'a> Replay<'a> for E22<'a> {
 
     fn add_arm(&mut self, b: &ArmBody) {
         use r22::prelude::*;
-        let body = if b.kinematic {
-            RigidBodyBuilder::kinematic_position_based()
-        } else {
-            RigidBodyBuilder::fixed()
-        };
-        let h = self.bodies.insert(body.position(iso22(&b.pose)));
-        for c in &b.colliders {
-            let co = match (c.ball, c.capsule) {
-                (Some(r), _) => ColliderBuilder::ball(r),
-                (None, Some([a, e])) => ColliderBuilder::capsule_from_endpoints(
-                    point![a[0], a[1], a[2]],
-                    point![e[0], e[1], e[2]],
-                    c.radius.expect("a capsule's radius"),
-                ),
-                _ => panic!("an arm collider that is neither a ball nor a capsule"),
-            };
-            let co = co
-                .position(iso22(&c.local))
-                .density(0.0)
-                .friction(c.friction);
-            self.colliders.insert_with_parent(co, h, &mut self.bodies);
-        }
+        let h =
+            crate::insert_arm_body!(self.bodies, self.colliders, b, Point<f32>, position, iso22);
         if b.kinematic {
             self.arm.push(h);
         }
@@ -520,30 +500,7 @@ impl<'a> Replay<'a> for E36<'a> {
 
     fn add_arm(&mut self, b: &ArmBody) {
         use r36::prelude::*;
-        let body = if b.kinematic {
-            RigidBodyBuilder::kinematic_position_based()
-        } else {
-            RigidBodyBuilder::fixed()
-        };
-        let h = self.w.bodies.insert(body.pose(pose36(&b.pose)));
-        for c in &b.colliders {
-            let co = match (c.ball, c.capsule) {
-                (Some(r), _) => ColliderBuilder::ball(r),
-                (None, Some([a, e])) => ColliderBuilder::capsule_from_endpoints(
-                    Vector::new(a[0], a[1], a[2]),
-                    Vector::new(e[0], e[1], e[2]),
-                    c.radius.expect("a capsule's radius"),
-                ),
-                _ => panic!("an arm collider that is neither a ball nor a capsule"),
-            };
-            let co = co
-                .position(pose36(&c.local))
-                .density(0.0)
-                .friction(c.friction);
-            self.w
-                .colliders
-                .insert_with_parent(co, h, &mut self.w.bodies);
-        }
+        let h = crate::insert_arm_body!(self.w.bodies, self.w.colliders, b, Vector, pose, pose36);
         if b.kinematic {
             self.arm.push(h);
         }

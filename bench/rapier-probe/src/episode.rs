@@ -77,6 +77,39 @@ pub struct Episode {
     pub sim: SimResult,
 }
 
+/// Inserts arm body `b` (fixed or kinematic) with its balls and capsules
+/// and returns its handle: the same code for both releases, whose point type
+/// (`$point`), body pose setter and pose conversion (`$pose_of`, from
+/// [`Pose7`]) differ, as for [`crate::insert_body`].
+#[macro_export]
+macro_rules! insert_arm_body {
+    ($bodies:expr, $colliders:expr, $b:expr, $point:ty, $set_pose:ident, $pose_of:expr) => {{
+        let body = if $b.kinematic {
+            RigidBodyBuilder::kinematic_position_based()
+        } else {
+            RigidBodyBuilder::fixed()
+        };
+        let h = $bodies.insert(body.$set_pose($pose_of(&$b.pose)));
+        for c in &$b.colliders {
+            let co = match (c.ball, c.capsule) {
+                (Some(r), _) => ColliderBuilder::ball(r),
+                (None, Some([a, e])) => ColliderBuilder::capsule_from_endpoints(
+                    <$point>::new(a[0], a[1], a[2]),
+                    <$point>::new(e[0], e[1], e[2]),
+                    c.radius.expect("a capsule's radius"),
+                ),
+                _ => panic!("an arm collider that is neither a ball nor a capsule"),
+            };
+            let co = co
+                .position($pose_of(&c.local))
+                .density(0.0)
+                .friction(c.friction);
+            $colliders.insert_with_parent(co, h, &mut $bodies);
+        }
+        h
+    }};
+}
+
 /// What the replay needs beyond pile generation.
 pub trait Replay<'a>: Engine<'a> {
     /// Spawns object `o` as `sim` puts a settled pile back (may sleep with
@@ -170,10 +203,11 @@ pub fn compare(classes: &[Class], args: &[String]) {
     );
     println!("| variant | physics ms an episode | steps/s | translation (m) | velocity (m/s) | target raised (m) |");
     println!("|---|---|---|---|---|---|");
+    let sim_secs: f64 = episodes.iter().map(|e| e.sim.secs).sum();
     println!(
         "| `sim` (0.22, its whole end motion) | {:.1} | {:.0} | {:.3} | {:.3} | extracted {} of {} |",
-        episodes.iter().map(|e| e.sim.secs).sum::<f64>() / n * 1e3,
-        steps as f64 / episodes.iter().map(|e| e.sim.secs).sum::<f64>(),
+        sim_secs / n * 1e3,
+        steps as f64 / sim_secs,
         episodes.iter().map(|e| e.sim.translation as f64).sum::<f64>() / n,
         episodes.iter().map(|e| e.sim.velocity as f64).sum::<f64>() / n,
         episodes.iter().filter(|e| e.sim.target_out).count(),
