@@ -218,26 +218,25 @@ fi
 # noise (`train.py --noise`; 2026-12-24, sixth session: config/policy-fusion-b128-noise-l2.toml,
 # chosen on validation without noise: evaluation/validation-fusion-b128-noise-l2.json) beside
 # fusion-b128-l2's two seeds trained without it: without and with pose noise, and on the YCB meshes.
-B128Z=policies/fusion-b128-l2,policies/fusion-b128-l2-seed1,policies/fusion-b128-noise-l2
-"$BIN" eval --method heuristic,rrt-connect,learned --checkpoint "$B128Z" --valid 600 \
-    --piles-dir .cache/eval-piles --json evaluation/table1-fusion-b128-noise-l2.json
-"$BIN" eval --method heuristic,rrt-connect,learned --checkpoint "$B128Z" --valid 600 --noise \
-    --piles-dir .cache/eval-piles --json evaluation/table2-fusion-b128-noise-l2.json
-if [ -d ../shared/ycb ]; then
-    "$BIN" eval --method heuristic,rrt-connect,learned --checkpoint "$B128Z" \
-        --objects ../shared/ycb --valid 600 --piles-dir .cache/eval-piles-ycb --json evaluation/ycb-table1-fusion-b128-noise-l2.json
-fi
+# Heuristic, RRT-Connect and the policies CHECKPOINTS on Table I's 600 piles, with pose noise,
+# and on the YCB meshes: evaluation/{table1,table2,ycb-table1}-NAME.json.
+noise_trained_tables() {
+    local name=$1 checkpoints=$2
+    "$BIN" eval --method heuristic,rrt-connect,learned --checkpoint "$checkpoints" --valid 600 \
+        --piles-dir .cache/eval-piles --json "evaluation/table1-$name.json"
+    "$BIN" eval --method heuristic,rrt-connect,learned --checkpoint "$checkpoints" --valid 600 --noise \
+        --piles-dir .cache/eval-piles --json "evaluation/table2-$name.json"
+    if [ -d ../shared/ycb ]; then
+        "$BIN" eval --method heuristic,rrt-connect,learned --checkpoint "$checkpoints" \
+            --objects ../shared/ycb --valid 600 --piles-dir .cache/eval-piles-ycb --json "evaluation/ycb-table1-$name.json"
+    fi
+}
+noise_trained_tables fusion-b128-noise-l2 \
+    policies/fusion-b128-l2,policies/fusion-b128-l2-seed1,policies/fusion-b128-noise-l2
 # The exact Pose-only network at batch 128 with the reference's arm speed trained with the
 # reference's pose noise (the paper's `openloop_pose_net-noise`; 2026-12-24, seventh session:
 # config/policy-pose-b128-noise-l2.toml, chosen on validation without noise:
 # evaluation/validation-pose-b128-noise-l2.json) beside pose-b128-l2's two seeds trained without
 # it and the Pose+Raw network trained with it: without and with pose noise, and on the YCB meshes.
-B128PZ=policies/pose-b128-l2,policies/pose-b128-l2-seed1,policies/pose-b128-noise-l2,policies/fusion-b128-noise-l2
-"$BIN" eval --method heuristic,rrt-connect,learned --checkpoint "$B128PZ" --valid 600 \
-    --piles-dir .cache/eval-piles --json evaluation/table1-pose-b128-noise-l2.json
-"$BIN" eval --method heuristic,rrt-connect,learned --checkpoint "$B128PZ" --valid 600 --noise \
-    --piles-dir .cache/eval-piles --json evaluation/table2-pose-b128-noise-l2.json
-if [ -d ../shared/ycb ]; then
-    "$BIN" eval --method heuristic,rrt-connect,learned --checkpoint "$B128PZ" \
-        --objects ../shared/ycb --valid 600 --piles-dir .cache/eval-piles-ycb --json evaluation/ycb-table1-pose-b128-noise-l2.json
-fi
+noise_trained_tables pose-b128-noise-l2 \
+    policies/pose-b128-l2,policies/pose-b128-l2-seed1,policies/pose-b128-noise-l2,policies/fusion-b128-noise-l2
